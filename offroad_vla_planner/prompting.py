@@ -1,0 +1,88 @@
+"""The one source of the planner's prompt text and chat messages (no torch, no ROS).
+
+Training records (``offroad_vla_training.records``) and the onboard planner
+(``offroad_vla_planner.policy``) both build their messages here, so the text a model was
+trained on is exactly the text it sees on the vehicle. Messages use the TRL / Hugging Face
+conversational layout: ``{"role": ..., "content": [{"type": "image"} | {"type": "text", ...}]}``.
+"""
+from __future__ import annotations
+
+from typing import List, Optional, Sequence, Tuple
+
+MODES = ('reason', 'trajectory_only')
+
+SYSTEM_PROMPT = (
+    'You are the planner of an off-road ground vehicle. You see one image from its front '
+    'camera. Coordinates are metres in the vehicle frame at the image time: x to the right, '
+    'y forward, z up.'
+)
+
+_REASON_TASK = (
+    'First describe, in one or two sentences, how the vehicle must drive here: turning '
+    'direction and strength, obstacles to keep clear of, and whether the ground goes uphill, '
+    'downhill or stays flat. Then write {marker} on its own line followed by the future '
+    'trajectory as {n} waypoints [x,y,z] at {dt:g} s intervals, {decimals} decimals, '
+    'separated by commas.'
+)
+_TRAJECTORY_ONLY_TASK = (
+    'Write {marker} on its own line followed by the future trajectory as {n} waypoints '
+    '[x,y,z] at {dt:g} s intervals, {decimals} decimals, separated by commas.'
+)
+
+
+def check_mode(mode: str) -> str:
+    """Return ``mode`` if it is a known planner mode, else raise ValueError naming the choices."""
+    if mode not in MODES:
+        raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
+    return mode
+
+
+def user_prompt(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.5,
+                decimals: int = 2) -> str:
+    """The instruction text that follows the image in the user turn."""
+    from offroad_vla_planner.trajectory import TRAJECTORY_MARKER
+
+    template = _REASON_TASK if check_mode(mode) == 'reason' else _TRAJECTORY_ONLY_TASK
+    if num_waypoints < 1:
+        raise ValueError(f'num_waypoints must be >= 1, got {num_waypoints}')
+    return template.format(marker=TRAJECTORY_MARKER, n=num_waypoints, dt=dt, decimals=decimals)
+
+
+def _text(text: str) -> dict:
+    return {'type': 'text', 'text': text}
+
+
+def prompt_messages(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.5,
+                    decimals: int = 2,
+                    demos: Optional[Sequence[Tuple[object, str]]] = None) -> List[dict]:
+    """System + user messages with one image placeholder per image, in image order.
+
+    ``demos`` are in-context examples ``(image, answer_text)`` for base models (the paper's
+    baseline protocol): each becomes a user turn with its image and the instruction followed by
+    an assistant turn with its answer, before the final user turn. The caller passes images in
+    the same order (demos first, then the query image).
+    """
+    instruction = user_prompt(mode, num_waypoints, dt, decimals)
+    messages = [{'role': 'system', 'content': [_text(SYSTEM_PROMPT)]}]
+    for _, answer in demos or ():
+        messages.append({'role': 'user', 'content': [{'type': 'image'}, _text(instruction)]})
+        messages.append({'role': 'assistant', 'content': [_text(answer)]})
+    messages.append({'role': 'user', 'content': [{'type': 'image'}, _text(instruction)]})
+    return messages
+
+
+def completion_messages(text: str) -> List[dict]:
+    """The assistant turn holding a target completion."""
+    return [{'role': 'assistant', 'content': [_text(text)]}]
+
+
+def message_text(messages: Sequence[dict]) -> str:
+    """Concatenate the text parts of messages (for comparing prompts across code paths)."""
+    parts = []
+    for message in messages:
+        content = message['content']
+        if isinstance(content, str):
+            parts.append(content)
+            continue
+        parts.extend(c['text'] for c in content if c.get('type') == 'text')
+    return '\n'.join(parts)

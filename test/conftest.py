@@ -1,0 +1,63 @@
+"""Shared test setup.
+
+DDS safety first (DESIGN.md section 8): before anything can import rclpy, discovery is limited
+to localhost, the domain is random per run and Fast DDS uses shared memory only. Child
+processes inherit these through ``os.environ`` (use the ``ros_env`` fixture for their env).
+"""
+import os
+import random
+from pathlib import Path
+
+import pytest
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 100)))
+os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'SHM?max_msg_size=4MB&sockets_size=16MB')
+os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+os.environ.setdefault('HF_HUB_OFFLINE', '1')
+os.environ.setdefault('TRANSFORMERS_OFFLINE', '1')
+os.environ.setdefault('TOKENIZERS_PARALLELISM', 'false')
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REAL_DATA = REPO_ROOT.parent / 'shared' / 'data' / 'orad3d_real'
+
+
+@pytest.fixture(scope='session')
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope='session')
+def real_data_dir() -> Path:
+    """Real ORAD-3D samples shipped in ../shared (DESIGN.md section 4)."""
+    if not REAL_DATA.is_dir():
+        pytest.fail(f'real ORAD-3D samples not found at {REAL_DATA}')
+    return REAL_DATA
+
+
+@pytest.fixture
+def ros_env() -> dict:
+    """Environment for child processes that start rclpy (loopback-only DDS, same domain)."""
+    env = dict(os.environ)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+@pytest.fixture(scope='session')
+def tiny_model_dir(tmp_path_factory) -> Path:
+    """A tiny random Qwen3-VL with the real Qwen3 tokenizer, saved with save_pretrained."""
+    from offroad_vla_training.tiny_model import build_tiny_model
+
+    out = tmp_path_factory.mktemp('tiny_qwen3vl')
+    build_tiny_model(out, seed=0)
+    return out
+
+
+@pytest.fixture(scope='session')
+def synthetic_root(tmp_path_factory) -> Path:
+    """A small synthetic world in the ORAD-3D layout (all three splits, with MCAP bags)."""
+    from offroad_vla_training.synthetic import generate_world
+
+    out = tmp_path_factory.mktemp('synthetic_world') / 'ORAD-3D'
+    generate_world(out, scenes=2, frames=70, seed=0, width=256, height=144)
+    return out
