@@ -55,9 +55,10 @@ def tiny_model_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope='session')
 def synthetic_root(tmp_path_factory) -> Path:
-    """A small synthetic world in the ORAD-3D layout (all three splits, with MCAP bags)."""
+    """A small synthetic world in the ORAD-3D layout (all splits); MCAP bags in ../bags."""
     from offroad_vla_training.synthetic import generate_world
 
     out = tmp_path_factory.mktemp('synthetic_world') / 'ORAD-3D'
-    generate_world(out, scenes=2, frames=70, seed=0, width=256, height=144)
+    generate_world(out, scenes=2, frames=70, seed=0, width=256, height=144,
+                   bags_dir=out.parent / 'bags')
     return out
