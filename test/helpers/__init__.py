@@ -1,0 +1,1 @@
+"""Processes and test doubles the planner-node tests and benchmarks start."""
