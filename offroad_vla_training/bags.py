@@ -265,7 +265,8 @@ class _McapStreamSource(BagSource):
                     yield RawMessage(channel.topic, schema.name, message.log_time,
                                      message.data)
             except Exception as exc:
-                self.error = f'{file.name}: {type(exc).__name__}: {exc}'
+                found = f'{file.name}: {_describe_mcap_error(exc)}'
+                self.error = f'{self.error}; {found}' if self.error else found
                 return
 
     def decode(self, msg):
@@ -281,6 +282,15 @@ class _McapStreamSource(BagSource):
                 decoder = (lambda data, t=msg.msgtype: store.deserialize_cdr(data, t))
             self._decoders[msg.msgtype] = decoder
         return decoder(msg.data)
+
+
+def _describe_mcap_error(exc: Exception) -> str:
+    name = type(exc).__name__
+    if name == 'EndOfFile':
+        return 'the file ends in the middle of a record (truncated recording)'
+    if 'CRC' in name:
+        return f'checksum mismatch ({exc})'
+    return f'{name}: {exc}' if str(exc) else name
 
 
 def _storage_files(bag_dir: Path) -> List[Path]:
@@ -327,7 +337,8 @@ def open_bag(path) -> BagSource:
         if files and all(f.suffix == '.mcap' for f in files):
             source = _McapStreamSource(files, path)
             if source.topics:
-                source.error = reason
+                # The index is unusable; say so even if the records all read back.
+                source.error = f'index unreadable ({reason})'
                 return source
     raise BagReadError(path, reason)
 
