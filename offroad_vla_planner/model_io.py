@@ -16,6 +16,7 @@ planner both use it, so training and inference see the same tokens.
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 from pathlib import Path
 from typing import Optional, Sequence, Union
@@ -142,15 +143,38 @@ def load_processor(name_or_path: PathLike, min_pixels: Optional[int] = None,
         # Hub folders always ship one; a bare tokenizer folder may not.
         processor.chat_template = QWEN3_VL_CHAT_TEMPLATE
     size = dict(processor.image_processor.size)
-    if min_pixels is not None:
-        size['shortest_edge'] = int(min_pixels)
     if max_pixels is not None:
         size['longest_edge'] = int(max_pixels)
+        # A lower budget than the checkpoint's minimum wins (Qwen3-VL ships a high minimum).
+        size['shortest_edge'] = min(size.get('shortest_edge', 0), int(max_pixels))
+    if min_pixels is not None:
+        size['shortest_edge'] = int(min_pixels)
     if size.get('shortest_edge', 0) > size.get('longest_edge', float('inf')):
         raise ValueError(f'min_pixels {size["shortest_edge"]} exceeds max_pixels '
                          f'{size["longest_edge"]}')
     processor.image_processor.size = size
     return processor
+
+
+def fit_pixel_budget(image, max_pixels: Optional[int]):
+    """Shrink a PIL image (aspect ratio kept, bicubic) so width * height <= ``max_pixels``.
+
+    The same rule as the training collator's, so the planner sees images at the size the model
+    was trained on (the paper used 65,536 pixels). Smaller images and ``max_pixels=None`` are
+    returned unchanged.
+    """
+    from PIL import Image
+
+    if max_pixels is None:
+        return image
+    if max_pixels <= 0:
+        raise ValueError(f'max_pixels must be > 0, got {max_pixels}')
+    width, height = image.size
+    if width * height <= max_pixels:
+        return image
+    scale = math.sqrt(max_pixels / float(width * height))
+    return image.resize((max(1, int(width * scale)), max(1, int(height * scale))),
+                        Image.BICUBIC)
 
 
 def load_tokenizer(name_or_path: PathLike):

@@ -1,0 +1,246 @@
+"""VlaPlanner: a Qwen3-VL (+ optional LoRA adapter) that turns one camera image into a Plan.
+
+One forward generation writes the terrain-aware description and then the trajectory
+(``reason`` mode), or only the trajectory (``trajectory_only``). The prompt comes from
+``prompting.prompt_messages`` through the processor's chat template (``model_io.render_prompt``),
+the very text the training records are rendered with. Decoding is greedy and, by default,
+constrained by ``decoding.TrajectoryLogitsProcessor`` so the answer always parses.
+
+Baseline mode (``baseline_demos``): a base VLM without adapter gets three in-context image /
+answer demonstrations (``baseline.select_demos``) and its answer is parsed leniently, the way
+the paper evaluated base models.
+"""
+from __future__ import annotations
+
+import os
+import time
+from typing import List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from offroad_vla_planner import model_io
+from offroad_vla_planner.plan import Plan
+from offroad_vla_planner.prompting import check_mode, prompt_messages
+from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_DT,
+                                            DEFAULT_NUM_WAYPOINTS, parse_trajectory,
+                                            parse_trajectory_lenient, split_completion)
+
+Demo = Tuple[object, str]
+
+
+def check_image(image, index: int = 0) -> np.ndarray:
+    """Return ``image`` if it is an (H, W, 3) uint8 array, else raise naming what is wrong."""
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f'image {index} must be a numpy array (H, W, 3) uint8, got '
+                        f'{type(image).__name__}')
+    if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 1 or image.shape[1] < 1:
+        raise ValueError(f'image {index} must have shape (H, W, 3), got {image.shape}')
+    if image.dtype != np.uint8:
+        raise ValueError(f'image {index} must be uint8, got {image.dtype}')
+    return image
+
+
+def _to_pil(source, max_pixels: Optional[int]):
+    from PIL import Image
+
+    if isinstance(source, (str, os.PathLike)):
+        with Image.open(source) as handle:
+            image = handle.convert('RGB')
+    elif isinstance(source, np.ndarray):
+        image = Image.fromarray(np.ascontiguousarray(source)).convert('RGB')
+    else:
+        image = source.convert('RGB')
+    return model_io.fit_pixel_budget(image, max_pixels)
+
+
+class VlaPlanner:
+    """The onboard planner (implements ``plan.Planner``).
+
+    Args:
+        model: Hugging Face id or local folder of the base model (or an already loaded model;
+            then pass ``processor`` too).
+        adapter: optional LoRA adapter folder (peft).
+        device, dtype: where and in which precision to run ('auto': GPU + bf16 when possible).
+        num_waypoints, dt, decimals: the trajectory asked for (must match training).
+        mode: 'reason' (description then trajectory) or 'trajectory_only'.
+        max_new_tokens: generation budget; default covers the longest legal answer.
+        max_pixels: images with more pixels are shrunk (aspect kept) before the processor.
+        constrained: constrain the trajectory to the grammar (every plan parses).
+        baseline_demos: in-context demonstrations ``[(image, answer_text), ...]`` (see
+            ``baseline.select_demos``) or a path to SFT records to pick them from; enables
+            lenient parsing.
+        merge_adapter: fold the adapter into the weights after loading.
+        int_digits: magnitude bound of the constrained grammar (|value| < 10 ** int_digits).
+        processor: a processor to use instead of loading one.
+
+    Raises:
+        model_io.ModelNotFoundError: model or adapter not found (the message says how to
+            provide it).
+    """
+
+    def __init__(self, model, adapter: Optional[Union[str, os.PathLike]] = None,
+                 device: str = 'auto', dtype='auto', num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
+                 mode: str = 'reason', max_new_tokens: Optional[int] = None,
+                 decimals: int = DEFAULT_DECIMALS, dt: float = DEFAULT_DT,
+                 max_pixels: Optional[int] = 65536, constrained: bool = True,
+                 baseline_demos: Optional[Union[Sequence[Demo], str, os.PathLike]] = None,
+                 merge_adapter: bool = False, int_digits: int = 2, processor=None):
+        from offroad_vla_planner import decoding
+
+        self.mode = check_mode(mode)
+        if num_waypoints < 1:
+            raise ValueError(f'num_waypoints must be >= 1, got {num_waypoints}')
+        self.num_waypoints = int(num_waypoints)
+        self.decimals = int(decimals)
+        self.dt = float(dt)
+        self.max_pixels = None if max_pixels is None else int(max_pixels)
+        self.constrained = bool(constrained)
+        if isinstance(model, (str, os.PathLike)):
+            self.model_name = os.fspath(model)
+            self.processor = processor or model_io.load_processor(model, max_pixels=max_pixels)
+            self.model = model_io.load_model(model, dtype=dtype, device=device, adapter=adapter,
+                                             merge=merge_adapter)
+        else:
+            if processor is None:
+                raise ValueError('pass processor= together with an already loaded model')
+            if adapter is not None:
+                raise ValueError('adapter= needs the model as a path or id; apply the adapter '
+                                 'to a loaded model yourself (peft.PeftModel.from_pretrained)')
+            self.model_name = getattr(getattr(model, 'config', None), '_name_or_path', '')
+            self.processor = processor
+            self.model = model.eval()
+        self.tokenizer = self.processor.tokenizer
+        self.device = next(self.model.parameters()).device
+        self.adapter = None if adapter is None else os.fspath(adapter)
+
+        self.demos: List[Demo] = []
+        if baseline_demos is not None:
+            from offroad_vla_planner.baseline import demos_for_prompt, load_demos
+
+            if isinstance(baseline_demos, (str, os.PathLike)):
+                baseline_demos = load_demos(baseline_demos, num_waypoints=self.num_waypoints,
+                                            decimals=self.decimals)
+            self.demos = demos_for_prompt(baseline_demos, self.mode, self.decimals)
+        self.baseline = bool(self.demos)
+        self._demo_images = [_to_pil(img, self.max_pixels) for img, _ in self.demos]
+
+        self.grammar_config = decoding.GrammarConfig(
+            num_waypoints=self.num_waypoints, decimals=self.decimals, int_digits=int_digits)
+        if max_new_tokens is None:
+            max_new_tokens = (decoding.reason_token_budget(self.grammar_config)
+                              if self.mode == 'reason'
+                              else decoding.trajectory_only_token_budget(self.grammar_config))
+        self.max_new_tokens = int(max_new_tokens)
+        self.grammar = (decoding.grammar_for(self.tokenizer, self.grammar_config)
+                        if self.constrained else None)
+        if self.grammar is not None:
+            # Fails early (ValueError) when the budget cannot fit a whole trajectory.
+            self._logits_processor()
+        self.prompt_text = model_io.render_prompt(self.processor, self.messages())
+
+    # ----- prompt -----
+
+    def messages(self) -> List[dict]:
+        """The chat messages of one query (demos first in baseline mode)."""
+        return prompt_messages(self.mode, self.num_waypoints, self.dt, self.decimals,
+                               demos=self.demos or None)
+
+    def _logits_processor(self):
+        from offroad_vla_planner.decoding import TrajectoryLogitsProcessor
+
+        return TrajectoryLogitsProcessor(self.grammar, mode=self.mode,
+                                         max_new_tokens=self.max_new_tokens)
+
+    # ----- planning -----
+
+    def plan(self, image_rgb: np.ndarray) -> Plan:
+        """Plan from one RGB image (H, W, 3) uint8."""
+        return self.plan_batch([image_rgb])[0]
+
+    def plan_batch(self, images: Sequence[np.ndarray]) -> List[Plan]:
+        """Plan for several images in one batched, left-padded generate call.
+
+        Timings of each plan are the batch's, divided evenly over its plans.
+        """
+        import torch
+
+        images = [check_image(img, i) for i, img in enumerate(images)]
+        if not images:
+            return []
+        t0 = time.perf_counter()
+        pil = [_to_pil(img, self.max_pixels) for img in images]
+        per_row = [self._demo_images + [img] for img in pil]
+        self.tokenizer.padding_side = 'left'
+        inputs = self.processor(text=[self.prompt_text] * len(images),
+                                images=per_row if self.demos else pil, padding=True,
+                                return_tensors='pt')
+        inputs = inputs.to(self.device)
+        if 'pixel_values' in inputs:
+            inputs['pixel_values'] = inputs['pixel_values'].to(self.model.dtype)
+        t1 = time.perf_counter()
+        kwargs = dict(max_new_tokens=self.max_new_tokens, do_sample=False,
+                      pad_token_id=self.tokenizer.pad_token_id)
+        if self.grammar is not None:
+            kwargs['logits_processor'] = [self._logits_processor()]
+        with torch.inference_mode():
+            out = self.model.generate(**inputs, **kwargs)
+        if self.device.type == 'cuda':
+            torch.cuda.synchronize(self.device)
+        t2 = time.perf_counter()
+        new = out[:, inputs['input_ids'].shape[1]:].cpu()
+        counts = self._count_generated(new)
+        texts = self.tokenizer.batch_decode(new, skip_special_tokens=True,
+                                            clean_up_tokenization_spaces=False)
+        plans = [self._parse(text, count) for text, count in zip(texts, counts)]
+        t3 = time.perf_counter()
+        n = len(plans)
+        for plan in plans:
+            plan.timings = {'preprocess_s': (t1 - t0) / n, 'generate_s': (t2 - t1) / n,
+                            'parse_s': (t3 - t2) / n, 'total_s': (t3 - t0) / n}
+        return plans
+
+    def _count_generated(self, new) -> List[int]:
+        """Generated tokens per row up to and including the first end-of-sequence token."""
+        eos = self.model.generation_config.eos_token_id
+        eos = set(eos if isinstance(eos, (list, tuple)) else [eos]) - {None}
+        eos.add(self.tokenizer.eos_token_id)
+        counts = []
+        for row in new.tolist():
+            n = len(row)
+            for i, token_id in enumerate(row):
+                if token_id in eos:
+                    n = i + 1
+                    break
+            counts.append(n)
+        return counts
+
+    def _parse(self, text: str, count: int) -> Plan:
+        description, body = split_completion(text)
+        if self.baseline:
+            points = parse_trajectory_lenient(text)
+            error = None
+            if points is None:
+                error = 'no trajectory found in the answer'
+            elif len(points) < self.num_waypoints:
+                error = f'{len(points)} waypoints, expected {self.num_waypoints}'
+                points = None
+            else:
+                # Extra points (a longer horizon) are cut; the time index stays aligned.
+                points = points[:self.num_waypoints]
+            if body is None and points is not None:
+                description = ''
+            return Plan(description=description, waypoints=points, raw_text=text,
+                        num_generated_tokens=count, error=error)
+        try:
+            points = parse_trajectory(text, num_waypoints=self.num_waypoints)
+        except ValueError as exc:
+            return Plan(description=description, waypoints=None, raw_text=text,
+                        num_generated_tokens=count, error=str(exc))
+        return Plan(description=description, waypoints=points, raw_text=text,
+                    num_generated_tokens=count)
+
+    def __repr__(self) -> str:
+        return (f'VlaPlanner(model={self.model_name!r}, adapter={self.adapter!r}, '
+                f'mode={self.mode!r}, num_waypoints={self.num_waypoints}, '
+                f'constrained={self.constrained}, baseline={self.baseline}, '
+                f'device={str(self.device)!r})')
