@@ -1,0 +1,205 @@
+"""Language refinement: the text agrees with the geometry it describes; raw captions do not.
+
+The reader below is deliberately independent of the refiner's templates: it looks for turn
+phrases ("left turn", "curves ... to the right"), "straight", and slope words the way a person
+skimming the text would, and it is checked on the real LLM-refined texts too.
+"""
+import json
+import re
+
+import numpy as np
+import pytest
+
+from offroad_vla_training.frames import SkipReport
+from offroad_vla_training.orad3d import OradDataset
+from offroad_vla_training.refine import (MotionPool, OfflineRefiner, RefineConfig,
+                                         motion_features, obstacles_near_path)
+
+_TURN_RES = (
+    re.compile(r'\b(left|right)(?:ward|-hand)?\s+(?:turn|curve|bend|arc|drift|trajectory)'),
+    re.compile(r'\b(?:turn|curv|bend|veer|bear|swing|swerv|arc|drift|head)\w*\s+'
+               r'(?:\w+\s+){0,3}?(left|right)\b'),
+)
+_UP = re.compile(r'\b(uphill|climb\w*|ascen\w*|ris(?:e|es|ing)|upward|upslope|incline)\b')
+_DOWN = re.compile(r'\b(downhill|descen\w*|drop\w*|fall(?:s|ing)?|downward|downslope|dips?)\b')
+
+
+def read_turn(text):
+    text = text.lower()
+    hits = [(m.start(), m.group(1)) for r in _TURN_RES for m in r.finditer(text)]
+    if hits:
+        return min(hits)[1]
+    return 'straight' if re.search(r'\bstraight\b', text) else None
+
+
+def read_slope(text):
+    text = text.lower()
+    return {name for name, r in (('up', _UP), ('down', _DOWN)) if r.search(text)}
+
+
+def geometry_labels(waypoints):
+    """(turn label or None, slope label or None) where the geometry is unambiguous."""
+    p = np.vstack([np.zeros((1, 3)), np.asarray(waypoints, dtype=float)])
+    length = float(np.sum(np.hypot(*np.diff(p[:, :2], axis=0).T)))
+    if length < 5.0:
+        return None, None
+    x, z = p[:, 0], p[:, 2]
+    extreme = x[np.argmax(np.abs(x))]
+    turn = None
+    if abs(extreme) / length > 0.08:
+        turn = 'right' if extreme > 0 else 'left'
+    elif np.max(np.abs(x)) / length < 0.02:
+        turn = 'straight'
+    slope = None
+    rising = all(z[k] >= z[:k].max() - 0.05 for k in range(1, len(z)))
+    falling = all(z[k] <= z[:k].min() + 0.05 for k in range(1, len(z)))
+    if z[-1] > max(0.3, 0.03 * length) and rising:
+        slope = 'up'
+    elif z[-1] < -max(0.3, 0.03 * length) and falling:
+        slope = 'down'
+    elif np.max(np.abs(z)) < 0.05:
+        slope = 'flat'
+    return turn, slope
+
+
+def slope_sign_agreement(items):
+    """Where the path ends clearly higher or lower, the text must name that direction."""
+    ok = n = 0
+    for waypoints, text in items:
+        p = np.asarray(waypoints, dtype=float)
+        length = float(np.sum(np.hypot(*np.diff(np.vstack([[0, 0, 0], p])[:, :2], axis=0).T)))
+        if abs(p[-1, 2]) > max(0.3, 0.015 * length):
+            n += 1
+            ok += ('up' if p[-1, 2] > 0 else 'down') in read_slope(text)
+    return ok / max(n, 1), n
+
+
+def agreement(items):
+    """Fraction of decisive (turn, slope) labels the texts agree with, and the counts."""
+    turn_ok = turn_n = slope_ok = slope_n = 0
+    for waypoints, text in items:
+        turn, slope = geometry_labels(waypoints)
+        if turn is not None:
+            turn_n += 1
+            turn_ok += read_turn(text) == turn
+        if slope is not None:
+            slope_n += 1
+            words = read_slope(text)
+            slope_ok += (words == set()) if slope == 'flat' else (words == {slope})
+    return turn_ok / max(turn_n, 1), turn_n, slope_ok / max(slope_n, 1), slope_n
+
+
+@pytest.fixture(scope='module')
+def synthetic_frames(synthetic_root):
+    ds = OradDataset(synthetic_root)
+    frames = []
+    for split in ds.splits:
+        frames += list(ds.iter_frames(split, report=SkipReport()))
+    assert len(frames) > 100
+    return frames
+
+
+def test_refined_text_agrees_with_geometry_and_raw_does_not(synthetic_frames):
+    refiner = OfflineRefiner().fit(synthetic_frames)
+    refined = [(f.waypoints, refiner.refine(f)) for f in synthetic_frames]
+    raw = [(f.waypoints, f.caption) for f in synthetic_frames]
+    turn_acc, turn_n, slope_acc, slope_n = agreement(refined)
+    n = len(synthetic_frames)
+    assert turn_n >= 0.5 * n and slope_n >= 0.15 * n, (turn_n, slope_n, n)
+    assert turn_acc >= 0.99 and slope_acc >= 0.99, (turn_acc, slope_acc)
+    sign_acc, sign_n = slope_sign_agreement(refined)
+    assert sign_n >= 0.15 * n and sign_acc >= 0.99, (sign_acc, sign_n)
+    raw_turn, _, raw_slope, _ = agreement(raw)
+    assert raw_turn < 0.7 and raw_slope < 0.7, (raw_turn, raw_slope)
+    for _, text in refined:
+        assert not re.search(r'\d', text), text  # no numbers
+        assert '<trajectory>' not in text
+    # Varied phrasing, not a fixed code: many distinct turn sentences for the same label.
+    lefts = {t.split('. ')[-3] if t.count('. ') >= 2 else t for w, t in refined
+             if read_turn(t) == 'left'}
+    assert len(lefts) >= 6
+    # Deterministic.
+    again = OfflineRefiner().fit(synthetic_frames)
+    assert [again.refine(f) for f in synthetic_frames[:20]] == [t for _, t in refined[:20]]
+
+
+def test_real_trajectories_and_reader_on_real_llm_text(real_data_dir):
+    rows = [json.loads(line) for line in
+            (real_data_dir / 'refine_samples.jsonl').read_text().splitlines() if line.strip()]
+    assert len(rows) == 20
+    pool = MotionPool()
+    for row in rows:
+        pool.add(row['seq'], row['gt_points'])
+    refiner = OfflineRefiner(pool=pool)
+    ours = [(row['gt_points'], refiner.describe_waypoints(
+        row['gt_points'], f"{row['seq']}_{row['ts']}", row['seq'], row['original_text']).text)
+        for row in rows]
+    turn_acc, turn_n, slope_acc, slope_n = agreement(ours)
+    sign_acc, sign_n = slope_sign_agreement(ours)
+    assert turn_n >= 15 and slope_n >= 2 and sign_n >= 8
+    assert turn_acc == 1.0 and slope_acc == 1.0 and sign_acc == 1.0
+    # The reader understands real refined text (the paper's LLM output) on direction.
+    llm_turn, llm_n, _, _ = agreement([(row['gt_points'], row['refined_text']) for row in rows])
+    assert llm_n == turn_n and llm_turn >= 0.85
+    raw_turn, _, _, _ = agreement([(row['gt_points'], row['original_text']) for row in rows])
+    assert raw_turn < 0.5
+
+
+def _arc(turn_deg, length=16.0, n=8, climb=0.0):
+    """n points along a constant-curvature arc whose heading changes by turn_deg."""
+    s = np.linspace(length / n, length, n)
+    k = np.radians(turn_deg) / length
+    if abs(k) < 1e-9:
+        x, y = np.zeros(n), s
+    else:
+        x, y = (1 - np.cos(k * s)) / k, np.sin(k * s) / k
+    return np.stack([x, y, climb * s], axis=1)
+
+
+def test_stage2_strength_is_relative_to_other_sequences():
+    probe = _arc(25.0)
+    gentle_world, sharp_world = MotionPool(), MotionPool()
+    for i in range(30):
+        gentle_world.add(f'seq{i % 3}', _arc(8.0 + i * 0.4))
+        sharp_world.add(f'seq{i % 3}', _arc(40.0 + i * 0.5))
+    words = {}
+    for name, pool in (('gentle', gentle_world), ('sharp', sharp_world)):
+        d = OfflineRefiner(pool=pool).describe_waypoints(probe, 'k', 'probe_seq')
+        words[name] = d.turn_strength
+        assert d.motion.turn == 'right'
+    assert words == {'gentle': 'sharp', 'sharp': 'gentle'}
+    # The frame's own sequence does not define its scale: adding extreme turns to it changes
+    # nothing while other sequences are available.
+    for i in range(40):
+        gentle_world.add('probe_seq', _arc(55.0))
+    d = OfflineRefiner(pool=gentle_world).describe_waypoints(probe, 'k', 'probe_seq')
+    assert d.turn_strength == 'sharp'
+    # Without a pool: absolute bands; the mirror image turns the other way.
+    d = OfflineRefiner().describe_waypoints(probe * [-1, 1, 1], 'k')
+    assert d.motion.turn == 'left' and d.turn_strength == 'moderate'
+
+
+def test_slope_phases_and_obstacle_sides():
+    config = RefineConfig()
+    p = _arc(0.0, length=20.0, n=10)
+    p[:, 2] = np.where(p[:, 1] > 10.0, (p[:, 1] - 10.0) * 0.08, 0.0)  # level, then climbing
+    m = motion_features(p, config)
+    assert m.turn == 'straight' and m.slope == 'up' and m.phases[0] == 'flat' and \
+        m.phases[-1] == 'up'
+    text = OfflineRefiner().describe_waypoints(p, 'key').text
+    assert read_slope(text) == {'up'} and re.search(r'\b(level|flat)\b', text.lower())
+    grid = np.full((100, 100, 16), 255, dtype=np.uint8)
+    grid[:, :, 5] = 0
+    # Rock 2 m left of the path at y = 12 m; water 1.5 m right at y = 15 m; a rock far away.
+    cell = lambda x, y: (int((x + 25.0) / 0.5), int((y - 5.7) / 0.5))  # noqa: E731
+    ix, iy = cell(-2.0, 12.0)
+    grid[ix, iy, 5:8] = 7
+    ix, iy = cell(1.5, 15.0)
+    grid[ix, iy, 5] = 4
+    ix, iy = cell(15.0, 40.0)
+    grid[ix, iy, 5] = 7
+    found = {(o.label, o.side) for o in obstacles_near_path(p, grid, config)}
+    assert found == {(7, 'left'), (4, 'right')}
+    text = OfflineRefiner().describe_waypoints(p, 'key', occupancy=grid).text.lower()
+    assert 'left' in text and 'right' in text and 'water' in text and 'rock' in text
+    assert read_turn(text) == 'straight'  # obstacle sides are not read as turns
