@@ -56,8 +56,9 @@ DEFAULT_MAX_GAP = 0.3
 WORLD_FRAMES = ('odom', 'map', 'world')
 # Images held back waiting for future poses before they are decided with what is known.
 MAX_PENDING_IMAGES = 2000
-# Camera mount used when no transform base_link -> camera is in the bag (assumed, configurable).
-DEFAULT_CAMERA_HEIGHT = 1.5
+# Camera mount used when no transform base_link -> camera is in the bag (assumed, configurable;
+# the planner node's default camera_xyz).
+DEFAULT_CAMERA_XYZ = (0.0, 0.0, 1.5)
 PNG_COMPRESSION = 1  # fast; PNG stays lossless at any level
 
 _MODEL_TO_ROS = np.array([[0.0, 1.0, 0.0, 0.0],
@@ -674,12 +675,20 @@ def extract_image(msg, msgtype: str, out_stem: Path) -> Path:
     return path
 
 
-def default_camera_pose(height: float = DEFAULT_CAMERA_HEIGHT) -> np.ndarray:
-    """Pose (4x4, in base_link) of an optical frame ``height`` m up, looking straight ahead."""
+def default_camera_pose(camera_xyz: Sequence[float] = DEFAULT_CAMERA_XYZ,
+                        camera_rpy: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """Pose (4x4, in base_link) of the optical frame of a camera mounted at ``camera_xyz`` (m)
+    with body orientation ``camera_rpy`` (rad, R = Rz(yaw) Ry(pitch) Rx(roll); the planner
+    node's ``camera_xyz``/``camera_rpy`` convention: zero looks straight ahead)."""
+    if len(camera_xyz) != 3 or len(camera_rpy) != 3:
+        raise ValueError(f'camera_xyz and camera_rpy need 3 values each, got '
+                         f'{list(camera_xyz)} and {list(camera_rpy)}')
+    roll, pitch, yaw = (float(v) for v in camera_rpy)
+    body = Rotation.from_euler('ZYX', [yaw, pitch, roll]).as_matrix()
     pose = np.eye(4)
-    # Optical axes: z forward (= x_ros), x right (= -y_ros), y down (= -z_ros).
-    pose[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    pose[2, 3] = height
+    # Optical axes in the camera body: z forward (= x), x right (= -y), y down (= -z).
+    pose[:3, :3] = body @ np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    pose[:3, 3] = np.asarray(camera_xyz, dtype=np.float64)
     return pose
 
 
@@ -790,7 +799,8 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
                     report: Optional[SkipReport] = None, *, max_gap: float = DEFAULT_MAX_GAP,
                     split: str = 'bag', sequence: Optional[str] = None,
                     base_frame: str = 'base_link', world_frame: Optional[str] = None,
-                    camera_height: float = DEFAULT_CAMERA_HEIGHT, strict: bool = True,
+                    camera_xyz: Sequence[float] = DEFAULT_CAMERA_XYZ,
+                    camera_rpy: Sequence[float] = (0.0, 0.0, 0.0), strict: bool = True,
                     progress: bool = False, info: Optional[dict] = None) -> Iterator[Frame]:
     """Yield one ``Frame`` per usable camera image of a bag, in stamp order.
 
@@ -806,8 +816,9 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
         max_gap: largest pose spacing (s) interpolated across inside an image's horizon.
         split, sequence: the frames' identity (sequence defaults to the bag's name).
         world_frame: fixed frame for ``/tf`` (default: first of odom, map, world above base).
-        camera_height: mount used for the calibration when the bag has CameraInfo but no
-            transform from ``base_frame`` to the camera frame.
+        camera_xyz, camera_rpy: camera mount in ``base_frame`` (see ``default_camera_pose``),
+            used for the calibration when the bag has CameraInfo but no transform from
+            ``base_frame`` to the camera frame.
         strict: raise ``BagReadError`` after the readable part when the bag is truncated or
             corrupt; else log it and count it in ``report`` under ``bag read error``.
         progress: show a tqdm bar over messages.
@@ -830,14 +841,14 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
     try:
         yield from _convert(source, Path(image_dir), image_topic, pose_topic, num_waypoints, dt,
                             report, max_gap, split, sequence, base_frame, world_frame,
-                            camera_height, strict, progress, info)
+                            (camera_xyz, camera_rpy), strict, progress, info)
     finally:
         source.close()
 
 
 def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_waypoints, dt,
              report: SkipReport, max_gap, split, sequence, base_frame, world_frame,
-             camera_height, strict, progress, info) -> Iterator[Frame]:
+             camera_mount, strict, progress, info) -> Iterator[Frame]:
     path = source.path
     image_topic, pose_topic = select_topics(source.topics, path, image_topic, pose_topic)
     image_type = source.topics[image_topic]
@@ -907,8 +918,9 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
             pose[:3, 3] = p[0]
             camera.source = 'tf'
         if pose is None:
-            pose = default_camera_pose(camera_height)
-            camera.source = f'default mount at {camera_height:g} m'
+            pose = default_camera_pose(*camera_mount)
+            camera.source = (f'camera_xyz {list(camera_mount[0])}, camera_rpy '
+                             f'{list(camera_mount[1])}')
         camera.calib = calibration_from(camera.K, pose)
         info['camera_pose_source'] = camera.source
         return camera.calib

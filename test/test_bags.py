@@ -193,3 +193,28 @@ def test_unreadable_file_is_a_clear_error(tmp_path):
         list(iter_bag_frames(tmp_path / 'missing', tmp_path))
     with pytest.raises(ValueError, match='dt'):
         list(iter_bag_frames(junk, tmp_path, dt=0))
+
+
+def test_synthetic_drive_as_orad3d_and_as_mcap_gives_the_same_trajectories(
+        synthetic_root, tmp_path):
+    from offroad_vla_training.orad3d import OradDataset
+
+    dataset = OradDataset(synthetic_root)
+    compared = 0
+    for split in ('training', 'testing'):
+        orad = {f.key: f for f in dataset.iter_frames(split, target='poses')}
+        for sequence in dataset.sequences(split):
+            bag = synthetic_root.parent / 'bags' / split / sequence
+            frames, report = _frames(bag, tmp_path, split=split)
+            assert report.kept > 0 and set(report.counts) <= {'not enough future'}
+            for frame in frames:
+                assert frame.key in orad, frame.key  # image stamps are the ORAD timestamps
+                np.testing.assert_allclose(frame.waypoints, orad[frame.key].waypoints,
+                                           atol=0.01, err_msg=frame.key)
+                compared += 1
+            # Every ORAD-3D frame with a full future is in the bag as well, except possibly the
+            # last one: odometry runs on its own 50 Hz grid and may stop a few ms before the
+            # final image, which ORAD-3D's per-image poses reach exactly.
+            missing = {k for k in orad if f'_{sequence}_' in k} - {f.key for f in frames}
+            assert len(missing) <= 1, missing
+    assert compared >= 4 * 25
