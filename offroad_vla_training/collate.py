@@ -188,11 +188,13 @@ def render_texts(processor, prompt: Sequence[dict], completion: Sequence[dict]
     assistant turn, so it ends with the end-of-turn token the model must learn to emit. The
     newline the template writes after that token is dropped: generation stops before it.
     """
+    from offroad_vla_planner.model_io import render_prompt
+
     prompt = clean_messages(prompt)
     completion = clean_messages(completion)
-    prompt_text = processor.apply_chat_template(prompt, tokenize=False,
-                                                add_generation_prompt=True)
-    full_text = processor.apply_chat_template(prompt + completion, tokenize=False)
+    # The planner renders its prompt with this same function (one source of model text).
+    prompt_text = render_prompt(processor, prompt, add_generation_prompt=True)
+    full_text = render_prompt(processor, prompt + completion, add_generation_prompt=False)
     if not full_text.startswith(prompt_text):
         raise ValueError('the chat template renders the prompt differently with and without '
                          'the assistant turn, so the completion cannot be separated from it')

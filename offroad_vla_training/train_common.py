@@ -1,0 +1,224 @@
+"""What the SFT and ORPO entry points share: model loading, LoRA, trainer arguments, resume, logs.
+
+Both trainers run unchanged in one process or under ``torchrun --nproc_per_node N`` (NCCL on
+GPUs, gloo on CPUs): the Hugging Face ``Trainer`` reads the launcher's environment, places the
+model on the local device, shards the data and saves only from the main process.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
+
+from offroad_vla_training.train_config import TrainConfig, parse_config
+
+LOG = logging.getLogger('offroad_vla_training')
+LOG_FILE = 'training_log.json'
+
+
+def setup_logging() -> None:
+    rank = os.environ.get('RANK', '0')
+    logging.basicConfig(level=logging.INFO if rank == '0' else logging.WARNING,
+                        format=f'%(asctime)s [rank {rank}] %(levelname)s %(name)s: %(message)s')
+
+
+def run_cli(cls: Type[TrainConfig], run: Callable[[Any], dict],
+            argv: Optional[Sequence[str]], prog: str) -> int:
+    """Parse the config, run, and turn configuration errors into one line + exit status 2."""
+    setup_logging()
+    try:
+        cfg = parse_config(cls, argv, prog=prog)
+        cfg.check_ready()
+    except (ValueError, TypeError) as exc:
+        print(f'{prog}: error: {exc}', file=sys.stderr)
+        return 2
+    run(cfg)
+    return 0
+
+
+def lora_target_regex(names: Sequence[str]) -> str:
+    """A peft ``target_modules`` regex: the named linear layers under ``language_model`` only.
+
+    peft full-matches the regex against module names such as
+    ``model.language_model.layers.0.self_attn.q_proj``; the vision tower
+    (``model.visual...``) never matches, so its weights stay frozen and unadapted.
+    """
+    alternatives = '|'.join(re.escape(n) for n in names)
+    return rf'(?:.*\.)?language_model\..*\.(?:{alternatives})'
+
+
+def lora_config(cfg: TrainConfig):
+    from peft import LoraConfig
+
+    return LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
+                      target_modules=lora_target_regex(cfg.lora_target_modules),
+                      bias='none', task_type='CAUSAL_LM')
+
+
+def device_flags(cfg: TrainConfig) -> Tuple[bool, bool]:
+    """(use_cpu, bf16) for this machine and config."""
+    import torch
+
+    cuda = torch.cuda.is_available() and cfg.device != 'cpu'
+    if cfg.device == 'cuda' and not torch.cuda.is_available():
+        raise ValueError("device is 'cuda' but no CUDA device is available")
+    bf16 = cfg.use_bf16(cuda, cuda and torch.cuda.is_bf16_supported())
+    return not cuda, bf16
+
+
+def load_base(cfg: TrainConfig, bf16: bool):
+    """(model, processor) from ``model_name_or_path``, on CPU; the Trainer moves the model.
+
+    LoRA runs keep the frozen base in bf16 when training in bf16 (the adapter weights stay
+    float32, peft's default); full training keeps float32 master weights under autocast.
+    """
+    from offroad_vla_planner.model_io import load_model, load_processor
+
+    processor = load_processor(cfg.model_name_or_path, max_pixels=cfg.image_max_pixels)
+    dtype = 'bfloat16' if (bf16 and cfg.train_modules == 'lora') else 'float32'
+    model = load_model(cfg.model_name_or_path, dtype=dtype, device='cpu')
+    model.train()
+    if getattr(model.config, 'use_cache', None) is not None:
+        model.config.use_cache = False
+    return model, processor
+
+
+def describe_trainable(model) -> str:
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    total = sum(p.numel() for p in model.parameters())
+    return f'{trainable:,} of {total:,} parameters trainable ({100.0 * trainable / total:.2f} %)'
+
+
+def check_lora_placement(model) -> None:
+    """Refuse a LoRA model whose adapters reach the vision tower or miss the decoder."""
+    names = [n for n, p in model.named_parameters() if p.requires_grad and 'lora_' in n]
+    if not names:
+        raise ValueError('no LoRA layer matched lora_target_modules under language_model')
+    bad = [n for n in names if 'language_model' not in n]
+    if bad:
+        raise ValueError(f'LoRA reached layers outside the language model: {bad[0]}')
+
+
+def records_dataset(records: List[dict]):
+    """A ``datasets.Dataset`` of the records (the collator encodes them lazily)."""
+    from datasets import Dataset
+
+    if not records:
+        raise ValueError('no usable training records (see the skip summary above)')
+    return Dataset.from_list(records)
+
+
+def resolve_resume(cfg: TrainConfig) -> Optional[str]:
+    """The checkpoint folder to resume from, or None for a fresh start."""
+    from transformers.trainer_utils import get_last_checkpoint
+
+    if not cfg.resume_from_checkpoint:
+        return None
+    if cfg.resume_from_checkpoint == 'last':
+        if not os.path.isdir(cfg.output_dir):
+            LOG.info('resume_from_checkpoint=last: %s does not exist yet, starting fresh',
+                     cfg.output_dir)
+            return None
+        last = get_last_checkpoint(cfg.output_dir)
+        if last is None:
+            LOG.info('resume_from_checkpoint=last: no checkpoint in %s, starting fresh',
+                     cfg.output_dir)
+        return last
+    return cfg.resume_from_checkpoint
+
+
+def training_arguments(cfg: TrainConfig, use_cpu: bool, bf16: bool,
+                       has_eval: bool) -> Dict[str, Any]:
+    """Keyword arguments for ``TrainingArguments`` / trl's ``SFTConfig``."""
+    eval_kwargs: Dict[str, Any] = {'eval_strategy': 'no'}
+    if has_eval:
+        eval_kwargs = {'eval_strategy': 'steps', 'eval_steps': cfg.eval_steps or cfg.save_steps,
+                       'per_device_eval_batch_size': cfg.per_device_train_batch_size,
+                       'prediction_loss_only': True}
+    return dict(
+        output_dir=cfg.output_dir,
+        per_device_train_batch_size=cfg.per_device_train_batch_size,
+        gradient_accumulation_steps=cfg.gradient_accumulation_steps,
+        learning_rate=cfg.learning_rate,
+        lr_scheduler_type=cfg.lr_scheduler_type,
+        # transformers 5 reads a float in [0, 1) as a fraction of the total steps.
+        warmup_steps=cfg.warmup_ratio,
+        num_train_epochs=cfg.num_train_epochs,
+        max_steps=cfg.max_steps,
+        weight_decay=cfg.weight_decay,
+        max_grad_norm=cfg.max_grad_norm,
+        bf16=bf16,
+        use_cpu=use_cpu,
+        **_checkpointing_kwargs(cfg.gradient_checkpointing),
+        logging_steps=cfg.logging_steps,
+        logging_first_step=True,
+        save_strategy='steps',
+        save_steps=cfg.save_steps,
+        save_total_limit=cfg.save_total_limit or None,
+        seed=cfg.seed,
+        data_seed=cfg.seed,
+        report_to='none',
+        # The collator needs the raw prompt/completion/images columns.
+        remove_unused_columns=False,
+        dataloader_num_workers=cfg.dataloader_num_workers,
+        dataloader_pin_memory=not use_cpu,
+        disable_tqdm=True,
+        # LoRA weights sit in every decoder layer and are used on every step; a full run on a
+        # batch without images leaves the vision tower unused, which DDP must be told about.
+        ddp_find_unused_parameters=cfg.train_modules == 'full',
+        **eval_kwargs,
+    )
+
+
+def _checkpointing_kwargs(enabled: bool) -> Dict[str, Any]:
+    import dataclasses
+
+    from transformers import TrainingArguments
+
+    # transformers 5.23 renamed gradient_checkpointing to activation_checkpointing.
+    names = {f.name for f in dataclasses.fields(TrainingArguments)}
+    key = 'activation_checkpointing' if 'activation_checkpointing' in names \
+        else 'gradient_checkpointing'
+    return {key: enabled}
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
+    with os.fdopen(fd, 'w', encoding='utf-8') as handle:
+        json.dump(data, handle, indent=1, default=str)
+    os.replace(tmp, path)
+
+
+def finish(trainer, cfg: TrainConfig, kind: str, report, resumed_from: Optional[str]) -> dict:
+    """Save the final adapter (or model) + processor and the training curve; main process only.
+
+    Returns a summary dict (on every rank).
+    """
+    trainer.save_model(cfg.output_dir)
+    state = trainer.state
+    history = list(state.log_history)
+    losses = [h['loss'] for h in history if 'loss' in h]
+    summary = {
+        'kind': kind,
+        'global_step': state.global_step,
+        'world_size': trainer.args.world_size,
+        'resumed_from': resumed_from,
+        'train_modules': cfg.train_modules,
+        'records': report.summary(),
+        'first_loss': losses[0] if losses else None,
+        'last_loss': losses[-1] if losses else None,
+        'config': cfg.to_dict(),
+        'log_history': history,
+    }
+    if trainer.is_world_process_zero():
+        atomic_write_json(Path(cfg.output_dir) / LOG_FILE, summary)
+        LOG.info('saved %s to %s (step %d, loss %s -> %s)',
+                 'adapter' if cfg.train_modules == 'lora' else 'model', cfg.output_dir,
+                 state.global_step, summary['first_loss'], summary['last_loss'])
+    return summary
