@@ -97,6 +97,10 @@ class VlaPlanner:
         self.constrained = bool(constrained)
         if isinstance(model, (str, os.PathLike)):
             self.model_name = os.fspath(model)
+            # Fail on a missing model or adapter before spending time on loading.
+            model_io.resolve_model_path(model, 'model')
+            if adapter is not None:
+                model_io.check_adapter(adapter)
             self.processor = processor or model_io.load_processor(model, max_pixels=max_pixels)
             self.model = model_io.load_model(model, dtype=dtype, device=device, adapter=adapter,
                                              merge=merge_adapter)

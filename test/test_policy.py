@@ -1,0 +1,166 @@
+"""VlaPlanner on the tiny Qwen3-VL: plans, prompts, batching, adapters and error messages."""
+import numpy as np
+import pytest
+
+from offroad_vla_planner.model_io import ModelNotFoundError, fit_pixel_budget, render_prompt
+from offroad_vla_planner.plan import Plan
+from offroad_vla_planner.policy import VlaPlanner
+from offroad_vla_planner.prompting import message_text, prompt_messages
+from offroad_vla_planner.trajectory import TRAJECTORY_MARKER
+
+
+def _images(n, seed=0, sizes=((144, 256), (96, 128), (120, 200))):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, size=(*sizes[i % len(sizes)], 3), dtype=np.uint8)
+            for i in range(n)]
+
+
+@pytest.fixture(scope='module')
+def planner(tiny_model_dir):
+    return VlaPlanner(tiny_model_dir, device='cpu')
+
+
+def test_plan_returns_finite_waypoints_description_and_timings(planner):
+    plan = planner.plan(_images(1)[0])
+    assert isinstance(plan, Plan) and plan.valid, plan.error
+    assert plan.waypoints.shape == (8, 3) and np.all(np.isfinite(plan.waypoints))
+    assert isinstance(plan.description, str)
+    assert TRAJECTORY_MARKER in plan.raw_text
+    assert plan.description == plan.raw_text[:plan.raw_text.rfind(TRAJECTORY_MARKER)].strip()
+    assert 0 < plan.num_generated_tokens <= planner.max_new_tokens
+    assert set(plan.timings) == {'preprocess_s', 'generate_s', 'parse_s', 'total_s'}
+    assert plan.timings['total_s'] >= plan.timings['generate_s'] > 0
+
+
+def test_default_budget_covers_description_and_trajectory(planner, tiny_model_dir):
+    # 127 tokens for 8 points at 2 decimals and ~92 (max 124) for a description, measured.
+    assert planner.max_new_tokens >= 127 + 124 + len(TRAJECTORY_MARKER)
+    short = VlaPlanner(tiny_model_dir, device='cpu', mode='trajectory_only',
+                       processor=planner.processor)
+    assert 127 < short.max_new_tokens < planner.max_new_tokens
+    plan = short.plan(_images(1, seed=5)[0])
+    assert plan.valid and plan.raw_text.startswith(TRAJECTORY_MARKER)
+    assert plan.description == ''
+
+
+def test_prompt_is_the_records_prompt(planner, tmp_path):
+    """One source: the planner's messages and rendered text equal those of a training record."""
+    from offroad_vla_training.collate import render_texts
+    from training_records import DECIMALS, NUM_WAYPOINTS, write_records
+
+    files = write_records(tmp_path / 'records')
+    import json
+    record = json.loads(files['sft'].read_text().splitlines()[0])
+    same = VlaPlanner(planner.model, processor=planner.processor, num_waypoints=NUM_WAYPOINTS,
+                      decimals=DECIMALS)
+    assert same.messages() == record['prompt']
+    assert message_text(same.messages()) == message_text(
+        prompt_messages('reason', NUM_WAYPOINTS, 0.5, DECIMALS))
+    assert same.prompt_text == render_prompt(planner.processor, record['prompt'])
+    prompt_text, completion_text = render_texts(planner.processor, record['prompt'],
+                                                record['completion'])
+    assert same.prompt_text == prompt_text
+    assert completion_text.endswith('<|im_end|>')
+
+
+def test_plan_batch_equals_plan_one_by_one(planner):
+    """Greedy decoding with left padding gives each image the answer it gets alone.
+
+    The images have different sizes, so prompts differ in length and padding is exercised.
+    """
+    from offroad_vla_planner.decoding import GrammarConfig, reason_token_budget
+
+    small = VlaPlanner(planner.model, processor=planner.processor, num_waypoints=4, decimals=1,
+                       max_new_tokens=reason_token_budget(GrammarConfig(4, 1), 16))
+    images = _images(3, seed=1)
+    batched = small.plan_batch(images)
+    single = [small.plan(img) for img in images]
+    for b, s in zip(batched, single):
+        assert b.valid and s.valid
+        assert b.raw_text == s.raw_text
+        np.testing.assert_array_equal(b.waypoints, s.waypoints)
+
+
+def test_bad_images_are_rejected_with_their_index(planner):
+    good = _images(1)[0]
+    with pytest.raises(ValueError, match='image 1 must have shape'):
+        planner.plan_batch([good, good[..., :2]])
+    with pytest.raises(ValueError, match='image 0 must be uint8'):
+        planner.plan(good.astype(np.float32))
+    with pytest.raises(TypeError, match='numpy array'):
+        planner.plan('image.png')
+    assert planner.plan_batch([]) == []
+
+
+def test_missing_model_or_adapter_gives_one_clear_error(tiny_model_dir, tmp_path):
+    missing = tmp_path / 'no_such_model'
+    with pytest.raises(ModelNotFoundError) as info:
+        VlaPlanner(missing, device='cpu')
+    message = str(info.value)
+    assert str(missing) in message and 'save_pretrained' in message
+    assert 'tiny_model' in message
+    with pytest.raises(ModelNotFoundError, match='adapter.*no_adapter'):
+        VlaPlanner(tiny_model_dir, adapter=tmp_path / 'no_adapter', device='cpu')
+    (tmp_path / 'empty').mkdir()
+    with pytest.raises(ModelNotFoundError, match='adapter_config.json'):
+        VlaPlanner(tiny_model_dir, adapter=tmp_path / 'empty', device='cpu')
+    with pytest.raises(ModelNotFoundError, match='Qwen/NoSuchModel-0B'):
+        VlaPlanner('Qwen/NoSuchModel-0B', device='cpu')
+
+
+def test_pixel_budget_shrinks_large_images(planner):
+    from PIL import Image
+
+    big = Image.fromarray(np.zeros((720, 1280, 3), np.uint8))
+    small = fit_pixel_budget(big, 65536)
+    assert small.size[0] * small.size[1] <= 65536
+    assert abs(small.size[0] / small.size[1] - 1280 / 720) < 0.02
+    assert fit_pixel_budget(small, 65536) is small
+    try:
+        from offroad_vla_training.collate import fit_pixel_budget as training_fit
+    except ImportError:
+        training_fit = None
+    if training_fit is not None:
+        # Training and inference must see images at the same size.
+        assert training_fit(big, 65536).size == small.size
+    plan = planner.plan(np.zeros((720, 1280, 3), np.uint8))
+    assert plan.valid
+
+
+@pytest.mark.slow
+def test_lora_adapter_loads_and_merges(tiny_model_dir, tmp_path, planner):
+    import torch
+    from peft import LoraConfig, get_peft_model
+
+    from offroad_vla_planner.model_io import load_model
+
+    base = load_model(tiny_model_dir, device='cpu')
+    config = LoraConfig(r=8, lora_alpha=16, init_lora_weights=False,
+                        target_modules=r'.*language_model.*\.(q_proj|k_proj|v_proj|o_proj|'
+                                       r'gate_proj|up_proj|down_proj)')
+    torch.manual_seed(0)
+    lora = get_peft_model(base, config)
+    with torch.no_grad():
+        for name, param in lora.named_parameters():
+            if 'lora_B' in name:
+                param.normal_(0.0, 0.5)
+    adapter_dir = tmp_path / 'adapter'
+    lora.save_pretrained(adapter_dir)
+    assert (adapter_dir / 'adapter_model.safetensors').is_file()
+
+    image = _images(1, seed=2)[0]
+    base_plan = planner.plan(image)
+    adapted = VlaPlanner(tiny_model_dir, adapter=adapter_dir, device='cpu',
+                         processor=planner.processor)
+    assert type(adapted.model).__name__ == 'PeftModel'
+    plan = adapted.plan(image)
+    assert plan.valid and plan.waypoints.shape == (8, 3)
+    assert plan.raw_text != base_plan.raw_text
+
+    merged = VlaPlanner(tiny_model_dir, adapter=adapter_dir, merge_adapter=True, device='cpu',
+                        processor=planner.processor)
+    assert type(merged.model).__name__ == 'Qwen3VLForConditionalGeneration'
+    assert not any('lora' in n for n, _ in merged.model.named_parameters())
+    merged_plan = merged.plan(image)
+    assert merged_plan.valid
+    assert merged_plan.raw_text[:40] == plan.raw_text[:40]
