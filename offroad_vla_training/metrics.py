@@ -53,20 +53,31 @@ _STEP_EPS = 1e-9
 # ----------------------------------------------------------------------------- planar L2
 
 @lru_cache(maxsize=256)
-def _horizon_masks(n: int, dt: float, convention: str) -> Tuple[np.ndarray, ...]:
+def _l2_weights(n: int, dt: float, conventions: Tuple[str, ...]) -> np.ndarray:
+    """Rows of averaging weights, one per (convention, horizon): ``W @ errors`` gives L2.
+
+    A horizon the compared waypoints do not reach (last time < T), or with no waypoint under
+    the convention, gets a NaN row.
+    """
     times = (np.arange(n) + 1) * dt
     eps = 1e-9 * max(dt, 1.0)
-    masks = []
-    for horizon in HORIZONS_S:
-        if convention == 'window':
-            mask = (times > horizon - 1 + eps) & (times <= horizon + eps)
-        elif convention == 'cumulative':
-            mask = times <= horizon + eps
-        else:
-            mask = np.abs(times - horizon) <= eps
-        mask.setflags(write=False)
-        masks.append(mask)
-    return tuple(masks)
+    rows = []
+    for convention in conventions:
+        for horizon in HORIZONS_S:
+            if convention == 'window':
+                mask = (times > horizon - 1 + eps) & (times <= horizon + eps)
+            elif convention == 'cumulative':
+                mask = times <= horizon + eps
+            else:
+                mask = np.abs(times - horizon) <= eps
+            if n * dt < horizon - eps or not mask.any():
+                # Not reached: a short answer is not scored on a horizon it never predicted.
+                rows.append(np.full(n, np.nan))
+            else:
+                rows.append(mask / mask.sum())
+    weights = np.array(rows).reshape(len(conventions) * len(HORIZONS_S), n)
+    weights.setflags(write=False)
+    return weights
 
 
 def _check_convention(convention: str) -> None:
@@ -89,14 +100,14 @@ def pointwise_l2(pred, gt) -> np.ndarray:
     return np.hypot(p[:n, 0] - g[:n, 0], p[:n, 1] - g[:n, 1])
 
 
-def _l2_from_errors(errors: np.ndarray, dt: float, convention: str) -> Dict[str, float]:
+def _l2_values(errors: np.ndarray, dt: float,
+               conventions: Tuple[str, ...]) -> Dict[str, Dict[str, float]]:
+    values = (_l2_weights(len(errors), dt, conventions) @ errors).tolist()
     out = {}
-    total = 0.0
-    for horizon, mask in zip(HORIZONS_S, _horizon_masks(len(errors), float(dt), convention)):
-        value = float(errors[mask].mean()) if mask.any() else math.nan
-        out[f'{horizon}s'] = value
-        total += value
-    out['avg'] = total / len(HORIZONS_S)  # NaN when any horizon is undefined
+    for i, convention in enumerate(conventions):
+        one, two, three = values[3 * i:3 * i + 3]
+        # NaN when any horizon is undefined
+        out[convention] = {'1s': one, '2s': two, '3s': three, 'avg': (one + two + three) / 3}
     return out
 
 
@@ -105,8 +116,8 @@ def planar_l2(pred, gt, dt: float = 0.5, convention: str = 'window') -> Dict[str
 
     Waypoint ``i`` is at time ``(i + 1) * dt``; only the common prefix of ``pred`` and ``gt``
     is compared. ``window``: mean over waypoints with time in (T-1, T]; ``cumulative``: mean
-    over time <= T; ``point``: the waypoint at exactly T. A horizon without waypoints is NaN,
-    and so is ``avg`` then.
+    over time <= T; ``point``: the waypoint at exactly T. A horizon the compared waypoints do
+    not reach (last time < T) or without waypoints is NaN, and so is ``avg`` then.
 
     Raises:
         ValueError: for an unknown convention, a non-positive dt or a badly shaped array.
@@ -114,7 +125,10 @@ def planar_l2(pred, gt, dt: float = 0.5, convention: str = 'window') -> Dict[str
     _check_convention(convention)
     if not dt > 0:
         raise ValueError(f'dt must be > 0, got {dt}')
-    return _l2_from_errors(pointwise_l2(pred, gt), dt, convention)
+    errors = pointwise_l2(pred, gt)
+    if len(errors) == 0:
+        return {'1s': math.nan, '2s': math.nan, '3s': math.nan, 'avg': math.nan}
+    return _l2_values(errors, float(dt), (convention,))[convention]
 
 
 def final_l2(pred, gt) -> float:
@@ -134,16 +148,17 @@ def _arc_profile(points: np.ndarray, prepend_origin: bool) -> Tuple[np.ndarray, 
     if prepend_origin:
         poly = np.empty((len(points) + 1, 3))
         poly[0] = 0.0
-        poly[1:] = points[:, :3]
+        poly[1:] = points
     else:
-        poly = points[:, :3]
-    seg = np.hypot(np.diff(poly[:, 0]), np.diff(poly[:, 1]))
+        poly = points
+    delta = poly[1:] - poly[:-1]
+    seg = np.hypot(delta[:, 0], delta[:, 1])
     cum = np.empty(len(poly))
     cum[0] = 0.0
     np.cumsum(seg, out=cum[1:])
-    if not np.all(seg > 0):
+    if not seg.all():
         keep = np.empty(len(poly), dtype=bool)
-        keep[:-1] = seg > 0
+        np.greater(seg, 0.0, out=keep[:-1])
         keep[-1] = True
         poly, cum = poly[keep], cum[keep]
     return poly, cum
@@ -153,7 +168,7 @@ def _as_points3(points, name: str) -> np.ndarray:
     array = np.asarray(points, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] != 3 or len(array) == 0:
         raise ValueError(f'{name} must have shape (N, 3) with N >= 1, got {array.shape}')
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise ValueError(f'{name} contains non-finite values')
     return array
 
@@ -340,7 +355,7 @@ def _column_distance(nt: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """
     nx, ny = nt.shape
     big = np.int32(2 * (nx + ny) + 4)
-    index = np.arange(ny, dtype=np.int32)
+    index = _index_range(ny)
     prev = np.where(nt, index, -big)
     np.maximum.accumulate(prev, axis=1, out=prev)
     nxt = np.where(nt[:, ::-1], index[::-1], ny + big)
@@ -348,12 +363,75 @@ def _column_distance(nt: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return np.minimum(rows - prev[:, rows], nxt[:, ny - 1 - rows] - rows)
 
 
+@lru_cache(maxsize=8)
+def _index_range(n: int) -> np.ndarray:
+    index = np.arange(n, dtype=np.int32)
+    index.setflags(write=False)
+    return index
+
+
+def _boundary_cells(nt: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Non-traversable cells with a traversable 4-neighbour inside the grid.
+
+    From a traversable cell the nearest non-traversable cell is always one of these: a
+    non-traversable cell whose in-grid neighbours are all non-traversable has a neighbour one
+    step closer to any in-grid query.
+    """
+    interior = nt.copy()
+    interior[1:] &= nt[:-1]
+    interior[:-1] &= nt[1:]
+    interior[:, 1:] &= nt[:, :-1]
+    interior[:, :-1] &= nt[:, 1:]
+    bx, by = np.divmod(np.flatnonzero(nt ^ interior).astype(np.int32), np.int32(nt.shape[1]))
+    return bx, by
+
+
+# Above this many (query, boundary cell) pairs the column pass is cheaper than brute force.
+_BRUTE_FORCE_PAIRS = 40_000
+
+
+def _clearance_cells(nt: np.ndarray, ix: np.ndarray, iy: np.ndarray,
+                     resolution: float) -> np.ndarray:
+    """Exact clearances at in-grid cells (int32 arrays), +inf when nothing is non-traversable."""
+    if not nt.any():
+        return np.full(ix.shape, np.inf)
+    nx, ny = nt.shape
+    # Consecutive path samples often share a cell: evaluate each run of equal cells once.
+    code = ix * np.int32(ny) + iy
+    starts = np.empty(code.size, dtype=bool)
+    starts[0] = True
+    np.not_equal(code[1:], code[:-1], out=starts[1:])
+    uix, uiy = ix[starts], iy[starts]
+    bx, by = _boundary_cells(nt)
+    if bx.size == 0:  # every cell is non-traversable
+        return np.zeros(ix.shape)
+    if uix.size * bx.size <= _BRUTE_FORCE_PAIRS:
+        dx = uix[:, None] - bx
+        dx *= dx
+        dy = uiy[:, None] - by
+        dy *= dy
+        dx += dy
+        d2 = dx.min(axis=1)
+        d2[nt[uix, uiy]] = 0  # on a non-traversable cell (maybe not a boundary one)
+    else:
+        dy = _column_distance(nt, uiy)
+        dx = _index_range(nx)[:, None] - uix
+        dx *= dx
+        dy *= dy
+        dx += dy
+        d2 = dx.min(axis=0)
+    clear = np.sqrt(d2.astype(np.float64))
+    clear *= resolution
+    return clear[np.cumsum(starts) - 1]
+
+
 def clearance_at(nontraversable, ix, iy, resolution: float = GRID_RESOLUTION) -> np.ndarray:
     """Exact clearance (m) at the cells (ix, iy) of a BEV non-traversable mask.
 
     Equals ``clearance_map(nontraversable, resolution)[ix, iy]`` (+inf when there is no
-    non-traversable cell at all) but only evaluates the queried cells: the separable form of
-    the Euclidean distance transform, min over columns x' of (x - x')^2 + dy(x', y)^2.
+    non-traversable cell at all) but only evaluates the queried cells: the squared distance
+    to the nearest non-traversable cell, taken over the boundary cells of the obstacles or,
+    when there are many, in the separable form min over columns x' of (x - x')^2 + dy(x')^2.
 
     Raises:
         IndexError: if a queried cell is outside the mask.
@@ -369,48 +447,65 @@ def clearance_at(nontraversable, ix, iy, resolution: float = GRID_RESOLUTION) ->
     return _clearance_cells(nt, ix, iy, resolution)
 
 
-def _clearance_cells(nt: np.ndarray, ix: np.ndarray, iy: np.ndarray,
-                     resolution: float) -> np.ndarray:
-    if not nt.any():
-        return np.full(ix.shape, np.inf)
-    nx, ny = nt.shape
-    # Consecutive path samples often share a cell: evaluate each run of equal cells once.
-    starts = np.empty(ix.size, dtype=bool)
-    starts[0] = True
-    np.not_equal(ix[1:], ix[:-1], out=starts[1:])
-    starts[1:] |= iy[1:] != iy[:-1]
-    uix, uiy = ix[starts], iy[starts]
-    dy = _column_distance(nt, uiy)
-    dx = _column_index(nx)[:, None] - uix
-    dx *= dx
-    dy *= dy
-    dx += dy
-    clear = np.sqrt(dx.min(axis=0).astype(np.float64))
-    clear *= resolution
-    return clear[np.cumsum(starts) - 1]
-
-
-@lru_cache(maxsize=8)
-def _column_index(n: int) -> np.ndarray:
-    index = np.arange(n, dtype=np.int32)
-    index.setflags(write=False)
-    return index
-
-
 # ----------------------------------------------------------------------------- S_trav
 
-def _trav_samples(waypoints, origin, resolution: float, shape: Tuple[int, int], step: float):
-    """Path samples every ``step`` m of XY arc length: positions, cells, in-grid flags."""
-    poly, cum = _arc_profile(_as_points3(waypoints, 'waypoints'), prepend_origin=True)
-    s = np.arange(int(math.floor(cum[-1] / step + _STEP_EPS)) + 1) * step
-    x = np.interp(s, cum, poly[:, 0])
-    y = np.interp(s, cum, poly[:, 1])
-    ix = np.floor((x - origin[0]) / resolution).astype(np.int32)
-    iy = np.floor((y - origin[1]) / resolution).astype(np.int32)
+def _trav_core(poly: np.ndarray, cum: np.ndarray, nt: np.ndarray, origin, resolution: float,
+               alpha: float, k: int, thresholds: Tuple[float, ...], lam: float,
+               step: float) -> Dict[str, object]:
+    """S_trav terms from a collapsed polyline (``_arc_profile``) on a BEV mask."""
+    count = int(cum[-1] / step + _STEP_EPS) + 1
+    s = np.arange(count, dtype=np.float64)
+    s *= step
+    xy = np.empty((2, count))
+    xy[0] = np.interp(s, cum, poly[:, 0])
+    xy[1] = np.interp(s, cum, poly[:, 1])
+    delta = xy[:, 1:] - xy[:, :-1]
+    sample_len = np.hypot(delta[0], delta[1])
+    cell = xy - np.array(origin[:2], dtype=np.float64)[:, None]
+    cell /= resolution
+    np.floor(cell, out=cell)
+    cells = cell.astype(np.int32)
     # Negative cells wrap to huge unsigned values, so one comparison checks both bounds.
-    inside = ix.view(np.uint32) < shape[0]
-    inside &= iy.view(np.uint32) < shape[1]
-    return x, y, ix, iy, inside
+    unsigned = cells.view(np.uint32)
+    inside = unsigned[0] < nt.shape[0]
+    inside &= unsigned[1] < nt.shape[1]
+    ins = cells[:, inside]
+    n_inside = ins.shape[1]
+    if n_inside == 0:
+        nan = math.nan
+        return dict(s_trav=nan, risk=nan, s_base=nan, r_bad=[nan] * len(thresholds),
+                    penalty=nan, num_samples=0, length=0.0, min_clearance=nan)
+    inner = _clearance_cells(nt, ins[0], ins[1], resolution)
+    lowest = inner if n_inside <= k else np.partition(inner, k - 1)[:k]
+    risk = float(np.exp(-alpha * lowest).mean())
+    s_base = min(max(1.0 - risk, 0.0), 1.0)
+    clear = np.full(count, np.inf)
+    clear[inside] = inner
+    pair = inside[:-1] & inside[1:]
+    seg_len = sample_len[pair]
+    # The smaller end clearance decides whether a segment is bad.
+    seg_min = np.minimum(clear[:-1], clear[1:])[pair]
+    total = float(seg_len.sum())
+    if thresholds and total > 0:
+        # Clearances are 0 on non-traversable cells and >= resolution elsewhere, so
+        # "c < d or on a non-traversable cell" is "c < max(d, resolution / 2)".
+        limits = np.maximum(np.array(thresholds), 0.5 * resolution)[:, None]
+        r_bad = ((seg_min < limits) @ seg_len / total).tolist()
+    else:
+        r_bad = [0.0] * len(thresholds)
+    penalty = max(0.0, 1.0 - lam * (sum(r_bad) / len(r_bad))) if r_bad else 1.0
+    return dict(s_trav=s_base * penalty, risk=risk, s_base=s_base, r_bad=r_bad,
+                penalty=penalty, num_samples=n_inside, length=total,
+                min_clearance=float(inner.min()))
+
+
+def _check_trav_params(resolution: float, k: int, step: float) -> None:
+    if k < 1:
+        raise ValueError(f'k must be >= 1, got {k}')
+    if not resolution > 0:
+        raise ValueError(f'resolution must be > 0, got {resolution}')
+    if not step > 0:
+        raise ValueError(f'sample_step must be > 0, got {step}')
 
 
 def traversability_terms(waypoints, nontraversable, origin=GRID_ORIGIN,
@@ -434,42 +529,13 @@ def traversability_terms(waypoints, nontraversable, origin=GRID_ORIGIN,
     Raises:
         ValueError: for k < 1, a non-positive resolution or step, or bad shapes.
     """
-    if k < 1:
-        raise ValueError(f'k must be >= 1, got {k}')
-    if not resolution > 0:
-        raise ValueError(f'resolution must be > 0, got {resolution}')
-    if not sample_step > 0:
-        raise ValueError(f'sample_step must be > 0, got {sample_step}')
+    _check_trav_params(resolution, k, sample_step)
     nt = np.asarray(nontraversable, dtype=bool)
     if nt.ndim != 2:
         raise ValueError(f'nontraversable must be a 2-D [x, y] mask, got shape {nt.shape}')
-    x, y, ix, iy, inside = _trav_samples(waypoints, origin, resolution, nt.shape, sample_step)
-    thresholds = tuple(float(d) for d in thresholds)
-    inner = _clearance_cells(nt, ix[inside], iy[inside], resolution) if inside.any() else None
-    if inner is None:
-        nan = math.nan
-        return dict(s_trav=nan, risk=nan, s_base=nan, r_bad=[nan] * len(thresholds),
-                    penalty=nan, num_samples=0, length=0.0, min_clearance=nan)
-    n_inside = len(inner)
-    lowest = inner if n_inside <= k else np.partition(inner, k - 1)[:k]
-    risk = float(np.exp(-alpha * lowest).mean())
-    s_base = min(max(1.0 - risk, 0.0), 1.0)
-    clear = np.full(len(x), np.inf)
-    clear[inside] = inner
-    pair = inside[:-1] & inside[1:]
-    seg_len = np.hypot(np.diff(x), np.diff(y))[pair]
-    # The smaller end clearance decides whether a segment is bad.
-    seg_min = np.minimum(clear[:-1], clear[1:])[pair]
-    total = float(seg_len.sum())
-    r_bad = []
-    for d in thresholds:
-        # Clearance is exactly 0 on non-traversable cells and only there.
-        bad = seg_min < d if d > 0 else seg_min == 0.0
-        r_bad.append(float(seg_len[bad].sum()) / total if total > 0 else 0.0)
-    penalty = max(0.0, 1.0 - lam * (sum(r_bad) / len(r_bad))) if r_bad else 1.0
-    return dict(s_trav=s_base * penalty, risk=risk, s_base=s_base, r_bad=r_bad,
-                penalty=penalty, num_samples=n_inside, length=total,
-                min_clearance=float(inner.min()))
+    poly, cum = _arc_profile(_as_points3(waypoints, 'waypoints'), prepend_origin=True)
+    return _trav_core(poly, cum, nt, origin, float(resolution), float(alpha), int(k),
+                      tuple(float(d) for d in thresholds), float(lam), float(sample_step))
 
 
 def traversability_compliance(waypoints, occupancy, origin=GRID_ORIGIN,
@@ -498,46 +564,66 @@ def elevation_terms(z_pred, z_gt, step: float = 0.5, center: bool = False,
     if zp.shape != zg.shape or zp.ndim != 1:
         raise ValueError(f'z profiles must be 1-D of equal length, got {zp.shape} and '
                          f'{zg.shape}')
-    if len(zp) < 2:
+    return _elevation_from_diff(zp - zg, float(step), bool(center), tuple(weights))
+
+
+def _elevation_from_diff(diff: np.ndarray, step: float, center: bool,
+                         weights: Tuple[float, ...]) -> Dict[str, float]:
+    n = len(diff)
+    if n < 2:
         nan = math.nan
-        return dict(mse_z=nan, rmse_z=nan, mse_dz=nan, s_z=nan, num_samples=len(zp))
+        return dict(mse_z=nan, rmse_z=nan, mse_dz=nan, s_z=nan, num_samples=n)
     if center:
-        zp = zp - zp.mean()
-        zg = zg - zg.mean()
-    diff = zp - zg
-    mse_z = float(np.dot(diff, diff)) / len(diff)
+        # Centring both profiles is centring their difference.
+        diff = diff - diff.mean()
+    mse_z = float(diff @ diff) / n
     # numpy.gradient is linear, so the slope error is the gradient of the height error;
     # written out (central differences inside, one-sided at the ends, as numpy.gradient with
-    # edge_order=1) because it is called once per frame.
-    slope_diff = np.empty_like(diff)
-    slope_diff[1:-1] = (diff[2:] - diff[:-2]) / (2.0 * step)
-    slope_diff[0] = (diff[1] - diff[0]) / step
-    slope_diff[-1] = (diff[-1] - diff[-2]) / step
-    mse_dz = float(np.dot(slope_diff, slope_diff)) / len(diff)
+    # edge_order=1) because it runs once per frame.
+    slope = np.empty(n)
+    np.subtract(diff[2:], diff[:-2], out=slope[1:-1])
+    slope[1:-1] *= 0.5
+    slope[0] = diff[1] - diff[0]
+    slope[-1] = diff[-1] - diff[-2]
+    mse_dz = float(slope @ slope) / (n * step * step)
     rmse_z = math.sqrt(mse_z)
     w1, w2, w3 = weights
     return dict(mse_z=mse_z, rmse_z=rmse_z, mse_dz=mse_dz,
-                s_z=w1 * mse_z + w2 * rmse_z + w3 * mse_dz, num_samples=len(diff))
+                s_z=w1 * mse_z + w2 * rmse_z + w3 * mse_dz, num_samples=n)
+
+
+def _z_profiles(poly_p: np.ndarray, cum_p: np.ndarray, poly_g: np.ndarray, cum_g: np.ndarray,
+                step: float, max_dist: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    length = min(cum_p[-1], cum_g[-1], max_dist)
+    s = np.arange(int(length / step + _STEP_EPS) + 1, dtype=np.float64)
+    s *= step
+    return s, np.interp(s, cum_p, poly_p[:, 2]), np.interp(s, cum_g, poly_g[:, 2])
 
 
 def elevation_profiles(pred, gt, step: float = 0.5, max_dist: float = 20.0
                        ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """z of both paths (ego origin prepended) at s_k = step*k, k = 0..floor(min(L)/step)."""
+    """z of both paths (ego origin prepended) at s_k = step*k, k = 0..floor(min(L)/step).
+
+    Returns (s, z_pred, z_gt).
+    """
     if not step > 0:
         raise ValueError(f'step must be > 0, got {step}')
     poly_p, cum_p = _arc_profile(_as_points3(pred, 'pred'), prepend_origin=True)
     poly_g, cum_g = _arc_profile(_as_points3(gt, 'gt'), prepend_origin=True)
-    length = min(cum_p[-1], cum_g[-1], float(max_dist))
-    s = np.arange(int(math.floor(length / step + _STEP_EPS)) + 1) * step
-    return s, np.interp(s, cum_p, poly_p[:, 2]), np.interp(s, cum_g, poly_g[:, 2])
+    return _z_profiles(poly_p, cum_p, poly_g, cum_g, float(step), float(max_dist))
 
 
 def elevation_consistency(pred, gt, step: float = 0.5, max_dist: float = 20.0,
                           center: bool = False,
                           weights: Sequence[float] = (5.0, 1.0, 10.0)) -> float:
-    """S_z = w1*MSE_z + w2*RMSE_z + w3*MSE_dz (lower is better); NaN below 2 samples."""
+    """S_z = w1*MSE_z + w2*RMSE_z + w3*MSE_dz (lower is better); NaN below 2 samples.
+
+    Both paths get the ego origin (0, 0, 0) prepended and are sampled by XY arc length at
+    s_k = step * k up to min(L_pred, L_gt, max_dist); z is interpolated linearly, optionally
+    mean-centred, and dz/ds is taken as ``numpy.gradient`` over the samples.
+    """
     _, zp, zg = elevation_profiles(pred, gt, step=step, max_dist=max_dist)
-    return elevation_terms(zp, zg, step=step, center=center, weights=weights)['s_z']
+    return _elevation_from_diff(zp - zg, float(step), bool(center), tuple(weights))['s_z']
 
 
 # ----------------------------------------------------------------------------- GT targets
@@ -600,6 +686,9 @@ class MetricsAccumulator:
         self.trav = dict(origin=tuple(float(v) for v in origin), resolution=float(resolution),
                          alpha=float(alpha), k=int(k),
                          thresholds=tuple(float(d) for d in thresholds), lam=float(lam))
+        _check_trav_params(self.trav['resolution'], self.trav['k'], TRAV_DEFAULTS['sample_step'])
+        self._trav_args = (self.trav['resolution'], self.trav['alpha'], self.trav['k'],
+                           self.trav['thresholds'], self.trav['lam'], TRAV_DEFAULTS['sample_step'])
         self.empty_label = int(empty_label)
         self.elev = dict(step=float(elev_step), max_dist=float(elev_max_dist),
                          center=bool(elev_center),
@@ -639,14 +728,15 @@ class MetricsAccumulator:
             return frame
         pred = _as_points3(pred, 'pred')
         gt = _as_points3(gt, 'gt')
-        errors = pointwise_l2(pred, gt)
-        for convention in self.conventions:
-            values = _l2_from_errors(errors, self.dt, convention)
+        n = min(len(pred), len(gt))
+        errors = np.hypot(pred[:n, 0] - gt[:n, 0], pred[:n, 1] - gt[:n, 1])
+        for convention, values in _l2_values(errors, self.dt, self.conventions).items():
             frame[f'l2_{convention}'] = values
             store = self._l2[convention]
             for horizon in ('1s', '2s', '3s'):
-                if not math.isnan(values[horizon]):
-                    store[horizon].append(values[horizon])
+                value = values[horizon]
+                if value == value:  # not NaN
+                    store[horizon].append(value)
         final = float(errors[-1])
         self._final.append(final)
         failed = final > self.failure_threshold
@@ -654,29 +744,36 @@ class MetricsAccumulator:
         frame['final_l2'] = final
         frame['failure'] = bool(failed)
 
+        # The predicted polyline serves both S_trav and S_z.
+        poly_p, cum_p = _arc_profile(pred, prepend_origin=True)
         if nontraversable is None and occupancy is not None:
             nontraversable = bev_nontraversable(occupancy, empty_label=self.empty_label)
         if nontraversable is None:
             self.num_without_occupancy += 1
             frame['s_trav'] = None
         else:
-            s_trav = traversability_terms(pred, nontraversable, **self.trav)['s_trav']
+            nt = np.asarray(nontraversable, dtype=bool)
+            if nt.ndim != 2:
+                raise ValueError(f'nontraversable must be a 2-D [x, y] mask, got {nt.shape}')
+            s_trav = _trav_core(poly_p, cum_p, nt, self.trav['origin'], *self._trav_args)
+            s_trav = s_trav['s_trav']
             frame['s_trav'] = s_trav
-            if math.isnan(s_trav):
-                self.num_s_trav_undefined += 1
-            else:
+            if s_trav == s_trav:
                 self._s_trav.append(s_trav)
+            else:
+                self.num_s_trav_undefined += 1
 
         profile = gt if gt_profile is None else _as_points3(gt_profile, 'gt_profile')
-        _, zp, zg = elevation_profiles(pred, profile, step=self.elev['step'],
-                                       max_dist=self.elev['max_dist'])
-        s_z = elevation_terms(zp, zg, step=self.elev['step'], center=self.elev['center'],
-                              weights=self.elev['weights'])['s_z']
+        poly_g, cum_g = _arc_profile(profile, prepend_origin=True)
+        _, zp, zg = _z_profiles(poly_p, cum_p, poly_g, cum_g, self.elev['step'],
+                                self.elev['max_dist'])
+        s_z = _elevation_from_diff(zp - zg, self.elev['step'], self.elev['center'],
+                                   self.elev['weights'])['s_z']
         frame['s_z'] = s_z
-        if math.isnan(s_z):
-            self.num_s_z_undefined += 1
-        else:
+        if s_z == s_z:
             self._s_z.append(s_z)
+        else:
+            self.num_s_z_undefined += 1
         if self.keep_frames:
             self.frames.append(frame)
         return frame

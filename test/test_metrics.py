@@ -189,6 +189,10 @@ def test_l2_identical_is_zero_and_short_horizon_is_nan():
     short = M.planar_l2(gt[:4], gt)  # 2 s of waypoints: no 3 s horizon
     assert short['1s'] == 0.0 and short['2s'] == 0.0
     assert math.isnan(short['3s']) and math.isnan(short['avg'])
+    for convention in M.L2_CONVENTIONS:  # 2.5 s: the 3 s horizon is not reached
+        five = M.planar_l2(gt[:5], gt, convention=convention)
+        assert five['2s'] == 0.0 and math.isnan(five['3s'])
+    assert M.planar_l2(gt, gt[:6], convention='point')['3s'] == 0.0
 
 
 def test_l2_rejects_bad_convention_and_dt():
