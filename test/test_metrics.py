@@ -324,6 +324,23 @@ def test_fast_bev_and_clearance_equal_reference():
             assert np.all(np.isinf(fast))
 
 
+@pytest.mark.parametrize('pairs', [0, 10**9])  # force the column pass, then brute force
+def test_both_clearance_strategies_equal_edt(monkeypatch, pairs):
+    monkeypatch.setattr(M, '_BRUTE_FORCE_PAIRS', pairs)
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        shape = tuple(int(v) for v in rng.integers(1, 40, size=2))
+        nt = rng.random(shape) < rng.choice([0.002, 0.05, 0.3, 0.9])
+        ix, iy = np.nonzero(np.ones(shape, bool))
+        order = rng.permutation(len(ix))  # queries in any order, repeated cells too
+        ix, iy = np.concatenate([ix[order], ix]), np.concatenate([iy[order], iy])
+        assert np.array_equal(M.clearance_at(nt, ix, iy, 0.4), M.clearance_map(nt, 0.4)[ix, iy])
+    full = np.ones((5, 7), bool)
+    assert np.array_equal(M.clearance_at(full, [0, 4], [6, 3]), [0.0, 0.0])
+    with pytest.raises(IndexError):
+        M.clearance_at(full, [5], [0])
+
+
 def test_fast_s_trav_equals_reference_on_random_grids_and_paths():
     rng = np.random.default_rng(2)
     checked = 0
