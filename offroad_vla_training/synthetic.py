@@ -192,8 +192,8 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
     state = {'heading': 0.0}
 
     def draw_kappa(i: int) -> float:
-        kind = rng.choice(3, p=[0.3, 0.4, 0.3])
-        mag = (0.0, rng.uniform(0.012, 0.035), rng.uniform(0.045, 0.09))[kind]
+        kind = rng.choice(3, p=[0.4, 0.35, 0.25])
+        mag = (0.0, rng.uniform(0.004, 0.02), rng.uniform(0.04, 0.085))[kind]
         sign = rng.choice([-1.0, 1.0])
         if abs(state['heading']) > 0.9:
             sign = -np.sign(state['heading'])
@@ -214,7 +214,7 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
     def draw_grade(i: int) -> float:
         kind = rng.choice(3, p=[0.3, 0.4, 0.3])
         return rng.choice([-1.0, 1.0]) * (0.0, rng.uniform(0.02, 0.05),
-                                           rng.uniform(0.06, 0.12))[kind]
+                                           rng.uniform(0.055, 0.11))[kind]
 
     grade = gaussian_filter1d(_segments(rng, n, 12.0, 35.0, draw_grade), 5.0 / _DS)
     undul = rng.uniform(0.0, 0.18) * np.sin(2 * np.pi * s / rng.uniform(9.0, 22.0)
@@ -225,7 +225,7 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
     bank *= 0.02 / max(float(np.std(bank)), 1e-9)
 
     # Speed: slower in sharp bends, a slow wobble; time along the track by integration.
-    v = rng.uniform(3.4, 4.8) * (1.0 - 0.28 * np.clip(np.abs(kappa) / 0.08, 0.0, 1.0))
+    v = rng.uniform(3.6, 5.0) * (1.0 - 0.28 * np.clip(np.abs(kappa) / 0.08, 0.0, 1.0))
     v *= 1.0 + rng.uniform(0.0, 0.1) * np.sin(2 * np.pi * s / rng.uniform(30, 80)
                                                + rng.uniform(0, 2 * np.pi))
     v = np.clip(v, 2.6, 5.2)
@@ -246,7 +246,7 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
         return (cx[i] + lat * right[i, 0], cy[i] + lat * right[i, 1], heading[i])
 
     while pos < s_end + 35.0:
-        if rng.random() < 0.65:
+        if rng.random() < 0.75:
             kind = 'rock' if rng.random() < 0.65 else 'water'
             side = rng.choice([-1.0, 1.0])
             lat = side * rng.uniform(0.2, 0.9)
@@ -383,27 +383,47 @@ def occupancy(drive: Drive, T_world: np.ndarray) -> np.ndarray:
     ys = OCC_ORIGIN[1] + (np.arange(OCC_SHAPE[1]) + 0.5) * OCC_RES
     VX, VY = np.meshgrid(xs, ys, indexing='ij')
     R, t = T_world[:3, :3], T_world[:3, 3]
-    WX = t[0] + R[0, 0] * VX + R[0, 1] * VY
-    WY = t[1] + R[1, 0] * VX + R[1, 1] * VY
     ter = drive.terrain
-    g = ter.ground(WX, WY).astype(np.float64)
+    # Columns are vertical in the vehicle frame, so where one meets the ground depends on the
+    # ground's height there (the vehicle is pitched and rolled): two fixed-point steps.
+    zv = np.zeros_like(VX)
+    for _ in range(2):
+        WX = t[0] + R[0, 0] * VX + R[0, 1] * VY + R[0, 2] * zv
+        WY = t[1] + R[1, 0] * VX + R[1, 1] * VY + R[1, 2] * zv
+        g = ter.ground(WX, WY).astype(np.float64)
+        zv = R[0, 2] * (WX - t[0]) + R[1, 2] * (WY - t[1]) + R[2, 2] * (g - t[2])
     lat = ter.sample(ter.lateral, WX, WY)
     label = np.where(np.abs(lat) < ter.half_width, LABEL_ROAD, LABEL_GRASS).astype(np.uint8)
     top = np.zeros_like(g)
     solid = np.full(g.shape, OCC_EMPTY, dtype=np.uint8)
-    reach = 60.0
     for ob in ter.obstacles:
-        if np.hypot(ob.x - t[0], ob.y - t[1]) > reach + ob.radius:
+        # Only the block of columns the obstacle can reach (grid axes = vehicle x, y).
+        lx, ly = R[:2, :2].T @ (np.array([ob.x, ob.y]) - t[:2])
+        r = ob.radius + 0.5
+        i0, i1 = (np.array([lx - r, lx + r]) - OCC_ORIGIN[0]) / OCC_RES
+        j0, j1 = (np.array([ly - r, ly + r]) - OCC_ORIGIN[1]) / OCC_RES
+        i0, j0 = max(int(i0), 0), max(int(j0), 0)
+        i1, j1 = min(int(np.ceil(i1)) + 1, OCC_SHAPE[0]), min(int(np.ceil(j1)) + 1, OCC_SHAPE[1])
+        if i1 <= i0 or j1 <= j0:
             continue
-        h, inside = ob.profile(WX, WY)
+        blk = (slice(i0, i1), slice(j0, j1))
+        # A voxel column is occupied if the obstacle covers any of four points inside it, so
+        # rocks smaller than a voxel still show up.
+        h = inside = None
+        for ox, oy in ((-0.125, -0.125), (-0.125, 0.125), (0.125, -0.125), (0.125, 0.125)):
+            dx = R[0, 0] * ox + R[0, 1] * oy
+            dy = R[1, 0] * ox + R[1, 1] * oy
+            hq, iq = ob.profile(WX[blk] + dx, WY[blk] + dy)
+            h = hq if h is None else np.maximum(h, hq)
+            inside = iq if inside is None else inside | iq
         if not np.any(inside):
             continue
         if ob.kind in SOLID_KINDS:
-            better = inside & (h > top)
-            top = np.where(better, h, top)
-            solid = np.where(better, ob.label, solid)
+            better = inside & (h > top[blk])
+            top[blk] = np.where(better, h, top[blk])
+            solid[blk] = np.where(better, ob.label, solid[blk])
         else:
-            label = np.where(inside & (solid == OCC_EMPTY), ob.label, label)
+            label[blk] = np.where(inside & (solid[blk] == OCC_EMPTY), ob.label, label[blk])
 
     def to_vehicle_z(z_world: np.ndarray) -> np.ndarray:
         return R[0, 2] * (WX - t[0]) + R[1, 2] * (WY - t[1]) + R[2, 2] * (z_world - t[2])
@@ -547,6 +567,11 @@ def format_poses(stamps: Sequence[int], T_rel: np.ndarray) -> Tuple[str, np.ndar
     return '\n'.join(lines) + '\n', back
 
 
+def default_supersample(width: int, height: int) -> int:
+    """Anti-alias (2x) only small images, where edge lines would otherwise break up."""
+    return 2 if width * height <= 160 * 120 else 1
+
+
 def write_drive(drive: Drive, root: Path, bags_dir: Optional[Path] = None,
                 bag_image: str = 'raw', supersample: Optional[int] = None) -> Path:
     """Write one drive in the ORAD-3D layout under ``root/<split>/<sequence>`` (and its bag)."""
@@ -566,7 +591,8 @@ def write_drive(drive: Drive, root: Path, bags_dir: Optional[Path] = None,
                   f'lidar_R: {_fmt(np.eye(3).ravel())}\nlidar_T: {_fmt([0.0, 0.0, 1.9])}\n')
     R_vc = RT[:3, :3]
     cam_centre = -R_vc.T @ RT[:3, 3]
-    ss = supersample if supersample is not None else (2 if drive.width <= 400 else 1)
+    ss = supersample if supersample is not None else default_supersample(drive.width,
+                                                                         drive.height)
     _write_world_json(drive, seq_dir / 'synthetic_world.json', T0_inv)
 
     bag = None
@@ -667,7 +693,7 @@ def _scene_counts(scenes: Union[int, Mapping[str, int], Sequence[int]],
 def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2,
                    frames: int = 70, seed: int = 0, width: int = 256, height: int = 144,
                    bags_dir=None, splits: Sequence[str] = SPLITS, bag_image: str = 'raw',
-                   progress: bool = False) -> Path:
+                   progress: bool = False, supersample: Optional[int] = None) -> Path:
     """Generate a synthetic ORAD-3D root at ``out`` (``out/<split>/<sequence>/...``).
 
     Args:
@@ -682,6 +708,8 @@ def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2
         splits: split folder names.
         bag_image: ``raw`` (sensor_msgs/Image rgb8) or ``compressed`` (CompressedImage jpeg).
         progress: print one line per drive.
+        supersample: render at this factor and downsample (default: 2 for images up to
+            160x120, else 1).
 
     Returns:
         The root path.
@@ -708,7 +736,8 @@ def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2
             drive_seed = int(np.random.default_rng([int(seed), salt, scene]).integers(2 ** 62))
             drive = make_drive(split, sequence, day, int(frames), drive_seed, int(width),
                                int(height))
-            write_drive(drive, root, None if bags_dir is None else Path(bags_dir), bag_image)
+            write_drive(drive, root, None if bags_dir is None else Path(bags_dir), bag_image,
+                        supersample=supersample)
             if progress:
                 print(f'{split}/{sequence}: {frames} frames in '
                       f'{time.perf_counter() - start:.1f} s', file=sys.stderr, flush=True)

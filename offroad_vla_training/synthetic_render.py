@@ -400,7 +400,10 @@ def _ground_weights(p: Palette, lat: np.ndarray, X: np.ndarray, Y: np.ndarray, Z
 def palette_for(weather: str, surface: str, vegetation: str, rng: np.random.Generator
                 ) -> Palette:
     """Colours of a scene from its caption attributes (so captions and pixels agree)."""
-    jit = lambda c: np.clip(np.asarray(c, np.float32) * rng.uniform(0.92, 1.08, 3), 0, 255)  # noqa
+    def jit(c) -> np.ndarray:
+        scale = rng.uniform(0.92, 1.08) * rng.uniform(0.97, 1.03, 3)
+        return np.clip(np.asarray(c, np.float32) * scale, 0, 255).astype(np.float32)
+
     skies: Dict[str, Tuple] = {
         'clear': ((70, 120, 200), (175, 205, 235), 1400.0),
         'overcast': ((150, 155, 165), (200, 202, 205), 500.0),
@@ -424,6 +427,9 @@ def palette_for(weather: str, surface: str, vegetation: str, rng: np.random.Gene
     if vegetation == 'dry grass' and surface in ('dirt', 'mud'):
         tr = tr * 1.12   # keep the band brighter than straw-coloured grass
     haze = np.asarray(hor, np.float32) * 0.97
+    if weather == 'snowy':
+        # Snow lying between the grass tufts.
+        g2 = tuple(0.3 * np.asarray(g2) + 0.7 * np.array([228.0, 230.0, 235.0]))
     return Palette(sky_top=jit(top), sky_horizon=jit(hor), haze=haze, grass=jit(g),
                    grass_alt=jit(g2), track=np.clip(jit(tr), 0, 255), rut=jit(tr * 0.62),
                    edge=jit(tr * 0.5), water=jit((64, 86, 118)), snow=jit((236, 238, 242)),
