@@ -1,0 +1,282 @@
+"""Training records for TRL (conversational prompt/completion with images), and frame sources.
+
+One JSON object per line. SFT (``build_sft``)::
+
+    {"prompt": [system msg, user msg with {"type": "image"} and the instruction],
+     "completion": [assistant msg "<description>\\n<trajectory>\\n[x,y,z],..."],
+     "images": ["/abs/path/image.png"],
+     "meta": {"dataset", "split", "sequence", "timestamp", "waypoints", "dt", ...}}
+
+Preference pairs (``build_orpo``) have ``prompt``, ``chosen``, ``rejected`` (assistant message
+lists), ``images`` and ``meta``. The prompt text comes only from
+:mod:`offroad_vla_planner.prompting` and the completion text only from
+:func:`offroad_vla_planner.trajectory.format_completion`, so training sees what the node sends.
+
+A *frame source* hides where frames come from: an ORAD-3D split (:class:`OradSource`) or a
+rosbag2/MCAP log (:class:`BagSource`); both builders take either. Records reference images by
+path; nothing is decoded.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Dict, Iterable, Iterator, List, Optional, Sequence
+
+import numpy as np
+
+from offroad_vla_planner.prompting import MODES, check_mode, completion_messages, prompt_messages
+from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_DT, DEFAULT_NUM_WAYPOINTS,
+                                            format_completion)
+from offroad_vla_training.frames import Frame, SkipReport
+
+LANGUAGES = ('raw', 'refined')
+
+
+# ---------------------------------------------------------------------------------------------
+# Records (pure functions of a frame and its text)
+
+
+def frame_meta(frame: Frame, **extra) -> Dict[str, object]:
+    """The ``meta`` block: identity, exact ground truth and how it was made."""
+    meta = {'dataset': frame.dataset, 'split': frame.split, 'sequence': frame.sequence,
+            'timestamp': frame.timestamp,
+            'waypoints': np.asarray(frame.waypoints, dtype=np.float64).tolist(),
+            # local_path targets are spaced by distance, not time.
+            'dt': None if frame.target == 'local_path' else float(frame.dt),
+            'target': frame.target}
+    meta.update(extra)
+    return meta
+
+
+def _prompt(frame: Frame, mode: str, decimals: int) -> List[dict]:
+    return prompt_messages(mode, num_waypoints=len(frame.waypoints),
+                           dt=frame.dt if frame.dt else DEFAULT_DT, decimals=decimals)
+
+
+def completion_text(description: str, waypoints, mode: str = 'reason',
+                    decimals: int = DEFAULT_DECIMALS) -> str:
+    """The assistant text; trajectory-only answers carry no description."""
+    return format_completion(description if check_mode(mode) == 'reason' else '', waypoints,
+                             decimals)
+
+
+def sft_record(frame: Frame, description: str, mode: str = 'reason',
+               decimals: int = DEFAULT_DECIMALS, **meta) -> Dict[str, object]:
+    """One SFT record for ``frame``; ``meta`` entries are added to the record's meta."""
+    return {'prompt': _prompt(frame, mode, decimals),
+            'completion': completion_messages(completion_text(description, frame.waypoints,
+                                                              mode, decimals)),
+            'images': [os.path.abspath(frame.image_path)],
+            'meta': frame_meta(frame, mode=mode, decimals=decimals, **meta)}
+
+
+def preference_record(frame: Frame, description: str, rejected_waypoints,
+                      mode: str = 'reason', decimals: int = DEFAULT_DECIMALS,
+                      **meta) -> Dict[str, object]:
+    """One ORPO pair: chosen = text + ground truth, rejected = the same text + the negative."""
+    return {'prompt': _prompt(frame, mode, decimals),
+            'chosen': completion_messages(completion_text(description, frame.waypoints, mode,
+                                                          decimals)),
+            'rejected': completion_messages(completion_text(description, rejected_waypoints,
+                                                            mode, decimals)),
+            'images': [os.path.abspath(frame.image_path)],
+            'meta': frame_meta(frame, mode=mode, decimals=decimals, **meta)}
+
+
+def drop(report: SkipReport, key: str, reason: str, category: Optional[str] = None) -> None:
+    """Skip a frame the source already counted as kept."""
+    report.kept -= 1
+    report.skip(key, reason, category=category or reason.split(' (')[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Frame sources
+
+
+class OradSource:
+    """Frames of one ORAD-3D split (see :class:`offroad_vla_training.orad3d.OradDataset`)."""
+
+    def __init__(self, root, split: str, target: str = 'poses',
+                 num_waypoints: int = DEFAULT_NUM_WAYPOINTS, dt: float = DEFAULT_DT,
+                 sequences: Optional[Sequence[str]] = None):
+        from offroad_vla_training.orad3d import TARGETS, OradDataset
+
+        if target not in TARGETS:
+            raise ValueError(f'target must be one of {TARGETS}, got {target!r}')
+        self.dataset = OradDataset(root)
+        self.dataset.sequences(split)  # fail early, naming the splits present
+        self.split, self.target = split, target
+        self.num_waypoints, self.dt, self.sequences = num_waypoints, dt, sequences
+
+    def describe(self) -> Dict[str, object]:
+        return {'source': 'orad3d', 'root': str(self.dataset.root), 'split': self.split,
+                'target': self.target}
+
+    def iter_frames(self, report: Optional[SkipReport] = None, light: bool = False
+                    ) -> Iterator[Frame]:
+        return self.dataset.iter_frames(self.split, target=self.target,
+                                        num_waypoints=self.num_waypoints, dt=self.dt,
+                                        report=report, sequences=self.sequences, light=light)
+
+
+class BagSource:
+    """Frames of a rosbag2/MCAP log (``offroad_vla_training.bags.iter_bag_frames``).
+
+    Images are extracted once into ``image_dir``; the frames (metadata only) are kept after
+    the first pass so a second pass does not read the bag again.
+    """
+
+    def __init__(self, bag, image_dir, image_topic: Optional[str] = None,
+                 pose_topic: Optional[str] = None, num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
+                 dt: float = DEFAULT_DT, split: str = 'bag'):
+        try:
+            from offroad_vla_training import bags  # noqa: F401  (optional, heavy)
+        except ImportError as exc:
+            raise ValueError(f'--bag needs offroad_vla_training.bags and its dependencies '
+                             f'(rosbags, mcap): {exc}') from None
+        self.bag, self.image_dir = Path(bag), Path(image_dir)
+        self.image_topic, self.pose_topic = image_topic, pose_topic
+        self.num_waypoints, self.dt, self.split = num_waypoints, dt, split
+        self._frames: Optional[List[Frame]] = None
+        self._report: Optional[SkipReport] = None
+
+    def describe(self) -> Dict[str, object]:
+        return {'source': 'bag', 'bag': str(self.bag), 'image_dir': str(self.image_dir),
+                'image_topic': self.image_topic, 'pose_topic': self.pose_topic}
+
+    def iter_frames(self, report: Optional[SkipReport] = None, light: bool = False
+                    ) -> Iterator[Frame]:
+        from offroad_vla_training.bags import iter_bag_frames
+
+        report = report if report is not None else SkipReport()
+        if self._frames is None:
+            first = SkipReport()
+            frames = list(iter_bag_frames(self.bag, self.image_dir, self.image_topic,
+                                          self.pose_topic, num_waypoints=self.num_waypoints,
+                                          dt=self.dt, report=first, split=self.split,
+                                          strict=False))
+            self._frames, self._report = frames, first
+        # Replay the first pass's skips into this pass's report.
+        for reason, count in self._report.counts.items():
+            report.counts[reason] += count
+        report.examples.extend(self._report.examples[:max(0, 50 - len(report.examples))])
+        for frame in self._frames:
+            report.keep()
+            yield frame
+
+
+def add_source_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options both builders share: where frames come from and what the target is."""
+    from offroad_vla_training.orad3d import TARGETS
+
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument('--dataset', metavar='ROOT', help='ORAD-3D root (holds training/ ...)')
+    group.add_argument('--bag', metavar='BAG', help='rosbag2 folder or .mcap/.db3 file')
+    parser.add_argument('--split', help='ORAD-3D split (training, validation, testing); '
+                        'for --bag the split name written into the records (default: bag)')
+    parser.add_argument('--sequences', nargs='+', metavar='SEQ',
+                        help='only these sequences of the split')
+    parser.add_argument('--image-topic', help='--bag: camera topic (default: the only one)')
+    parser.add_argument('--pose-topic', help='--bag: odometry/pose topic or /tf')
+    parser.add_argument('--image-dir', help='--bag: where extracted images go '
+                        '(default: OUT.images/ beside the output)')
+    parser.add_argument('--out', required=True, metavar='FILE.jsonl')
+    parser.add_argument('--language', choices=LANGUAGES, default='refined',
+                        help='raw scene_data captions or refined action-aligned text')
+    parser.add_argument('--mode', choices=MODES, default='reason',
+                        help='reason: description then trajectory; trajectory_only')
+    parser.add_argument('--decimals', type=int, default=DEFAULT_DECIMALS)
+    parser.add_argument('--num-waypoints', type=int, default=DEFAULT_NUM_WAYPOINTS)
+    parser.add_argument('--dt', type=float, default=DEFAULT_DT)
+    parser.add_argument('--target', choices=TARGETS, default='poses',
+                        help='poses: time-sampled from poses.txt; local_path: the paper\'s '
+                        'index-spaced trajectory_ins')
+    parser.add_argument('--limit', type=int, help='stop after this many records')
+    parser.add_argument('--refiner', choices=('offline', 'llm'),
+                        help='refinement backend (default: from --refine-config, else offline)')
+    parser.add_argument('--refine-config', metavar='YAML',
+                        help='refinement settings (config/refine.yaml layout)')
+    parser.add_argument('--report', metavar='FILE.json', help='also write the skip report here')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Reject inconsistent options with parser.error (exit code 2)."""
+    if args.dataset and not args.split:
+        parser.error('--dataset needs --split (training, validation or testing)')
+    if args.bag and args.target != 'poses':
+        parser.error('--bag supports only --target poses (a bag has no local_path)')
+    if args.bag and args.sequences:
+        parser.error('--sequences applies to --dataset only')
+    if args.decimals < 0 or args.decimals > 6:
+        parser.error(f'--decimals must be 0..6, got {args.decimals}')
+    if args.num_waypoints < 1:
+        parser.error(f'--num-waypoints must be >= 1, got {args.num_waypoints}')
+    if not args.dt > 0:
+        parser.error(f'--dt must be > 0, got {args.dt}')
+    if args.limit is not None and args.limit < 1:
+        parser.error(f'--limit must be >= 1, got {args.limit}')
+
+
+def source_from_args(args: argparse.Namespace):
+    """OradSource or BagSource from parsed arguments (ValueError for bad roots/splits)."""
+    if args.dataset:
+        return OradSource(args.dataset, args.split, target=args.target,
+                          num_waypoints=args.num_waypoints, dt=args.dt, sequences=args.sequences)
+    image_dir = args.image_dir or (str(Path(args.out)) + '.images')
+    return BagSource(args.bag, image_dir, image_topic=args.image_topic,
+                     pose_topic=args.pose_topic, num_waypoints=args.num_waypoints, dt=args.dt,
+                     split=args.split or 'bag')
+
+
+# ---------------------------------------------------------------------------------------------
+# Output
+
+
+@contextlib.contextmanager
+def atomic_output(path):
+    """Write a text file via a temporary file in the same folder and ``os.replace``.
+
+    Readers never see a half-written file; on error the temporary file is removed and the old
+    file (if any) is left as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
+    try:
+        with os.fdopen(fd, 'w', encoding='utf-8') as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def dumps(record: dict) -> str:
+    return json.dumps(record, ensure_ascii=False)
+
+
+def progress(iterable: Iterable, enabled: bool, desc: str, unit: str = 'frame') -> Iterable:
+    """tqdm on stderr when enabled (and installed), else the iterable itself."""
+    if not enabled:
+        return iterable
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return iterable
+    return tqdm(iterable, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True,
+                mininterval=0.5)
+
+
+def write_report(path, summary: Dict[str, object]) -> None:
+    with atomic_output(path) as handle:
+        json.dump(summary, handle, indent=2, default=str)
+        handle.write('\n')
