@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 from collections import Counter
 from dataclasses import dataclass, field
@@ -36,21 +35,10 @@ ORPO_KEYS = ('prompt', 'chosen', 'rejected', 'images')
 # ----- images -----
 
 def fit_pixel_budget(image, max_pixels: int):
-    """Shrink a PIL image (aspect ratio kept) so that width * height <= ``max_pixels``.
+    """The planner's pixel-budget resize (``model_io.fit_pixel_budget``): one rule for both."""
+    from offroad_vla_planner.model_io import fit_pixel_budget as fit
 
-    Smaller images are returned unchanged. The paper trained at a 65,536-pixel budget; the
-    processor then snaps the size to its patch grid.
-    """
-    from PIL import Image
-
-    if max_pixels <= 0:
-        raise ValueError(f'max_pixels must be > 0, got {max_pixels}')
-    width, height = image.size
-    if width * height <= max_pixels:
-        return image
-    scale = math.sqrt(max_pixels / float(width * height))
-    size = (max(1, int(width * scale)), max(1, int(height * scale)))
-    return image.resize(size, Image.BICUBIC)
+    return fit(image, max_pixels)
 
 
 def load_image(source, max_pixels: int):

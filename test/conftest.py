@@ -54,6 +54,21 @@ def tiny_model_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope='session')
+def tiny_byte_model_dir(tmp_path_factory) -> Path:
+    """A tiny random Qwen3-VL with the byte-level vocabulary, for tests that train many steps.
+
+    With 270 tokens a step costs ~0.1 s on CPU instead of seconds for the 151k-row LM head.
+    Weights start at std 0.1: at the usual 0.02, tied random embeddings bound the logits so
+    tightly that LoRA alone cannot fit anything (a real checkpoint has no such bound).
+    """
+    from offroad_vla_training.tiny_model import build_tiny_model
+
+    out = tmp_path_factory.mktemp('tiny_qwen3vl_byte')
+    build_tiny_model(out, seed=0, tokenizer='byte', initializer_range=0.1)
+    return out
+
+
+@pytest.fixture(scope='session')
 def synthetic_root(tmp_path_factory) -> Path:
     """A small synthetic world in the ORAD-3D layout (all splits); MCAP bags in ../bags."""
     from offroad_vla_training.synthetic import generate_world
