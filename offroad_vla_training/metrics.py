@@ -12,11 +12,12 @@ the sparse ``(N, 4)`` voxel-index + label form.
 - ``elevation_consistency`` (S_z, lower is better) on z profiles sampled by XY arc length.
 - ``MetricsAccumulator``: the dataset-level summary with counts and every parameter used.
 
-Clearances are exact (the Euclidean distance transform read at the sample cells) but are
-computed only where the path samples lie: a 1-D nearest-obstacle pass along y for every column,
-then, per sampled cell, the minimum over columns of ``dx^2 + dy^2``. This is the separable
-form of the exact EDT evaluated at the query cells only, so it equals
-``scipy.ndimage.distance_transform_edt`` there without transforming the whole grid.
+Clearances are exact (equal to ``scipy.ndimage.distance_transform_edt`` of the traversable
+mask, read at the sample cells) but only the sampled cells are evaluated: by brute force over
+the boundary cells of the non-traversable set (the nearest non-traversable cell is always one of
+them) or, when there are many, with the separable form of the transform (a 1-D
+nearest-obstacle pass along y, then the minimum over columns of dx^2 + dy^2). Both are
+checked against the whole-grid transform in the tests; ``clearance_map`` gives the full map.
 """
 from __future__ import annotations
 

@@ -28,8 +28,10 @@ from offroad_vla_training.metrics import (DEFAULT_FAILURE_THRESHOLD_M, MetricsAc
                                           resample_by_index, to_jsonable)
 
 ANSWERS_FILE = 'test_frames_claude_haiku_outputs.jsonl'
-DEFAULT_REAL_DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / \
-    'orad3d_real'
+# <repo>/../shared/data/orad3d_real for a source checkout, else relative to the working folder.
+_REPO_REAL_DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'orad3d_real'
+DEFAULT_REAL_DATA = (_REPO_REAL_DATA if _REPO_REAL_DATA.is_dir()
+                     else Path('..') / 'shared' / 'data' / 'orad3d_real')
 
 
 def score_answers(path: Path, gt_points: int = 0, dt: float = 0.5,
