@@ -121,17 +121,20 @@ def main() -> None:
     print(f'{args.frames} frames, {args.pool} distinct 100x100x16 grids, 8-point paths')
 
     acc = M.MetricsAccumulator()
-    t_metrics = t_edt = 0.0
+    # Wall and CPU seconds: on a shared machine CPU time is the fairer measure of our cost.
+    t_metrics = t_edt = c_metrics = c_edt = 0.0
     bounds = np.linspace(0, args.frames, args.rounds + 1).astype(int)
     for lo, hi in zip(bounds[:-1], bounds[1:]):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         for i in range(lo, hi):
             acc.add(preds[i], gts[i], occupancy=grids[i % args.pool])
         t_metrics += time.perf_counter() - start
-        start = time.perf_counter()
+        c_metrics += time.process_time() - cpu
+        start, cpu = time.perf_counter(), time.process_time()
         for i in range(lo, hi):
             ndimage.distance_transform_edt(traversable[i % args.pool])
         t_edt += time.perf_counter() - start
+        c_edt += time.process_time() - cpu
     result = acc.result()
 
     n_sf = min(args.straightforward_frames, args.frames)
@@ -148,13 +151,15 @@ def main() -> None:
     print(f"S_trav mean {result['s_trav']['mean']:.3f} (undefined "
           f"{result['s_trav']['num_undefined']}), S_z mean {result['s_z']['mean']:.3f}, "
           f"L2 avg {result['l2']['window']['avg']:.3f} m")
-    print(f'metrics          {t_metrics:7.2f} s  {t_metrics * per:6.3f} ms/frame  '
-          f'{args.frames / t_metrics:8.0f} frames/s')
-    print(f'bare EDT         {t_edt:7.2f} s  {t_edt * per:6.3f} ms/frame')
-    print(f'straightforward  {t_sf:7.2f} s  {t_sf * per:6.3f} ms/frame  (timed on {n_sf} '
-          f'frames, scaled to {args.frames})')
-    print(f'ratio metrics / bare EDT        {t_metrics / t_edt:5.2f}  (target < 1.5)')
-    print(f'ratio straightforward / metrics {t_sf / t_metrics:5.2f}')
+    print(f'metrics          {t_metrics:7.2f} s wall ({c_metrics:5.2f} s CPU)  '
+          f'{t_metrics * per:6.3f} ms/frame  {args.frames / t_metrics:8.0f} frames/s')
+    print(f'bare EDT         {t_edt:7.2f} s wall ({c_edt:5.2f} s CPU)  '
+          f'{t_edt * per:6.3f} ms/frame')
+    print(f'straightforward  {t_sf:7.2f} s wall                {t_sf * per:6.3f} ms/frame  '
+          f'(timed on {n_sf} frames, scaled to {args.frames})')
+    print(f'ratio metrics / bare EDT        {t_metrics / t_edt:5.2f} wall, '
+          f'{c_metrics / c_edt:5.2f} CPU  (target < 1.5)')
+    print(f'ratio straightforward / metrics {t_sf / t_metrics:5.2f} wall')
     print(f'max |S_trav fast - straightforward| on {n_sf} frames: {worst:.2e}')
 
 
