@@ -27,10 +27,22 @@ def setup_logging() -> None:
                         format=f'%(asctime)s [rank {rank}] %(levelname)s %(name)s: %(message)s')
 
 
+def keep_gloo_on_loopback() -> None:
+    """With a loopback rendezvous (all ranks on this machine) keep gloo on loopback too.
+
+    gloo otherwise binds the address its host name resolves to, which may be a real network
+    interface; NCCL on GPUs is not affected.
+    """
+    if (os.environ.get('MASTER_ADDR') in ('127.0.0.1', 'localhost', '::1')
+            and 'GLOO_SOCKET_IFNAME' not in os.environ and os.path.isdir('/sys/class/net/lo')):
+        os.environ['GLOO_SOCKET_IFNAME'] = 'lo'
+
+
 def run_cli(cls: Type[TrainConfig], run: Callable[[Any], dict],
             argv: Optional[Sequence[str]], prog: str) -> int:
     """Parse the config, run, and turn configuration errors into one line + exit status 2."""
     setup_logging()
+    keep_gloo_on_loopback()
     try:
         cfg = parse_config(cls, argv, prog=prog)
         cfg.check_ready()
