@@ -20,6 +20,7 @@ import json
 import os
 import re
 import urllib.error
+import urllib.parse
 import urllib.request
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -34,6 +35,7 @@ BACKENDS = ('offline', 'llm')
 ENV_URL = 'OFFROAD_REFINE_URL'
 ENV_MODEL = 'OFFROAD_REFINE_MODEL'
 ENV_KEY = 'OFFROAD_REFINE_API_KEY'
+_LOOPBACK = ('127.0.0.1', 'localhost', '::1')
 
 INSTRUCTION = (
     'You rewrite the description of an off-road driving frame so that it states how the '
@@ -246,7 +248,11 @@ class LlmRefiner:
             headers['Authorization'] = f'Bearer {self.api_key}'
         request = urllib.request.Request(self.endpoint(), data=body, headers=headers,
                                          method='POST')
-        with urllib.request.urlopen(request, timeout=self.settings.timeout_s) as response:
+        host = urllib.parse.urlsplit(request.full_url).hostname or ''
+        # A local server is reached directly, never through a proxy from the environment.
+        handlers = [urllib.request.ProxyHandler({})] if host in _LOOPBACK else []
+        opener = urllib.request.build_opener(*handlers)
+        with opener.open(request, timeout=self.settings.timeout_s) as response:
             reply = json.loads(response.read().decode('utf-8'))
         try:
             content = reply['choices'][0]['message']['content']

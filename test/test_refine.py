@@ -6,6 +6,7 @@ skimming the text would, and it is checked on the real LLM-refined texts too.
 """
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -203,3 +204,100 @@ def test_slope_phases_and_obstacle_sides():
     text = OfflineRefiner().describe_waypoints(p, 'key', occupancy=grid).text.lower()
     assert 'left' in text and 'right' in text and 'water' in text and 'rock' in text
     assert read_turn(text) == 'straight'  # obstacle sides are not read as turns
+
+
+class _StubChat:
+    """An OpenAI-compatible /chat/completions stub on 127.0.0.1 (http.server in a thread)."""
+
+    def __init__(self, answers):
+        import http.server
+        import threading
+
+        stub = self
+        self.answers = list(answers)
+        self.requests = []
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_POST(self):  # noqa: N802 (http.server API)
+                body = json.loads(self.rfile.read(int(self.headers['Content-Length'])))
+                stub.requests.append((self.path, dict(self.headers), body))
+                answer = stub.answers.pop(0) if stub.answers else 'fine'
+                if answer is None:
+                    self.send_response(500)
+                    self.end_headers()
+                    return
+                data = json.dumps({'choices': [{'message': {'role': 'assistant',
+                                                            'content': answer}}]}).encode()
+                self.send_response(200)
+                self.send_header('Content-Type', 'application/json')
+                self.send_header('Content-Length', str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def log_message(self, *args):
+                pass
+
+        self.server = http.server.ThreadingHTTPServer(('127.0.0.1', 0), Handler)
+        self.url = f'http://127.0.0.1:{self.server.server_address[1]}/v1'
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self):
+        self.server.shutdown()
+        self.server.server_close()
+        self.thread.join(5)
+
+
+def test_llm_refiner_against_a_local_stub(synthetic_frames, tmp_path):
+    import base64
+
+    from offroad_vla_training.refine_llm import load_settings, make_refiner
+
+    stub = _StubChat(['The track bends to the left over level ground; keep off the rocks.',
+                      'Turn left in 12 m.',  # numbers: rejected, offline text used
+                      None])  # HTTP 500: offline text used
+    try:
+        config = tmp_path / 'refine.yaml'
+        config.write_text('backend: llm\nllm:\n  model: stub-vlm\n  timeout_s: 5\n')
+        env = {'OFFROAD_REFINE_URL': stub.url, 'OFFROAD_REFINE_API_KEY': 'secret-token'}
+        settings = load_settings(config, env=env)
+        assert settings.llm.url == stub.url and settings.backend == 'llm'
+        refiner = make_refiner(settings, env=env)
+        frame = synthetic_frames[0]
+        offline = refiner.offline.refine(frame)
+        texts = [refiner.refine(frame) for _ in range(3)]
+    finally:
+        stub.close()
+    assert texts[0].startswith('The track bends to the left')
+    assert texts[1] == texts[2] == offline
+    assert refiner.calls == 3 and refiner.fallbacks == 2
+    path, headers, body = stub.requests[0]
+    assert path == '/v1/chat/completions'
+    assert headers['Authorization'] == 'Bearer secret-token'
+    assert body['model'] == 'stub-vlm'
+    content = body['messages'][0]['content']
+    urls = [c['image_url']['url'] for c in content if c['type'] == 'image_url']
+    assert len(urls) == 3  # camera image, XY plot, elevation plot
+    for url in urls:
+        assert url.startswith('data:image/png;base64,')
+        assert base64.b64decode(url.split(',', 1)[1])[:8] == b'\x89PNG\r\n\x1a\n'
+    assert base64.b64decode(urls[0].split(',', 1)[1]) == frame.image_path.read_bytes()
+    assert any(offline in c.get('text', '') for c in content)  # the geometric draft
+
+
+def test_refine_settings_validation(tmp_path):
+    from offroad_vla_training.refine_llm import load_settings, make_refiner
+
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('backend: gemini\n')
+    with pytest.raises(ValueError, match='backend must be one of'):
+        load_settings(bad, env={})
+    bad.write_text('offline:\n  straight_ratoi: 0.1\n')
+    with pytest.raises(ValueError, match="unknown keys \\['straight_ratoi'\\]"):
+        load_settings(bad, env={})
+    settings = load_settings(None, env={})
+    assert make_refiner(settings).name == 'offline'
+    with pytest.raises(ValueError, match='needs a URL and a model'):
+        make_refiner(settings, backend='llm', env={})
+    shipped = load_settings(Path(__file__).parents[1] / 'config' / 'refine.yaml', env={})
+    assert shipped.backend == 'offline' and shipped.offline == RefineConfig()
