@@ -8,7 +8,9 @@ tests and benchmarks run it with a test double; only when none is given does it 
 Scheduling (freshest frame): the camera callback converts and validates each message and keeps
 only the newest frame in a one-slot buffer; one worker thread plans whenever it is idle, always
 on the newest frame. Nothing queues up whatever the camera rate; frames replaced before the
-worker took them are counted as dropped. A bad message or a planner failure is logged
+worker took them, and frames that never reached the callback (gaps in the publisher's sequence
+numbers: the depth-1 reader history was overwritten or the transport lost them), are counted as
+dropped. A bad message or a planner failure is logged
 (throttled), counted and skipped; an invalid trajectory is never published as a Path.
 """
 from __future__ import annotations
@@ -203,6 +205,10 @@ class _Stats:
         self.last_error = ''
         self.last_invalid = ''
         self.last_received: Optional[float] = None
+        # Frames that never reached the callback: gaps in the publisher's sequence numbers
+        # (the depth-1 reader history was overwritten first, or the transport lost them).
+        self.transport_dropped = 0
+        self.last_sequence: Optional[int] = None
         # (done monotonic, decode, preprocess, generate, planner total, node latency) seconds
         self.recent: deque = deque(maxlen=256)
         self.reported = (0, 0, 0)  # rejected, errors, invalid at the last report
@@ -264,8 +270,9 @@ class PlannerNode(Node):
                                      self._on_camera_info, sensor_qos())
         self._compressed = bool(params['compressed'])
         self._topic = input_topic(params['image_topic'], self._compressed)
-        self.create_subscription(CompressedImage if self._compressed else Image, self._topic,
-                                 self._on_image, sensor_qos())
+        self._image_sub = self.create_subscription(
+            CompressedImage if self._compressed else Image, self._topic, self._on_image,
+            sensor_qos())
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self.get_logger().info(
             f'planning on {self._topic} ({"CompressedImage" if self._compressed else "Image"})'
@@ -289,8 +296,8 @@ class PlannerNode(Node):
                               max_new_tokens=int(params['max_new_tokens']) or None)
         except Exception as exc:  # noqa: BLE001 - any failure means "cannot load"
             reason = ' '.join(f'{type(exc).__name__}: {exc}'.split())
-            if len(reason) > 400:
-                reason = reason[:400] + '...'
+            if len(reason) > 1000:
+                reason = reason[:1000] + '...'
             raise PlannerLoadError(f'cannot load {what}: {reason}') from exc
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -335,17 +342,22 @@ class PlannerNode(Node):
         self._worker.join(timeout)
         return not self._worker.is_alive()
 
-    @property
-    def dropped(self) -> int:
-        return self._slot.dropped
-
     # ------------------------------------------------------------------ input
 
-    def _on_image(self, msg) -> None:
+    def _on_image(self, msg, info: dict) -> None:
+        # Two parameters, so rclpy passes the message info (sequence numbers) along.
         t0 = time.monotonic()
+        sequence = info.get('publication_sequence_number')
+        # Sequence numbers are per publisher and the info does not say which one sent the
+        # message, so gaps only mean lost frames while a single camera publishes.
+        single = sequence is not None and self._image_sub.get_publisher_count() == 1
         with self._stats.lock:
             self._stats.received += 1
             self._stats.last_received = t0
+            last = self._stats.last_sequence
+            if single and last is not None and sequence > last + 1:
+                self._stats.transport_dropped += sequence - last - 1
+            self._stats.last_sequence = sequence if single else None
         try:
             if self._compressed:
                 rgb = messages.compressed_to_rgb(msg)
@@ -455,7 +467,11 @@ class PlannerNode(Node):
             values = {
                 'frames_received': s.received,
                 'frames_planned': s.planned,
-                'frames_dropped': self._slot.dropped,
+                'frames_dropped': self._slot.dropped + s.transport_dropped,
+                # replaced by a newer frame while the planner was busy
+                'frames_dropped_waiting': self._slot.dropped,
+                # never reached the node (reader history overwritten or lost in transport)
+                'frames_dropped_transport': s.transport_dropped,
                 'inputs_rejected': s.rejected,
                 'planner_errors': s.errors,
                 'invalid_trajectories': s.invalid,

@@ -6,7 +6,8 @@
 Each frame is one grey level (see ``scripted_planner`` for what the levels make the planner
 do) or a malformed message of a named kind; the sequence repeats until ``--count`` frames or
 ``--duration`` seconds. Every frame is stamped with the wall clock at publish time and logged
-as a JSON line ``{"i", "kind", "stamp"}``. Publishing starts once the node's subscription
+as a JSON line ``{"i", "kind", "stamp"}``; with ``--camera-info`` a CameraInfo goes out before
+each frame. Publishing starts once the node's subscription
 is seen (``--wait-subscribers``) and ``--settle`` seconds passed, so no frame is lost to
 discovery.
 """
@@ -24,7 +25,7 @@ sys.path.insert(1, os.path.dirname(os.path.dirname(HERE)))
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import ExternalShutdownException  # noqa: E402
-from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
 
 from offroad_vla_planner.messages import rgb_to_compressed, rgb_to_image  # noqa: E402
 from scripted_planner import (GOOD_MARKERS, MARKER_INVALID, MARKER_RAISE,  # noqa: E402
@@ -48,7 +49,8 @@ def build_message(kind: str, compressed: bool, width: int, height: int, fmt: str
     if kind in PLANNED_KINDS:
         rgb = frame(width, height, PLANNED_KINDS[kind])
         if compressed:
-            return rgb_to_compressed(rgb, fmt=fmt)
+            # good2 always goes as PNG, so one compressed stream carries both containers.
+            return rgb_to_compressed(rgb, fmt='png' if kind == 'good2' else fmt)
         return rgb_to_image(rgb, encoding='bgr8' if kind == 'good2' else 'rgb8')
     if compressed:
         msg = CompressedImage(format='jpeg')
@@ -89,12 +91,21 @@ def main() -> int:
     parser.add_argument('--log', required=True)
     parser.add_argument('--wait-subscribers', type=int, default=1)
     parser.add_argument('--settle', type=float, default=0.5)
+    parser.add_argument('--camera-info', default='',
+                        help='also publish CameraInfo (fx = fy = width, centred) on this topic')
     opts = parser.parse_args()
     kinds = opts.sequence.split(',')
     rclpy.init()
     node = rclpy.create_node('scripted_camera')
     msg_type = CompressedImage if opts.compressed else Image
     pub = node.create_publisher(msg_type, opts.topic, 10)
+    info_pub = info = None
+    if opts.camera_info:
+        info_pub = node.create_publisher(CameraInfo, opts.camera_info, 10)
+        f = float(opts.width)
+        info = CameraInfo(width=opts.width, height=opts.height,
+                          k=[f, 0.0, opts.width / 2, 0.0, f, opts.height / 2, 0.0, 0.0, 1.0])
+        info.header.frame_id = 'camera'
     messages = {kind: build_message(kind, opts.compressed, opts.width, opts.height, opts.format)
                 for kind in set(kinds)}
     try:
@@ -116,6 +127,9 @@ def main() -> int:
                 msg.header.stamp.sec = int(now)
                 msg.header.stamp.nanosec = int((now - int(now)) * 1e9)
                 msg.header.frame_id = 'camera'
+                if info_pub is not None:
+                    info.header.stamp = msg.header.stamp
+                    info_pub.publish(info)
                 pub.publish(msg)
                 log.write(json.dumps({'i': i, 'kind': kind, 'stamp': now}) + '\n')
                 log.flush()

@@ -52,7 +52,14 @@ def _used_by_live_processes(paths: Set[str]) -> Set[str]:
 
 
 def remove_orphaned_shm(paths: Set[str]) -> List[str]:
-    """Remove those of ``paths`` no live process uses; returns what was removed."""
+    """Remove those of ``paths`` no live process uses; returns what was removed.
+
+    Only participant segments (``fastrtps_<id>`` and their ``_el`` lock files) are touched;
+    the port segments (``fastrtps_port<N>``) are shared by every participant of a domain.
+    """
+    paths = {p for p in paths
+             if os.path.basename(p).startswith('fastrtps_')
+             and not os.path.basename(p).startswith('fastrtps_port')}
     removed = []
     for path in sorted(paths - _used_by_live_processes(paths)):
         try:
@@ -136,8 +143,11 @@ class Processes:
         remove_orphaned_shm(segments)
 
     def close(self) -> None:
+        # Segments of every process still running, in case one dies without cleaning up.
+        segments: Set[str] = set()
         for proc in self.procs.values():
             if proc.poll() is None:
+                segments |= shm_files_of(proc.pid)
                 proc.terminate()
         deadline = time.monotonic() + 3.0
         for proc in self.procs.values():
@@ -145,6 +155,7 @@ class Processes:
                 proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 self._kill(proc)
+        remove_orphaned_shm(segments)
 
     def __enter__(self) -> 'Processes':
         return self

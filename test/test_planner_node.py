@@ -1,0 +1,330 @@
+"""The planner node as real processes over loopback-only DDS (DESIGN.md sections 2 and 8).
+
+camera process (test/helpers/camera.py) -> node process -> recorder process
+(test/helpers/recorder.py). The node runs with the scripted planner double
+(test/helpers/scripted_node.py spins the real PlannerNode exactly as ``planner_node`` does)
+where a test needs controlled timing or outcomes, and as the real console entry point where
+model loading is the subject. All children get ``ros_env`` (same random domain, localhost
+discovery, shared-memory transport).
+"""
+import math
+import signal
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+import yaml
+
+from helpers.procs import Processes, read_jsonl
+from helpers.scripted_planner import fixed_waypoints, start_time
+from offroad_vla_planner.trajectory import model_to_ros
+
+HELPERS = Path(__file__).resolve().parent / 'helpers'
+PY = sys.executable
+GOOD_KINDS = ('good', 'good2', 'good3')
+
+
+@pytest.fixture
+def procs(tmp_path, ros_env):
+    with Processes(tmp_path, ros_env) as group:
+        yield group
+
+
+def _node_cmd(*ros_params, delay=0.0):
+    cmd = [PY, str(HELPERS / 'scripted_node.py'), '--delay', str(delay), '--ros-args']
+    for param in ros_params:
+        cmd += ['-p', param]
+    return cmd
+
+
+def _records(path, topic):
+    return [r for r in read_jsonl(path) if r['topic'] == topic]
+
+
+def _last_diag(path):
+    diags = _records(path, 'diagnostics')
+    return diags[-1]['values'] if diags else {}
+
+
+def _wait_for_counts(rec, timeout, **expected):
+    """The last diagnostics once they show ``expected`` (or at ``timeout``: the asserts that
+    follow then show what was counted instead)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        diag = _last_diag(rec)
+        if all(diag.get(k) == str(v) for k, v in expected.items()):
+            break
+        time.sleep(0.1)
+    diag = _last_diag(rec)
+    assert diag, 'no diagnostics received'
+    return diag
+
+
+def _start_pipeline(procs, tmp_path, node_cmd, recorder_args=()):
+    """Node and recorder in parallel; returns once the recorder sees the node's Path topic."""
+    rec = tmp_path / 'rec.jsonl'
+    procs.start('node', node_cmd)
+    procs.start('recorder', [PY, str(HELPERS / 'recorder.py'), '--out', str(rec),
+                             *recorder_args])
+    procs.wait_until(lambda: _records(rec, 'ready'), 30, 'the recorder to discover the node')
+    return rec
+
+
+def _run_camera(procs, tmp_path, *args, timeout=60):
+    sent = tmp_path / 'sent.jsonl'
+    cam = procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(sent), *args])
+    code = cam.wait(timeout)
+    assert code == 0, procs.output('camera')
+    return read_jsonl(sent)
+
+
+def _assert_stops(procs, sig, limit=2.0):
+    assert procs.procs['node'].poll() is None, 'node died early:\n' + procs.output('node')
+    code, seconds = procs.stop('node', sig)
+    assert code == 0, f'exit code {code} after {sig.name}:\n{procs.output("node")}'
+    assert seconds < limit, f'{sig.name} took {seconds:.2f} s'
+
+
+# ---------------------------------------------------------------------------- in-process
+
+def test_declared_defaults_match_the_parameters_file(repo_root):
+    from offroad_vla_planner.planner_node import PARAMETER_DEFAULTS, PARAMETER_DESCRIPTIONS
+
+    config = yaml.safe_load((repo_root / 'config' / 'planner.yaml').read_text())
+    assert config['planner_node']['ros__parameters'] == PARAMETER_DEFAULTS
+    assert set(PARAMETER_DESCRIPTIONS) == set(PARAMETER_DEFAULTS)
+    assert PARAMETER_DEFAULTS['model'] == 'Qwen/Qwen3-VL-2B-Instruct'
+    assert PARAMETER_DEFAULTS['frame_id'] == 'base_link'
+    assert PARAMETER_DEFAULTS['image_topic'] == '/camera/image_raw'
+
+
+def test_parameters_are_validated_and_reload_ones_say_so():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from helpers.scripted_planner import ScriptedPlanner
+    from offroad_vla_planner.planner_node import PlannerNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(ValueError, match=r"invalid parameter: mode must be one of .*'fly'"):
+            PlannerNode(planner=ScriptedPlanner(), context=context,
+                        parameter_overrides=[Parameter('mode', value='fly')])
+        node = PlannerNode(planner=ScriptedPlanner(), context=context)
+        try:
+            def set_one(name, value):
+                return node.set_parameters([Parameter(name, value=value)])[0]
+
+            result = set_one('model', '/other/model')
+            assert not result.successful
+            assert 'model is only read at start-up' in result.reason
+            assert 'reload needed' in result.reason
+            assert node.get_parameter('model').value == 'Qwen/Qwen3-VL-2B-Instruct'
+            result = set_one('min_period_s', -1.0)
+            assert not result.successful and 'min_period_s must be a finite number >= 0' in \
+                result.reason
+            result = set_one('frame_id', '')
+            assert not result.successful and 'frame_id must not be empty' in result.reason
+            result = set_one('camera_xyz', [1.0, 2.0])
+            assert not result.successful and 'camera_xyz must be 3 finite numbers' in \
+                result.reason
+            assert set_one('frame_id', 'vehicle').successful
+            assert node.get_parameter('frame_id').value == 'vehicle'
+            assert set_one('min_period_s', 0.5).successful
+            # A type change is refused by rclpy itself (parameters are statically typed).
+            assert not set_one('num_waypoints', 'eight').successful
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_latest_slot_keeps_only_the_newest_item():
+    from offroad_vla_planner.planner_node import LatestSlot
+
+    slot = LatestSlot()
+    assert slot.put(1) is False
+    assert slot.put(2) is True and slot.put(3) is True
+    assert slot.take(0.0) == 3 and slot.dropped == 2
+    t0 = time.monotonic()
+    assert slot.take(0.05) is None and time.monotonic() - t0 >= 0.04
+    slot.close()
+    t0 = time.monotonic()
+    assert slot.take(5.0) is None and time.monotonic() - t0 < 1.0
+
+
+# ---------------------------------------------------------------------------- processes
+
+RAW_SEQUENCE = ['good', 'bad_encoding', 'good2', 'bad_step', 'raise', 'short_data', 'good3',
+                'invalid', 'long_data', 'wrong_count', 'empty']
+
+
+def _check_paths(paths, sent, frame_id):
+    """Every good frame has exactly one Path, with its stamp, 8 REP-103 poses, z kept."""
+    good_stamps = sorted(s['stamp'] for s in sent if s['kind'] in GOOD_KINDS)
+    got_stamps = sorted(p['stamp'] for p in paths)
+    assert len(got_stamps) == len(good_stamps)
+    np.testing.assert_allclose(got_stamps, good_stamps, atol=2e-6)
+    expected = model_to_ros(fixed_waypoints(8))
+    for path in paths:
+        assert path['frame_id'] == frame_id and path['pose_frames'] == [frame_id]
+        assert len(path['pose_stamps']) == 1
+        assert math.isclose(path['pose_stamps'][0], path['stamp'], abs_tol=1e-9)
+        poses = np.asarray(path['poses'])
+        assert poses.shape == (8, 7)
+        np.testing.assert_allclose(poses[:, :3], expected, atol=1e-9)
+        assert np.all(np.diff(poses[:, 2]) > 0)  # the climb is carried through
+        np.testing.assert_allclose(np.linalg.norm(poses[:, 3:], axis=1), 1.0, atol=1e-9)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_raw_images_good_and_malformed(procs, tmp_path):
+    rec = _start_pipeline(procs, tmp_path, _node_cmd('image_topic:=/test/cam'))
+    sent = _run_camera(procs, tmp_path, '--topic', '/test/cam', '--rate', '12',
+                       '--count', str(3 * len(RAW_SEQUENCE)),
+                       '--sequence', ','.join(RAW_SEQUENCE))
+    kinds = [s['kind'] for s in sent]
+    n_bad = sum(k not in GOOD_KINDS + ('raise', 'invalid', 'wrong_count') for k in kinds)
+    diag = _wait_for_counts(rec, 10, frames_received=len(sent),
+                            frames_planned=len(sent) - n_bad)
+    assert (diag['frames_received'], diag['frames_planned']) == \
+        (str(len(sent)), str(len(sent) - n_bad)), diag
+    assert diag['inputs_rejected'] == str(n_bad)
+    assert diag['planner_errors'] == str(kinds.count('raise'))
+    assert diag['invalid_trajectories'] == str(kinds.count('invalid') + kinds.count('wrong_count'))
+    assert diag['frames_dropped'] == '0'
+    assert diag['paths_published'] == str(sum(k in GOOD_KINDS for k in kinds))
+    assert diag['input_topic'] == '/test/cam'
+    for key in ('latency_total_ms', 'latency_node_ms', 'latency_decode_ms', 'plan_rate_hz'):
+        assert float(diag[key]) >= 0.0
+    _check_paths(_records(rec, 'path'), sent, 'base_link')
+
+    assert diag['frames_dropped_transport'] == '0'
+    texts = [r['data'] for r in _records(rec, 'reasoning')]
+    invalid = [t for t in texts if t.startswith('[no valid trajectory: ')]
+    assert len(texts) == len(sent) - n_bad - kinds.count('raise')
+    assert sum('no <trajectory>' in t for t in invalid) == kinds.count('invalid')
+    assert sum('has 3 waypoints, expected 8' in t for t in invalid) == kinds.count('wrong_count')
+    assert all(t.startswith('scripted plan start=') for t in texts if t not in invalid)
+    log = procs.output('node')
+    assert 'unsupported encoding' in log and 'planner raised RuntimeError' in log
+    _assert_stops(procs, signal.SIGTERM)
+
+
+COMPRESSED_SEQUENCE = ['good', 'not_image', 'good2', 'truncated_jpeg', 'good3', 'corrupt_jpeg',
+                       'invalid', 'empty']
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_compressed_images_with_debug_view(procs, tmp_path):
+    rec = _start_pipeline(
+        procs, tmp_path,
+        _node_cmd('compressed:=true', 'frame_id:=vehicle', 'debug_image:=true',
+                  'camera_info_topic:=/camera/camera_info'),
+        recorder_args=('--debug-topic', '/planner/debug_image'))
+    sent = _run_camera(procs, tmp_path, '--compressed', '--topic', '/camera/image_raw/compressed',
+                       '--camera-info', '/camera/camera_info', '--rate', '12',
+                       '--count', str(2 * len(COMPRESSED_SEQUENCE)),
+                       '--sequence', ','.join(COMPRESSED_SEQUENCE))
+    kinds = [s['kind'] for s in sent]
+    n_planned = sum(k in GOOD_KINDS + ('invalid',) for k in kinds)
+    diag = _wait_for_counts(rec, 10, frames_received=len(sent), frames_planned=n_planned)
+    assert (diag['frames_received'], diag['frames_planned']) == \
+        (str(len(sent)), str(n_planned)), diag
+    assert diag['inputs_rejected'] == str(len(sent) - n_planned)
+    assert diag['frames_dropped'] == '0'
+    assert diag['input_topic'] == '/camera/image_raw/compressed'
+    _check_paths(_records(rec, 'path'), sent, 'vehicle')
+    debug = _records(rec, 'debug')
+    # One debug frame per plan; valid plans get the path drawn (the frames are flat grey).
+    assert len(debug) == n_planned
+    drawn = [d for d in debug if d['changed_pixels'] > 0]
+    assert len(drawn) == sum(k in GOOD_KINDS for k in kinds)
+    assert all((d['width'], d['height'], d['encoding']) == (64, 48, 'rgb8') for d in debug)
+    log = procs.output('node')
+    assert 'neither JPEG nor PNG' in log or 'truncated' in log or 'could not decode' in log
+    _assert_stops(procs, signal.SIGINT)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_fast_camera_slow_planner_plans_freshest_frame_with_flat_memory(procs, tmp_path):
+    """30 Hz camera, 0.25 s planner, 30 s of 320x240 frames (the issue asks for a minute;
+    30 s keeps the suite in budget and still shows a leak: one leaked frame per camera
+    message would add ~7 MB/s). 320x240 stays below Fast DDS's default 512 KB shared-memory
+    segment, beyond which best-effort samples are lost at random (rmw_fastrtps#739)."""
+    delay, duration = 0.25, 30.0
+    rec = _start_pipeline(procs, tmp_path, _node_cmd(delay=delay))
+    node = psutil.Process(procs.procs['node'].pid)
+    sent = tmp_path / 'sent.jsonl'
+    cam = procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(sent),
+                                 '--rate', '30', '--duration', str(duration),
+                                 '--width', '320', '--height', '240'])
+    procs.wait_until(lambda: read_jsonl(sent), 20, 'the first frame')
+    t_first = time.monotonic()
+    rss = []  # (seconds since the first frame, MB)
+    while cam.poll() is None:
+        rss.append((time.monotonic() - t_first, node.memory_info().rss / 2 ** 20))
+        time.sleep(0.5)
+    assert cam.returncode == 0, procs.output('camera')
+    frames = read_jsonl(sent)
+    time.sleep(2 * delay)  # the last plan in flight
+    _wait_for_counts(rec, 3, paths_published=len(_records(rec, 'path')))
+    paths, texts = _records(rec, 'path'), _records(rec, 'reasoning')
+    # All plans are valid, so Path i and String i come from the same plan.
+    assert len(paths) == len(texts)
+    assert len(paths) >= 0.6 * duration / delay
+    ages = [start_time(t['data']) - p['stamp'] for p, t in zip(paths, texts)]
+    assert min(ages) >= 0.0
+    # Freshness: the planned frame was never older than one planning period when planning
+    # started (a queue would make ages grow towards the whole run).
+    assert max(ages) < delay, f'max age {max(ages):.3f} s, median {statistics.median(ages):.3f}'
+    assert statistics.median(ages) < 0.1
+    stamps = [p['stamp'] for p in paths]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+
+    diags = [d['values'] for d in _records(rec, 'diagnostics')]
+    dropped = [int(d['frames_dropped']) for d in diags]
+    assert dropped == sorted(dropped) and dropped[-1] > dropped[len(dropped) // 3] > 0
+    final = diags[-1]
+    received, planned = int(final['frames_received']), int(final['frames_planned'])
+    waiting = int(final['frames_dropped_waiting'])
+    transport = int(final['frames_dropped_transport'])
+    assert waiting + transport == dropped[-1]
+    # Every frame the camera sent was planned or counted as dropped (a lost first frame
+    # cannot be seen as a gap).
+    assert len(frames) - 1 <= received + transport <= len(frames)
+    assert received == planned + waiting + int(final['inputs_rejected'])
+    assert received >= 0.7 * len(frames)
+    assert planned == len(paths)
+
+    early = [mb for t, mb in rss if 5.0 <= t <= 10.0]
+    late = [mb for t, mb in rss if t >= duration - 5.0]
+    assert early and late
+    growth = statistics.median(late) - statistics.median(early)
+    assert growth < 15.0, f'RSS grew {growth:.1f} MB: {rss}'
+    _assert_stops(procs, signal.SIGTERM)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_start_up_failures_exit_non_zero_with_one_message(procs, tmp_path):
+    missing = str(tmp_path / 'no_such_model')
+    procs.start('model', [PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
+                          '-p', f'model:={missing}'])
+    procs.start('param', _node_cmd('num_waypoints:=0'))
+    for name, expected in (('model', f"cannot load model '{missing}'"),
+                           ('param', 'invalid parameter: num_waypoints must be in 1..64, got 0')):
+        code = procs.procs[name].wait(60)
+        out = procs.output(name)
+        assert code == 1, out
+        assert expected in out
+        assert 'Traceback' not in out
+        assert sum(expected in line for line in out.splitlines()) == 1
