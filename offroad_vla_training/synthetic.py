@@ -12,8 +12,14 @@ drives.
     python -m offroad_vla_training.synthetic --out /tmp/ORAD-3D --scenes 2 --frames 200 \\
         --seed 0 --width 640 --height 360 --bags /tmp/bags
 
-Besides the ORAD-3D files, each sequence gets ``synthetic_world.json`` (scene attributes and
-obstacles in the first frame's vehicle frame) for tests; ORAD-3D readers ignore it.
+Choices where the real format is not public: occupancy labels the terrain surface voxel of
+every column (0 road on the track, 6 grass elsewhere, 4 water, 5 snow) and fills solid
+obstacles (7 rock, 2 car, 3 person) from the ground up; ``gt_image/<ts>_fillcolor.png`` is a
+single-channel mask, 255 on the visible track surface and 0 elsewhere; ``local_path`` carries
+``timestamp`` as the integer ms stamp, ``curvature`` 0.0 and ``utm_pose`` zeros (meaningless
+in the real data too). Besides the ORAD-3D files, each sequence gets ``synthetic_world.json``
+(scene attributes and obstacles in the first frame's vehicle frame) for tests; ORAD-3D readers
+ignore it.
 """
 from __future__ import annotations
 
@@ -213,8 +219,8 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
     # short undulations.
     def draw_grade(i: int) -> float:
         kind = rng.choice(3, p=[0.3, 0.4, 0.3])
-        return rng.choice([-1.0, 1.0]) * (0.0, rng.uniform(0.02, 0.05),
-                                           rng.uniform(0.055, 0.11))[kind]
+        mag = (0.0, rng.uniform(0.02, 0.05), rng.uniform(0.055, 0.11))[kind]
+        return rng.choice([-1.0, 1.0]) * mag
 
     grade = gaussian_filter1d(_segments(rng, n, 12.0, 35.0, draw_grade), 5.0 / _DS)
     undul = rng.uniform(0.0, 0.18) * np.sin(2 * np.pi * s / rng.uniform(9.0, 22.0)
@@ -226,8 +232,8 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
 
     # Speed: slower in sharp bends, a slow wobble; time along the track by integration.
     v = rng.uniform(3.6, 5.0) * (1.0 - 0.28 * np.clip(np.abs(kappa) / 0.08, 0.0, 1.0))
-    v *= 1.0 + rng.uniform(0.0, 0.1) * np.sin(2 * np.pi * s / rng.uniform(30, 80)
-                                               + rng.uniform(0, 2 * np.pi))
+    wobble = np.sin(2 * np.pi * s / rng.uniform(30, 80) + rng.uniform(0, 2 * np.pi))
+    v *= 1.0 + rng.uniform(0.0, 0.1) * wobble
     v = np.clip(v, 2.6, 5.2)
     t_of_s = np.concatenate([[0.0], np.cumsum(_DS / v[:-1])])
     t_of_s -= np.interp(0.0, s, t_of_s)

@@ -80,8 +80,8 @@ class Obstacle:
             return np.where(inside, self.height, 0.0), inside
         # Rocks, water and snow: ellipses with a wobbly outline.
         ang = np.arctan2(v * self.a, u * self.b)
-        wobble = 1.0 + 0.16 * np.sin(3.0 * ang + self.phase) + 0.08 * np.sin(5.0 * ang
-                                                                               - self.phase)
+        wobble = (1.0 + 0.16 * np.sin(3.0 * ang + self.phase)
+                  + 0.08 * np.sin(5.0 * ang - self.phase))
         q = ((u / self.a) ** 2 + (v / self.b) ** 2) / wobble ** 2
         inside = q < 1.0
         if self.kind == 'rock':
@@ -299,8 +299,8 @@ def render_view(terrain: Terrain, palette: Palette, K: np.ndarray, R_cw: np.ndar
         # Vertical shading: darker toward the ground, lit on top.
         h_pix = cam_z - (vv[solid] - cy) / f * z_k[solid]
         rel = np.clip((h_pix - g_h.ravel()[fi[solid]]) / hh[oi], 0.0, 1.0)
-        tex = 0.9 + 0.2 * _hash_noise(np.floor(PX[solid] * 4), np.floor(PY[solid] * 4
-                                                                          + h_pix * 4), 3)
+        tex = 0.9 + 0.2 * _hash_noise(np.floor(PX[solid] * 4),
+                                      np.floor(PY[solid] * 4 + h_pix * 4), 3)
         color[solid] = _fogged(ob_col[oi] * ((0.55 + 0.5 * rel) * tex)[:, None], palette,
                                fog[solid])
     # Sky: gradient by elevation angle above the true horizon (row cy of the upright view).
@@ -384,7 +384,7 @@ def _ground_weights(p: Palette, lat: np.ndarray, X: np.ndarray, Y: np.ndarray, Z
     edge_w = np.clip(1.0 - np.abs(a - half_width + 0.12) / 0.16, 0.0, 1.0)
     cg = (np.clip(1.0 - a / 0.3, 0.0, 1.0) * 0.6) if p.centre_grass else np.zeros_like(a)
     # Soft shoulder blends the band into the grass.
-    t = np.clip((a - half_width) / 0.35, 0.0, 1.0)
+    t = np.clip((a - half_width) / 0.15, 0.0, 1.0)
     band = 1.0 - t
     keep = band * (1.0 - cg)
     w = np.zeros((a.size, 6), dtype=np.float32)

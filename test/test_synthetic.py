@@ -215,7 +215,7 @@ def test_bends_are_visible_in_the_images(synthetic_root):
                 total += 1
                 agree += np.sign(_mask_centroid(mask, 0.45, 0.7)) == np.sign(lateral)
     assert total >= 15
-    assert agree / total >= 0.85, (agree, total)
+    assert agree / total >= 0.9, (agree, total)
     assert np.median(contrast) > 25       # the track stands out from what is around it
 
 
@@ -253,7 +253,7 @@ def test_slope_changes_are_visible(synthetic_root):
                     zs.append(ahead[2] / max(ahead[1], 1.0))
                     tops.append(rows.min())
     corr = np.corrcoef(zs, tops)[0, 1]
-    assert corr < -0.3, corr
+    assert corr < -0.5, corr
 
 
 def test_captions_are_generic(synthetic_root):
