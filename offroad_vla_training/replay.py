@@ -116,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='file of 13-digit ms stamps: gated messages with other stamps are not '
                         'played')
     p.add_argument('--stats', default=None, help='write the run summary (JSON) here too')
+    p.add_argument('--progress', action='store_true',
+                   help='print a JSON line {"event": "step", "n": k} after each gated message')
     p.add_argument('--quiet', action='store_true')
     return p
 
@@ -399,6 +401,9 @@ def _play(source, publishers, recorder, gate, stamps, opts, stop, summary, heade
                 summary['step_timeouts'] += 1
             # Recorded timing resumes from here: the wait does not make later messages late.
             paused += max(0.0, time.monotonic() - target)
+        if stamp is not None and opts.progress:
+            summary['gated'] = summary.get('gated', 0) + 1
+            print(json.dumps({'event': 'step', 'n': summary['gated']}), flush=True)
     for topic, values in lateness.items():
         values.sort()
         summary['late_ms'][topic] = {'median': values[len(values) // 2],
