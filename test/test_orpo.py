@@ -154,8 +154,11 @@ def test_orpo_can_start_from_an_sft_adapter(tiny_byte_model_dir, records, tmp_pa
     run_sft(sft_cfg)
     out = tmp_path / 'orpo'
     summary = run_orpo_cli(common_args(tiny_byte_model_dir, records['orpo'], out,
-                                       '--max_steps', '2', '--init_adapter', str(sft_out)))
+                                       '--max_steps', '2', '--init_adapter', str(sft_out),
+                                       '--eval_file', str(records['orpo']), '--eval_steps', '2'))
     assert summary['global_step'] == 2
+    evals = [h for h in summary['log_history'] if 'eval_loss' in h]
+    assert len(evals) == 1 and math.isfinite(evals[0]['eval_log_odds_margin'])
     config = json.loads((out / 'adapter_config.json').read_text())
     # The SFT adapter's rank, not the ORPO config's default of 32: training continued it.
     assert config['r'] == 4

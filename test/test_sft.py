@@ -102,6 +102,24 @@ def test_collator_prompt_is_the_planner_prompt(tiny_byte_model_dir, records):
 
 
 @pytest.mark.slow
+def test_real_tokenizer_adapter_loads_into_vla_planner(tiny_model_dir, records, tmp_path):
+    """The same path with the real 151k-token Qwen3 vocabulary (one step: its LM head is slow
+    on CPU)."""
+    from offroad_vla_planner.policy import VlaPlanner
+
+    out = tmp_path / 'real'
+    summary = run(sft_args(tiny_model_dir, records, out, '--max_steps', '1',
+                           '--per_device_train_batch_size', '1', '--lora_r', '4',
+                           '--lora_alpha', '8'))
+    assert summary['global_step'] == 1 and np.isfinite(summary['first_loss'])
+    planner = VlaPlanner(str(tiny_model_dir), adapter=str(out), device='cpu',
+                         num_waypoints=NUM_WAYPOINTS, decimals=DECIMALS, max_new_tokens=100)
+    plan = planner.plan(_track_image(-1.0, 0.0))
+    assert plan.waypoints.shape == (NUM_WAYPOINTS, 3)
+    assert np.all(np.isfinite(plan.waypoints)) and isinstance(plan.description, str)
+
+
+@pytest.mark.slow
 def test_resume_continues_the_step_count(tiny_byte_model_dir, records, tmp_path):
     out = tmp_path / 'run'
     first = run(sft_args(tiny_byte_model_dir, records, out, '--max_steps', '2',
@@ -124,8 +142,12 @@ def test_full_training_mode_saves_a_whole_model(tiny_byte_model_dir, records, tm
 
     out = tmp_path / 'full'
     summary = run(sft_args(tiny_byte_model_dir, records, out, '--max_steps', '2',
-                           '--train_modules', 'full', '--learning_rate', '1e-3'))
+                           '--train_modules', 'full', '--learning_rate', '1e-3',
+                           '--eval_file', str(records['sft']), '--eval_steps', '1'))
     assert summary['train_modules'] == 'full'
+    evals = [h for h in summary['log_history'] if 'eval_loss' in h]
+    assert [h['step'] for h in evals] == [1, 2]
+    assert all(np.isfinite(h['eval_loss']) for h in evals)
     assert (out / 'model.safetensors').is_file()
     assert not (out / 'adapter_config.json').exists()
     base = load_model(str(tiny_byte_model_dir), device='cpu')
