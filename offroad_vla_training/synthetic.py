@@ -609,6 +609,8 @@ def write_drive(drive: Drive, root: Path, bags_dir: Optional[Path] = None,
     t0_ns = drive.timestamps[0] * 1_000_000
     t_end_ns = drive.timestamps[-1] * 1_000_000
     odom_ns = np.arange(t0_ns, t_end_ns + 1, ODOM_PERIOD_NS, dtype=np.int64)
+    if bag is not None:
+        odom = _odometry(drive, T0_inv, odom_ns, t0_ns)
     next_odom = 0
     try:
         for k, ts in enumerate(drive.timestamps):
@@ -634,12 +636,12 @@ def write_drive(drive: Drive, root: Path, bags_dir: Optional[Path] = None,
             if bag is not None:
                 stamp = ts * 1_000_000
                 while next_odom < len(odom_ns) and odom_ns[next_odom] <= stamp:
-                    _write_odom(bag, drive, T0_inv, int(odom_ns[next_odom]), t0_ns)
+                    bag.write_pose(int(odom_ns[next_odom]), *(o[next_odom] for o in odom))
                     next_odom += 1
                 bag.write_image(stamp, rgb)
         if bag is not None:
             while next_odom < len(odom_ns):
-                _write_odom(bag, drive, T0_inv, int(odom_ns[next_odom]), t0_ns)
+                bag.write_pose(int(odom_ns[next_odom]), *(o[next_odom] for o in odom))
                 next_odom += 1
             bag.close()
             bag = None
@@ -649,15 +651,20 @@ def write_drive(drive: Drive, root: Path, bags_dir: Optional[Path] = None,
     return seq_dir
 
 
-def _write_odom(bag, drive: Drive, T0_inv: np.ndarray, stamp_ns: int, t0_ns: int) -> None:
-    t = (stamp_ns - t0_ns) / 1e9
+def _odometry(drive: Drive, T0_inv: np.ndarray, stamps_ns: np.ndarray, t0_ns: int):
+    """Poses (first frame = origin) and body-frame twists (model axes) at the given stamps."""
+    t = (stamps_ns - t0_ns) / 1e9
     h = 0.005
-    Ts = T0_inv[None] @ drive.pose_at_time(np.array([t - h, t, t + h]))
-    R = Ts[1, :3, :3]
-    lin = R.T @ (Ts[2, :3, 3] - Ts[0, :3, 3]) / (2 * h)
-    dR = R.T @ (Ts[2, :3, :3] - Ts[0, :3, :3]) / (2 * h)
-    ang = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2.0
-    bag.write_pose(stamp_ns, Ts[1], lin, ang)
+    T = T0_inv[None] @ drive.pose_at_time(np.concatenate([t - h, t, t + h]))
+    n = len(t)
+    Tm, Tc, Tp = T[:n], T[n:2 * n], T[2 * n:]
+    R = Tc[:, :3, :3]
+    Rt = np.transpose(R, (0, 2, 1))
+    lin = np.einsum('nab,nb->na', Rt, (Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h))
+    dR = Rt @ (Tp[:, :3, :3] - Tm[:, :3, :3]) / (2 * h)
+    ang = np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
+                    dR[:, 1, 0] - dR[:, 0, 1]], axis=1) / 2.0
+    return Tc, lin, ang
 
 
 def _write_world_json(drive: Drive, path: Path, T0_inv: np.ndarray) -> None:

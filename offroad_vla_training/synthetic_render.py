@@ -164,10 +164,11 @@ def _hash_noise(ix: np.ndarray, iy: np.ndarray, salt: int) -> np.ndarray:
 def _depth_samples(f: float, cam_height: float, z_min: float = 0.7,
                    z_max: float = 110.0) -> np.ndarray:
     """Forward depths to sample: ~3 image rows apart on flat ground, at most 0.8 m apart."""
+    k = 3.0 / (f * cam_height)
     depths = [z_min]
     z = z_min
     while z < z_max:
-        z += float(np.clip(3.0 * z * z / (f * cam_height), 0.04, 0.8))
+        z += min(max(k * z * z, 0.04), 0.8)
         depths.append(z)
     return np.asarray(depths, dtype=np.float32)
 
