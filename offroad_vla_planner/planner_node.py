@@ -537,8 +537,9 @@ def run(make_node: Callable[[], PlannerNode], args: Optional[Sequence[str]] = No
         if node is not None:
             clean = node.stop()
             if not clean:
-                node.get_logger().warning('planner still busy after '
-                                          f'{STOP_TIMEOUT_S:g} s; exiting without waiting')
+                # Plain stderr: the signal already shut the context down, so /rosout is gone.
+                print(f'[{NODE_NAME}] planner still busy after {STOP_TIMEOUT_S:g} s; exiting '
+                      f'without waiting for it', file=sys.stderr)
             node.destroy_node()
         rclpy.try_shutdown()
         if not clean:

@@ -328,3 +328,53 @@ def test_start_up_failures_exit_non_zero_with_one_message(procs, tmp_path):
         assert expected in out
         assert 'Traceback' not in out
         assert sum(expected in line for line in out.splitlines()) == 1
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_tiny_model_plans_from_image_and_compressed_image(procs, tmp_path, tiny_model_dir):
+    """The real console entry point with the real VlaPlanner on the tiny Qwen3-VL: one node
+    on raw Images, one on (lossless) PNG CompressedImages; both must publish exactly what the
+    planner returns for that frame, converted to REP-103."""
+    from offroad_vla_planner.policy import VlaPlanner
+    from helpers.camera import frame
+
+    recs = {}
+    for name, compressed in (('raw', False), ('png', True)):
+        procs.start(f'node_{name}', [
+            PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
+            '-r', f'__node:=planner_{name}', '-p', f'model:={tiny_model_dir}',
+            '-p', 'device:=cpu', '-p', f'compressed:={str(compressed).lower()}',
+            '-p', f'image_topic:=/{name}/image', '-p', f'path_topic:=/{name}/path',
+            '-p', f'reasoning_topic:=/{name}/reasoning',
+            '-p', f'diagnostics_topic:=/{name}/diagnostics'])
+        recs[name] = tmp_path / f'rec_{name}.jsonl'
+        procs.start(f'recorder_{name}', [
+            PY, str(HELPERS / 'recorder.py'), '--out', str(recs[name]),
+            '--path-topic', f'/{name}/path', '--reasoning-topic', f'/{name}/reasoning',
+            '--diagnostics-topic', f'/{name}/diagnostics'])
+    # The reference answer, computed here while the nodes load the same model.
+    reference = VlaPlanner(tiny_model_dir, device='cpu').plan(frame(64, 48, 40))
+    assert reference.valid
+    for name, compressed in (('raw', False), ('png', True)):
+        extra = ['--compressed', '--format', 'png'] if compressed else []
+        procs.start(f'camera_{name}', [
+            PY, str(HELPERS / 'camera.py'), '--log', str(tmp_path / f'sent_{name}.jsonl'),
+            '--topic', f'/{name}/image' + ('/compressed' if compressed else ''),
+            '--rate', '2', '--duration', '120', *extra])
+    for name in recs:
+        procs.wait_until(lambda: _records(recs[name], 'path'), 90, f'a Path from the {name} node')
+    expected = model_to_ros(reference.waypoints)
+    for name in recs:
+        sent = {s['stamp'] for s in read_jsonl(tmp_path / f'sent_{name}.jsonl')}
+        path = _records(recs[name], 'path')[0]
+        assert path['frame_id'] == 'base_link'
+        assert any(abs(path['stamp'] - s) < 2e-6 for s in sent)
+        poses = np.asarray(path['poses'])
+        assert poses.shape == (8, 7)
+        np.testing.assert_allclose(poses[:, :3], expected, atol=1e-9)  # z included
+        texts = _records(recs[name], 'reasoning')
+        assert texts and texts[0]['data'] == ' '.join(reference.description.split())
+    for name in recs:
+        code, seconds = procs.stop(f'node_{name}', signal.SIGTERM)
+        assert code == 0 and seconds < 2.0, (code, seconds, procs.output(f'node_{name}'))
