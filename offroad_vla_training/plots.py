@@ -79,15 +79,19 @@ def plot_xy(gt, pred, path, title: str = '') -> Dict[str, object]:
             ax.plot(pts[:, 0], pts[:, 1], 'o', color=_hex(color), ms=6)
         ax.plot([0], [0], marker='^', color='k', ms=8, ls='none', label='ego')
         every = np.vstack([s[1][:, :2] for s in series] + [np.zeros((1, 2))])
-        span = max(2.0, float(np.ptp(every[:, 1])), float(np.ptp(every[:, 0])))
-        cx = float(every[:, 0].mean())
-        ax.set_xlim(cx - span / 2 - 1, cx + span / 2 + 1)
-        ax.set_ylim(float(every[:, 1].min()) - 1, float(every[:, 1].max()) + 1)
+        lo, hi = every.min(axis=0), every.max(axis=0)
+        pad = max(1.0, 0.05 * float(np.max(hi - lo)))
+        # At least 4 m wide so a straight drive does not look like a wiggle.
+        half_x = max(2.0, (hi[0] - lo[0]) / 2 + pad)
+        cx = float(lo[0] + hi[0]) / 2
+        ax.set_xlim(cx - half_x, cx + half_x)
+        ax.set_ylim(float(lo[1]) - pad, float(hi[1]) + pad)
         ax.set_aspect('equal', adjustable='box')
         ax.set_xlabel('x right (m)')
         ax.set_ylabel('y forward (m)')
         ax.grid(True, alpha=0.3)
-        ax.legend(loc='best', fontsize=8)
+        # Below the axes, so it never hides a waypoint.
+        ax.legend(loc='upper center', bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=8)
         if pred is None:
             ax.text(0.5, 0.02, 'no valid prediction', transform=ax.transAxes, ha='center',
                     color=_hex(PRED_COLOR))
@@ -118,7 +122,8 @@ def plot_elevation(gt, pred, path, title: str = '') -> Dict[str, object]:
         ax.set_xlabel('travelled distance (m)')
         ax.set_ylabel('z - z0 (m)')
         ax.grid(True, alpha=0.3)
-        ax.legend(loc='best', fontsize=8)
+        # Below the axes, so it never hides a waypoint.
+        ax.legend(loc='upper center', bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=8)
         ax.set_title(title, fontsize=9)
         fig.tight_layout()
         pixels = {name: _pixels(fig, ax, prof[1:, 0], prof[1:, 1])
