@@ -378,3 +378,20 @@ def test_tiny_model_plans_from_image_and_compressed_image(procs, tmp_path, tiny_
     for name in recs:
         code, seconds = procs.stop(f'node_{name}', signal.SIGTERM)
         assert code == 0 and seconds < 2.0, (code, seconds, procs.output(f'node_{name}'))
+
+
+def test_launch_file_uses_the_installed_parameters_file(repo_root):
+    """ROS 2 launch is not installable as wheels here, so check the file's structure."""
+    import ast
+
+    source = (repo_root / 'launch' / 'planner.launch.py').read_text()
+    tree = ast.parse(source)
+    functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    assert 'generate_launch_description' in functions
+    strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)}
+    assert {'planner_node', 'planner.yaml', 'config', 'offroad_vla_planner'} <= strings
+    from offroad_vla_planner.planner_node import PARAMETER_DEFAULTS
+
+    overridable = next(n.value for n in tree.body if isinstance(n, ast.Assign)
+                       and n.targets[0].id == 'OVERRIDABLE')
+    assert {e.value for e in overridable.elts} <= set(PARAMETER_DEFAULTS)
