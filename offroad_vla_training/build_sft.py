@@ -59,7 +59,7 @@ def fit_pool(source, refiner, show_progress: bool = True) -> MotionPool:
     pool = MotionPool(config)
     for frame in progress(source.iter_frames(report=SkipReport(), light=True), show_progress,
                           'refiner statistics'):
-        pool.add(frame.sequence, frame.waypoints)
+        pool.add(frame.sequence, frame.waypoints, frame.key)
     refiner.pool = pool
     return pool
 

@@ -101,7 +101,7 @@ def read_calib(path) -> Calibration:
             continue  # other keys are allowed and unused
         fields = rest.replace(',', ' ').split()
         try:
-            array = np.array([float(f) for f in fields], dtype=np.float64)
+            array = np.asarray(fields, dtype=np.float64)
         except ValueError:
             raise ValueError(f'calib line {number}: {key} has a non-numeric value in '
                              f'{rest.strip()[:60]!r}') from None
@@ -363,11 +363,14 @@ def _skip(report: SkipReport, key: str, reason: str, category: Optional[str] = N
     report.skip(key, reason, category=category or reason.split(' (')[0])
 
 
-def _list_dir(path: Path) -> Dict[str, Path]:
-    """stem -> path for the files of a folder (empty dict when it does not exist)."""
+def _list_dir(path: Path) -> Dict[str, str]:
+    """stem -> path of the files of a folder ({} when it does not exist).
+
+    Strings, not Path objects: a sequence has thousands of files and most are never opened.
+    """
     try:
         with os.scandir(path) as entries:
-            return {entry.name.split('.', 1)[0]: Path(entry.path) for entry in entries
+            return {entry.name.split('.', 1)[0]: entry.path for entry in entries
                     if entry.is_file()}
     except (FileNotFoundError, NotADirectoryError):
         return {}
@@ -451,8 +454,9 @@ class OradDataset:
         good = []
         for ts in stamps:
             key = f'{split}_{name}_{ts}'
-            if not _TS_RE.match(ts) or images[ts].suffix.lower() != '.png':
-                _skip(report, key, f'image: unexpected file name ({images[ts].name!r})')
+            if not _TS_RE.match(ts) or not images[ts].lower().endswith('.png'):
+                _skip(report, key, f'image: unexpected file name '
+                      f'({os.path.basename(images[ts])!r})')
             else:
                 good.append(ts)
         if not good:
@@ -465,8 +469,8 @@ class OradDataset:
         paths = _list_dir(folder / 'local_path')
         occupancy = {}
         for stem, path in _list_dir(folder / 'occupancy').items():
-            if path.suffix in _OCC_SUFFIXES:
-                occupancy[stem] = path
+            if path.endswith(_OCC_SUFFIXES):
+                occupancy[stem] = Path(path)
 
         future = past = reasons = None
         if target == 'poses':
@@ -494,7 +498,7 @@ class OradDataset:
                 waypoints = future[index]
                 frame_past = past[index][np.all(np.isfinite(past[index]), axis=1)]
             if ts in paths:
-                extra['local_path'] = paths[ts]
+                extra['local_path'] = Path(paths[ts])
             if target == 'local_path':
                 if ts not in paths:
                     _skip(report, key, 'local_path: missing')
@@ -537,7 +541,8 @@ class OradDataset:
                         continue
             report.keep()
             yield Frame(dataset=DATASET, split=split, sequence=name, timestamp=ts,
-                        image_path=images[ts], waypoints=np.asarray(waypoints, dtype=np.float64),
+                        image_path=Path(images[ts]),
+                        waypoints=np.asarray(waypoints, dtype=np.float64),
                         dt=float(dt), caption=caption, calib=calib,
                         occupancy_path=occupancy.get(ts), past=frame_past, target=target,
                         extra=extra)

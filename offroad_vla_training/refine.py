@@ -26,14 +26,16 @@ from __future__ import annotations
 import hashlib
 import math
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from offroad_vla_training.frames import Frame
 from offroad_vla_training.metrics import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
-                                          NON_TRAVERSABLE_LABELS, load_occupancy)
+                                          NON_TRAVERSABLE_LABELS, bev_nontraversable,
+                                          load_occupancy)
 
 TURNS = ('left', 'right', 'straight', 'still')
 SLOPES = ('up', 'down', 'flat')
@@ -202,16 +204,6 @@ class Obstacle:
     along: float
 
 
-def bev_labels(occupancy: np.ndarray, empty_label: int = EMPTY_LABEL
-               ) -> Tuple[np.ndarray, np.ndarray]:
-    """Per (x, y) column: the label of the lowest occupied voxel, and whether any is occupied."""
-    occ = np.asarray(occupancy)
-    occupied = occ != empty_label
-    lowest = occupied.argmax(axis=2)
-    label = np.take_along_axis(occ, lowest[..., None], axis=2)[..., 0]
-    return label, occupied.any(axis=2)
-
-
 def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig = RefineConfig(),
                         origin: Sequence[float] = GRID_ORIGIN,
                         resolution: float = GRID_RESOLUTION,
@@ -221,8 +213,9 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig =
     One entry per (label, side), the closest first. Cells beyond the end of the path are
     ignored (the path does not reach them).
     """
-    label, occupied = bev_labels(occupancy)
-    bad = occupied & np.isin(label, list(labels))
+    occupancy = np.asarray(occupancy)
+    # The mask from the metrics' fast lowest-voxel lookup; labels only for the bad columns.
+    bad = bev_nontraversable(occupancy, non_traversable_labels=labels)
     if not bad.any():
         return []
     p = _with_origin(waypoints)
@@ -237,16 +230,15 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig =
     lo = path.min(axis=0) - config.corridor - resolution
     hi = path.max(axis=0) + config.corridor + resolution
     keep = np.all((cells >= lo) & (cells <= hi), axis=1)
-    cells, cell_labels = cells[keep], label[ix[keep], iy[keep]]
-    if not len(cells):
+    if not keep.any():
         return []
-    delta = cells[:, None, :] - path[None, :, :]
-    dist2 = np.einsum('cpk,cpk->cp', delta, delta)
-    nearest = dist2.argmin(axis=1)
-    dist = np.sqrt(dist2[np.arange(len(cells)), nearest])
+    cells, ix, iy = cells[keep], ix[keep], iy[keep]
+    columns = occupancy[ix, iy, :]
+    cell_labels = columns[np.arange(len(ix)), (columns != EMPTY_LABEL).argmax(axis=1)]
+    dist, nearest = cKDTree(path).query(cells)
     tangent = np.gradient(path, axis=0) if len(path) > 1 else np.array([[0.0, 1.0]])
     t = tangent[nearest]
-    v = delta[np.arange(len(cells)), nearest]
+    v = cells - path[nearest]
     along_t = (t * v).sum(axis=1) / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)
     past_end = (nearest == len(path) - 1) & (along_t > resolution)
     cross = t[:, 0] * v[:, 1] - t[:, 1] * v[:, 0]  # > 0: left of the direction of travel
@@ -277,14 +269,25 @@ class MotionPool:
         self.config = config
         self._rows: List[Tuple[str, float, float, float, str, str]] = []
         self._frozen: Optional[dict] = None
+        # key -> (waypoint bytes, Motion): the second pass reuses the first pass's features.
+        self._motions: Dict[str, Tuple[bytes, Motion]] = {}
 
     def __len__(self) -> int:
         return len(self._rows)
 
-    def add(self, sequence: str, waypoints) -> Motion:
+    def add(self, sequence: str, waypoints, key: Optional[str] = None) -> Motion:
         motion = motion_features(waypoints, self.config)
         self.add_motion(sequence, motion)
+        if key is not None:
+            self._motions[key] = (np.asarray(waypoints, dtype=np.float64).tobytes(), motion)
         return motion
+
+    def motion(self, key: str, waypoints) -> Motion:
+        """The features of ``waypoints``, from the cache when ``key`` was added with them."""
+        cached = self._motions.get(key)
+        if cached is not None and cached[0] == np.asarray(waypoints, dtype=np.float64).tobytes():
+            return cached[1]
+        return motion_features(waypoints, self.config)
 
     def add_motion(self, sequence: str, motion: Motion) -> None:
         self._rows.append((sequence, motion.length, motion.turn_deg, abs(motion.grade),
@@ -296,7 +299,7 @@ class MotionPool:
                     ) -> 'MotionPool':
         pool = cls(config)
         for frame in frames:
-            pool.add(frame.sequence, frame.waypoints)
+            pool.add(frame.sequence, frame.waypoints, frame.key)
         return pool
 
     def _arrays(self) -> dict:
@@ -476,12 +479,16 @@ _SCENE = ('the vehicle drives on {surface}{light}', 'the scene is {surface}{ligh
           'the vehicle is on {surface}{light}')
 
 
+_SURFACE_RE = re.compile(r'\b(' + '|'.join(word for word, _ in _SURFACES) + ')')
+_SURFACE_PHRASE = dict(_SURFACES)
+_LIGHT_RES = tuple((re.compile(rf'\b(?:{word})'), phrase) for word, phrase in _LIGHT)
+
+
 def _scene_sentence(caption: str, key: str) -> Optional[str]:
     text = caption.lower()
-    found = [(m.start(), phrase) for word, phrase in _SURFACES
-             for m in [re.search(rf'\b{word}', text)] if m]
-    surface = min(found)[1] if found else None
-    light = next((phrase for word, phrase in _LIGHT if re.search(rf'\b(?:{word})', text)), None)
+    match = _SURFACE_RE.search(text)  # leftmost: captions name the road before the background
+    surface = _SURFACE_PHRASE[match.group(1)] if match else None
+    light = next((phrase for pattern, phrase in _LIGHT_RES if pattern.search(text)), None)
     if surface is None and light is None:
         return None
     surface = surface or 'an off-road track'
@@ -554,7 +561,6 @@ class Refinement:
     turn_percentile: Optional[float]
     slope_percentile: Optional[float]
     obstacles: Optional[List[Obstacle]] = None
-    facts: Dict[str, object] = field(default_factory=dict)
 
     def summary(self) -> Dict[str, object]:
         """Small JSON-able facts: direction, strengths, slope phases, obstacles."""
@@ -593,7 +599,8 @@ class OfflineRefiner:
     def describe_waypoints(self, waypoints, key: str, sequence: str = '', caption: str = '',
                            occupancy: Optional[np.ndarray] = None) -> Refinement:
         """Refine from raw ingredients (what :meth:`describe` does for a frame)."""
-        motion = motion_features(waypoints, self.config)
+        motion = (self.pool.motion(key, waypoints) if self.pool is not None
+                  else motion_features(waypoints, self.config))
         tp = self.pool.turn_percentile(motion, sequence) if self.pool is not None else None
         sp = self.pool.slope_percentile(motion, sequence) if self.pool is not None else None
         t_strength = (turn_strength(motion, tp, self.config)
@@ -613,8 +620,7 @@ class OfflineRefiner:
             tail.reverse()
         sentences.extend(tail)
         text = ' '.join(_sentence(s) for s in sentences)
-        return Refinement(text, motion, t_strength, s_strength, tp, sp, obstacles,
-                          facts=asdict(motion))
+        return Refinement(text, motion, t_strength, s_strength, tp, sp, obstacles)
 
     def describe(self, frame: Frame) -> Refinement:
         occupancy = None
