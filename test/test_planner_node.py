@@ -395,3 +395,39 @@ def test_launch_file_uses_the_installed_parameters_file(repo_root):
     overridable = next(n.value for n in tree.body if isinstance(n, ast.Assign)
                        and n.targets[0].id == 'OVERRIDABLE')
     assert {e.value for e in overridable.elts} <= set(PARAMETER_DEFAULTS)
+
+
+def test_min_period_limits_plan_starts_and_the_rest_is_dropped():
+    """In-process, no DDS peers: frames are handed to the camera callback directly."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from helpers.scripted_planner import ScriptedPlanner
+    from offroad_vla_planner.messages import rgb_to_image
+    from offroad_vla_planner.planner_node import PlannerNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = PlannerNode(planner=ScriptedPlanner(), context=context,
+                       parameter_overrides=[Parameter('min_period_s', value=0.2)])
+    try:
+        node.start()
+        msg = rgb_to_image(np.full((8, 8, 3), 40, np.uint8))
+        t0 = time.monotonic()
+        sent = 0
+        while time.monotonic() - t0 < 1.0:
+            sent += 1
+            node._on_image(msg, {'publication_sequence_number': sent})
+            time.sleep(0.01)
+        time.sleep(0.05)
+        values = node.diagnostic_values()
+        # Plan starts at t = 0, 0.2, ..., 1.0 at most; every other frame was dropped.
+        assert 4 <= values['frames_planned'] <= 6, values
+        assert values['frames_received'] == sent
+        assert values['frames_dropped_waiting'] >= sent - values['frames_planned'] - 1
+        assert values['frames_dropped_transport'] == 0
+        assert values['paths_published'] == values['frames_planned']
+        assert node.stop()
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
