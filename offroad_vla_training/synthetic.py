@@ -268,12 +268,14 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
             on_track_s.append(pos)
             need = lat - side * (b + 1.3)
             need = float(np.clip(need, -half_width - 0.4, half_width + 0.4))
-            ramp, hold = 7.0, a + 1.5
+            # Smootherstep ramps keep the swerve's curvature continuous (and gentle), so the
+            # 50 Hz odometry of the bags interpolates as well as the 10 Hz ORAD poses.
+            ramp, hold = 12.0, a + 1.5
             dist = np.abs(s - pos)
             w = np.clip((hold + ramp - dist) / ramp, 0.0, 1.0)
-            w = w * w * (3 - 2 * w)
+            w = w * w * w * (10.0 + w * (6.0 * w - 15.0))
             offset = offset * (1 - w) + need * w
-        pos += rng.uniform(18.0, 40.0)
+        pos += rng.uniform(28.0, 45.0)
 
     # Beside the track: rocks, puddles, a parked car, people, snow patches.
     pos = -s_back
