@@ -163,12 +163,13 @@ def _hash_noise(ix: np.ndarray, iy: np.ndarray, salt: int) -> np.ndarray:
 
 def _depth_samples(f: float, cam_height: float, z_min: float = 0.7,
                    z_max: float = 110.0) -> np.ndarray:
-    """Forward depths to sample: ~3 image rows apart on flat ground, at most 0.8 m apart."""
+    """Forward depths to sample: ~3 image rows apart on flat ground, at most 0.3 m apart up
+    to 40 m (so rocks a metre long get several samples) and 0.8 m beyond."""
     k = 3.0 / (f * cam_height)
     depths = [z_min]
     z = z_min
     while z < z_max:
-        z += min(max(k * z * z, 0.04), 0.8)
+        z += min(max(k * z * z, 0.04), 0.3 if z < 40.0 else 0.8)
         depths.append(z)
     return np.asarray(depths, dtype=np.float32)
 

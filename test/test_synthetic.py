@@ -256,6 +256,31 @@ def test_slope_changes_are_visible(synthetic_root):
     assert corr < -0.5, corr
 
 
+def test_obstacles_on_the_way_are_visible(synthetic_root):
+    seen = 0
+    for split in SPLITS:
+        for seq in sequences(synthetic_root, split):
+            stamps, T = parse_poses(seq / 'poses.txt')
+            world = json.loads((seq / 'synthetic_world.json').read_text())
+            for ob in (o for o in world['obstacles'] if o['on_track'] and o['kind'] == 'rock'):
+                for i in range(len(T)):
+                    inv = np.linalg.inv(T[i])
+                    p = inv[:3, :3] @ np.array(ob['centre']) + inv[:3, 3]
+                    if not 6.0 < p[1] < 14.0:
+                        continue
+                    cal = parse_calib(seq / 'calib' / f'{stamps[i]}.txt')
+                    K, RT = cal['cam_K'].reshape(3, 3), cal['cam_RT'].reshape(4, 4)
+                    c = RT[:3, :3] @ (p + [0, 0, 0.5 * ob['height']]) + RT[:3, 3]
+                    u, v = (K @ (c / c[2]))[:2].astype(int)
+                    mask = cv2.imread(str(seq / 'gt_image' / f'{stamps[i]}_fillcolor.png'), 0)
+                    img = cv2.imread(str(seq / 'image_data' / f'{stamps[i]}.png')).astype(float)
+                    track = img[mask > 0].mean(axis=0)
+                    assert mask[v, u] == 0                   # not drivable where the rock is
+                    assert np.abs(img[v, u] - track).max() > 20  # and it looks different
+                    seen += 1
+    assert seen >= 5
+
+
 def test_captions_are_generic(synthetic_root):
     agree = total = 0
     for split in SPLITS:
