@@ -148,7 +148,7 @@ def sensor_qos() -> QoSProfile:
 
 
 @dataclass
-class Frame:
+class CameraFrame:
     """A validated camera frame waiting for the planner."""
 
     rgb: np.ndarray
@@ -370,7 +370,7 @@ class PlannerNode(Node):
             self.get_logger().warning(f'skipping a message on {self._topic}: {exc}',
                                       throttle_duration_sec=LOG_THROTTLE_S)
             return
-        self._slot.put(Frame(rgb, msg.header.stamp, t0, time.monotonic() - t0))
+        self._slot.put(CameraFrame(rgb, msg.header.stamp, t0, time.monotonic() - t0))
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._camera_info = msg
@@ -395,7 +395,7 @@ class PlannerNode(Node):
                     return  # publishers may already be gone during shutdown
                 self._count_error(f'{type(exc).__name__} while publishing: {exc}')
 
-    def _plan_frame(self, frame: Frame) -> None:
+    def _plan_frame(self, frame: CameraFrame) -> None:
         with self._stats.lock:
             self._stats.planned += 1  # handed to the planner, whatever comes back
         t_plan = time.monotonic()
@@ -430,7 +430,7 @@ class PlannerNode(Node):
         if self._debug_pub is not None:
             self._publish_debug(frame, plan if problem is None else None)
 
-    def _publish_debug(self, frame: Frame, plan: Optional[Plan]) -> None:
+    def _publish_debug(self, frame: CameraFrame, plan: Optional[Plan]) -> None:
         rgb = frame.rgb
         info = self._camera_info
         if plan is not None and info is not None:

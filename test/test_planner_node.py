@@ -275,8 +275,11 @@ def test_fast_camera_slow_planner_plans_freshest_frame_with_flat_memory(procs, t
         time.sleep(0.5)
     assert cam.returncode == 0, procs.output('camera')
     frames = read_jsonl(sent)
-    time.sleep(2 * delay)  # the last plan in flight
-    _wait_for_counts(rec, 3, paths_published=len(_records(rec, 'path')))
+    t_camera_done = time.time()
+    # A diagnostics report taken after the last frame and the last plan in flight.
+    procs.wait_until(lambda: any(r['t'] > t_camera_done + 2 * delay + 0.1
+                                 for r in _records(rec, 'diagnostics')),
+                     5, 'diagnostics after the last frame')
     paths, texts = _records(rec, 'path'), _records(rec, 'reasoning')
     # All plans are valid, so Path i and String i come from the same plan.
     assert len(paths) == len(texts)
@@ -298,9 +301,9 @@ def test_fast_camera_slow_planner_plans_freshest_frame_with_flat_memory(procs, t
     waiting = int(final['frames_dropped_waiting'])
     transport = int(final['frames_dropped_transport'])
     assert waiting + transport == dropped[-1]
-    # Every frame the camera sent was planned or counted as dropped (a lost first frame
-    # cannot be seen as a gap).
-    assert len(frames) - 1 <= received + transport <= len(frames)
+    # Every frame the camera sent was planned or counted as dropped; only frames lost at the
+    # very start or end cannot show up as a gap in the sequence numbers.
+    assert len(frames) - 3 <= received + transport <= len(frames)
     assert received == planned + waiting + int(final['inputs_rejected'])
     assert received >= 0.7 * len(frames)
     assert planned == len(paths)
