@@ -21,7 +21,7 @@ _REASON_TASK = (
     'First describe, in one or two sentences, how the vehicle must drive here: turning '
     'direction and strength, obstacles to keep clear of, and whether the ground goes uphill, '
     'downhill or stays flat. Then write {marker} on its own line followed by the future '
-    'trajectory as {n} waypoints [x,y,z] at {dt:g} s intervals, {decimals} decimals, '
+    'trajectory as {n} waypoints [x,y,z] at {dt:g} s intervals, {decimals} {decimal_word}, '
     'separated by commas.'
 )
 _TRAJECTORY_ONLY_TASK = (
@@ -45,7 +45,8 @@ def user_prompt(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.5,
     template = _REASON_TASK if check_mode(mode) == 'reason' else _TRAJECTORY_ONLY_TASK
     if num_waypoints < 1:
         raise ValueError(f'num_waypoints must be >= 1, got {num_waypoints}')
-    return template.format(marker=TRAJECTORY_MARKER, n=num_waypoints, dt=dt, decimals=decimals)
+    return template.format(marker=TRAJECTORY_MARKER, n=num_waypoints, dt=dt, decimals=decimals,
+                           decimal_word='decimal' if decimals == 1 else 'decimals')
 
 
 def _text(text: str) -> dict:
