@@ -30,6 +30,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import NameValidationException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -229,6 +230,7 @@ class PlannerNode(Node):
 
     Raises:
         ValueError: a parameter given at start-up is invalid (the message names it).
+        rclpy.exceptions.NameValidationException: a topic parameter is not a valid name.
         PlannerLoadError: ``planner`` is None and the model cannot be loaded.
     """
 
@@ -251,6 +253,7 @@ class PlannerNode(Node):
         self._camera_xyz = list(params['camera_xyz'])
         self._camera_rpy = list(params['camera_rpy'])
 
+        self._loaded_model = planner is None
         self._planner = planner if planner is not None else self._load_planner(params)
 
         self._stats = _Stats()
@@ -485,7 +488,8 @@ class PlannerNode(Node):
             values[f'latency_{key}_ms'] = 1e3 * float(np.mean(column)) if column else math.nan
         values['last_rejection'], values['last_error'], values['last_invalid'] = last
         values['input_topic'] = self._topic
-        values['model'] = self._params['model']
+        values['planner'] = type(self._planner).__name__
+        values['model'] = self._params['model'] if self._loaded_model else ''
         return values
 
     def _publish_diagnostics(self) -> None:
@@ -522,7 +526,7 @@ def run(make_node: Callable[[], PlannerNode], args: Optional[Sequence[str]] = No
     try:
         try:
             node = make_node()
-        except (PlannerLoadError, ValueError) as exc:
+        except (PlannerLoadError, ValueError, NameValidationException) as exc:
             rclpy.logging.get_logger(NODE_NAME).fatal(str(exc))
             return 1
         executor = SingleThreadedExecutor()

@@ -323,8 +323,10 @@ def test_start_up_failures_exit_non_zero_with_one_message(procs, tmp_path):
     procs.start('model', [PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
                           '-p', f'model:={missing}'])
     procs.start('param', _node_cmd('num_waypoints:=0'))
+    procs.start('topic', _node_cmd('path_topic:=bad topic'))
     for name, expected in (('model', f"cannot load model '{missing}'"),
-                           ('param', 'invalid parameter: num_waypoints must be in 1..64, got 0')):
+                           ('param', 'invalid parameter: num_waypoints must be in 1..64, got 0'),
+                           ('topic', 'Invalid topic name')):
         code = procs.procs[name].wait(60)
         out = procs.output(name)
         assert code == 1, out
