@@ -149,7 +149,7 @@ def _byte_corpus() -> List[str]:
     return lines
 
 
-def _byte_tokenizer(merges: int = 0):
+def _byte_tokenizer(merges: int = 0, corpus: Optional[Sequence[str]] = None):
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
@@ -159,7 +159,7 @@ def _byte_tokenizer(merges: int = 0):
         core.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
         trainer = trainers.BpeTrainer(vocab_size=len(alphabet) + merges, initial_alphabet=alphabet,
                                       special_tokens=[], show_progress=False, min_frequency=2)
-        core.train_from_iterator(_byte_corpus(), trainer=trainer)
+        core.train_from_iterator(list(corpus or ()) + _byte_corpus(), trainer=trainer)
     else:
         vocab = {symbol: i for i, symbol in enumerate(alphabet)}
         core = Tokenizer(models.BPE(vocab=vocab, merges=[]))
@@ -222,7 +222,7 @@ def tiny_config(spec: TinyModelSpec, tokenizer):
 
 
 def build_tiny_model(out: Union[str, os.PathLike], seed: int = 0, tokenizer: str = 'qwen',
-                     **overrides) -> Path:
+                     corpus: Optional[Sequence[str]] = None, **overrides) -> Path:
     """Build a random tiny Qwen3-VL and ``save_pretrained`` model, processor and tokenizer.
 
     Args:
@@ -231,6 +231,8 @@ def build_tiny_model(out: Union[str, os.PathLike], seed: int = 0, tokenizer: str
             model behind.
         seed: torch seed for the random weights (same seed -> same weights).
         tokenizer: 'qwen' (real Qwen3 vocabulary) or 'byte' (small byte-level vocabulary).
+        corpus: byte tokenizer only: extra texts (e.g. the captions and descriptions a demo
+            trains on) its ``byte_merges`` BPE merges are learnt from, besides our prompts.
         **overrides: any :class:`TinyModelSpec` field, e.g. ``text_hidden_size=128``.
 
     Returns:
@@ -246,7 +248,8 @@ def build_tiny_model(out: Union[str, os.PathLike], seed: int = 0, tokenizer: str
     if tokenizer not in TOKENIZERS:
         raise ValueError(f'tokenizer must be one of {TOKENIZERS}, got {tokenizer!r}')
     spec = spec_with(overrides)
-    tok = _qwen_tokenizer() if tokenizer == 'qwen' else _byte_tokenizer(spec.byte_merges)
+    tok = (_qwen_tokenizer() if tokenizer == 'qwen'
+           else _byte_tokenizer(spec.byte_merges, corpus))
     config = tiny_config(spec, tok)
     torch.manual_seed(seed)
     model = Qwen3VLForConditionalGeneration(config).eval()
