@@ -213,18 +213,30 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig =
     One entry per (label, side), the closest first. Cells beyond the end of the path are
     ignored (the path does not reach them).
     """
-    occupancy = np.asarray(occupancy)
-    # The mask from the metrics' fast lowest-voxel lookup; labels only for the bad columns.
-    bad = bev_nontraversable(occupancy, non_traversable_labels=labels)
-    if not bad.any():
-        return []
     p = _with_origin(waypoints)
     s = _arc_length(p)
     if s[-1] < 1e-6:
         return []
     samples = np.arange(0.0, s[-1] + 1e-9, 0.25)
     path = np.stack([np.interp(samples, s, p[:, 0]), np.interp(samples, s, p[:, 1])], axis=1)
+    # Only the columns the corridor can reach are looked at (a memory-mapped grid is then read
+    # only there); the mask comes from the metrics' fast lowest-voxel lookup.
+    lo_ix = int(np.floor((path[:, 0].min() - config.corridor - origin[0]) / resolution)) - 1
+    hi_ix = int(np.ceil((path[:, 0].max() + config.corridor - origin[0]) / resolution)) + 1
+    lo_iy = int(np.floor((path[:, 1].min() - config.corridor - origin[1]) / resolution)) - 1
+    hi_iy = int(np.ceil((path[:, 1].max() + config.corridor - origin[1]) / resolution)) + 1
+    nx, ny = occupancy.shape[:2]
+    lo_ix, lo_iy = max(lo_ix, 0), max(lo_iy, 0)
+    hi_ix, hi_iy = min(hi_ix, nx), min(hi_iy, ny)
+    if lo_ix >= hi_ix or lo_iy >= hi_iy:
+        return []
+    crop = np.ascontiguousarray(occupancy[lo_ix:hi_ix, lo_iy:hi_iy])
+    bad = bev_nontraversable(crop, non_traversable_labels=labels)
+    if not bad.any():
+        return []
     ix, iy = np.nonzero(bad)
+    ix, iy = ix + lo_ix, iy + lo_iy
+    occupancy = crop
     cells = np.stack([origin[0] + (ix + 0.5) * resolution, origin[1] + (iy + 0.5) * resolution],
                      axis=1)
     lo = path.min(axis=0) - config.corridor - resolution
@@ -233,7 +245,7 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig =
     if not keep.any():
         return []
     cells, ix, iy = cells[keep], ix[keep], iy[keep]
-    columns = occupancy[ix, iy, :]
+    columns = occupancy[ix - lo_ix, iy - lo_iy, :]
     cell_labels = columns[np.arange(len(ix)), (columns != EMPTY_LABEL).argmax(axis=1)]
     dist, nearest = cKDTree(path).query(cells)
     tangent = np.gradient(path, axis=0) if len(path) > 1 else np.array([[0.0, 1.0]])
@@ -572,6 +584,28 @@ class Refinement:
         return out
 
 
+_NPY_HEADER = re.compile(r"\{'descr': '\|u1', 'fortran_order': False, "
+                         r"'shape': \((\d+), (\d+), (\d+)\), \}")
+
+
+def _open_occupancy(path) -> np.ndarray:
+    """A dense grid. The common case, a C-order uint8 3-D ``.npy``, is read with one read and
+    a regular expression on its header (``np.load`` spends more time parsing the header than
+    reading 160 kB); everything else goes through ``metrics.load_occupancy``.
+    """
+    if str(path).endswith('.npy'):
+        with open(path, 'rb') as handle:
+            data = handle.read()
+        if data[:6] == b'\x93NUMPY' and data[6] == 1:
+            size = int.from_bytes(data[8:10], 'little')
+            match = _NPY_HEADER.match(data[10:10 + size].decode('latin1'))
+            if match:
+                shape = tuple(int(v) for v in match.groups())
+                if 10 + size + int(np.prod(shape)) == len(data):
+                    return np.frombuffer(data, dtype=np.uint8, offset=10 + size).reshape(shape)
+    return load_occupancy(path)
+
+
 class OfflineRefiner:
     """The default refiner: deterministic, no network, no model.
 
@@ -626,7 +660,7 @@ class OfflineRefiner:
         occupancy = None
         if self.use_occupancy and frame.occupancy_path is not None:
             try:
-                occupancy = load_occupancy(frame.occupancy_path)
+                occupancy = _open_occupancy(frame.occupancy_path)
             except (OSError, ValueError):
                 self.occupancy_errors += 1  # no obstacle sentence rather than a lost frame
         return self.describe_waypoints(frame.waypoints, frame.key, frame.sequence,

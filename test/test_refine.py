@@ -301,3 +301,29 @@ def test_refine_settings_validation(tmp_path):
         make_refiner(settings, backend='llm', env={})
     shipped = load_settings(Path(__file__).parents[1] / 'config' / 'refine.yaml', env={})
     assert shipped.backend == 'offline' and shipped.offline == RefineConfig()
+
+
+def test_occupancy_formats_reach_the_obstacle_sentence(tmp_path):
+    from offroad_vla_training.frames import Frame
+
+    p = _arc(0.0, length=20.0, n=8)
+    grid = np.full((100, 100, 16), 255, dtype=np.uint8)
+    grid[:, :, 5] = 0
+    ix, iy = int((-2.0 + 25.0) / 0.5), int((12.0 - 5.7) / 0.5)
+    grid[ix, iy, 5:7] = 7
+    sparse = np.argwhere(grid != 255)
+    sparse = np.column_stack([sparse, grid[tuple(sparse.T)]])
+    paths = {'dense.npy': grid, 'sparse.npy': sparse}
+    for name, array in paths.items():
+        np.save(tmp_path / name, array)
+    np.savez(tmp_path / 'dense.npz', occupancy=grid)
+    (tmp_path / 'broken.npy').write_bytes(b'\x93NUMPY garbage')
+    refiner = OfflineRefiner()
+    texts = {}
+    for name in ('dense.npy', 'sparse.npy', 'dense.npz', 'broken.npy'):
+        frame = Frame('orad3d', 'training', 's', '1623731220000', tmp_path / 'x.png', p,
+                      occupancy_path=tmp_path / name)
+        texts[name] = refiner.refine(frame)
+    assert texts['dense.npy'] == texts['sparse.npy'] == texts['dense.npz']
+    assert 'rock' in texts['dense.npy'] and 'left' in texts['dense.npy']
+    assert 'rock' not in texts['broken.npy'] and refiner.occupancy_errors == 1
