@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import os
 import struct
-import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
@@ -56,10 +57,14 @@ DEFAULT_MAX_GAP = 0.3
 WORLD_FRAMES = ('odom', 'map', 'world')
 # Images held back waiting for future poses before they are decided with what is known.
 MAX_PENDING_IMAGES = 2000
+# Images whose future is known are turned into frames this many at a time.
+DECIDE_BATCH = 16
 # Camera mount used when no transform base_link -> camera is in the bag (assumed, configurable;
 # the planner node's default camera_xyz).
 DEFAULT_CAMERA_XYZ = (0.0, 0.0, 1.5)
-PNG_COMPRESSION = 1  # fast; PNG stays lossless at any level
+# Fast lossless PNG: zlib level 1, Huffman-only after the 'up' filter is ~4x faster than plain
+# level 1 for a few % more bytes (measured on 640x360 camera-like frames).
+FAST_PNG = 'fast'
 
 _MODEL_TO_ROS = np.array([[0.0, 1.0, 0.0, 0.0],
                           [-1.0, 0.0, 0.0, 0.0],
@@ -360,77 +365,171 @@ class PoseTrack:
     """A growing time series of poses (ns stamps, positions, xyzw quaternions).
 
     Stamps must increase strictly; an older or equal stamp is dropped and counted in
-    ``out_of_order`` (a pose stream running backwards cannot be interpolated).
+    ``out_of_order`` (a pose stream running backwards cannot be interpolated). Appends are
+    buffered as Python tuples and moved into growing numpy arrays when sampled (appending
+    comes at 50-100 Hz, sampling in batches of frames).
     """
 
     def __init__(self, capacity: int = 1024):
         self._t = np.zeros(capacity, dtype=np.int64)
-        self._p = np.zeros((capacity, 3))
-        self._q = np.zeros((capacity, 4))
-        self.n = 0
+        self._pq = np.zeros((capacity, 7))  # x, y, z, qx, qy, qz, qw
+        self._stored = 0
+        self._rows: List[Tuple[float, ...]] = []
+        self._stamps: List[int] = []
+        self._last: Optional[int] = None
+        self._gaps: Dict[int, Tuple[int, List[int]]] = {}  # max_gap -> (checked up to, idx)
         self.out_of_order = 0
         self.invalid = 0
 
     def append(self, stamp_ns: int, position, quat_xyzw) -> bool:
-        p = np.asarray(position, dtype=np.float64)
-        q = np.asarray(quat_xyzw, dtype=np.float64)
-        norm = float(np.linalg.norm(q))
-        if not (np.all(np.isfinite(p)) and np.isfinite(norm) and norm > 1e-9):
+        px, py, pz = position
+        qx, qy, qz, qw = quat_xyzw
+        px, py, pz, qx, qy, qz, qw = (float(px), float(py), float(pz), float(qx), float(qy),
+                                      float(qz), float(qw))
+        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if not (math.isfinite(px + py + pz) and math.isfinite(norm) and norm > 1e-9):
             self.invalid += 1
             return False
-        if self.n and stamp_ns <= self._t[self.n - 1]:
+        stamp_ns = int(stamp_ns)
+        if self._last is not None and stamp_ns <= self._last:
             self.out_of_order += 1
             return False
-        if self.n == len(self._t):
-            grow = len(self._t)
-            self._t = np.concatenate([self._t, np.zeros(grow, dtype=np.int64)])
-            self._p = np.concatenate([self._p, np.zeros((grow, 3))])
-            self._q = np.concatenate([self._q, np.zeros((grow, 4))])
-        self._t[self.n] = stamp_ns
-        self._p[self.n] = p
-        self._q[self.n] = q / norm
-        self.n += 1
+        self._last = stamp_ns
+        self._stamps.append(stamp_ns)
+        self._rows.append((px, py, pz, qx / norm, qy / norm, qz / norm, qw / norm))
         return True
 
     @property
+    def n(self) -> int:
+        return self._stored + len(self._stamps)
+
+    @property
     def latest(self) -> Optional[int]:
-        return int(self._t[self.n - 1]) if self.n else None
+        return self._last
+
+    def _flush(self) -> None:
+        if not self._stamps:
+            return
+        need = self._stored + len(self._stamps)
+        if need > len(self._t):
+            size = max(need, 2 * len(self._t))
+            t, pq = np.zeros(size, dtype=np.int64), np.zeros((size, 7))
+            t[:self._stored], pq[:self._stored] = self._t[:self._stored], self._pq[:self._stored]
+            self._t, self._pq = t, pq
+        self._t[self._stored:need] = self._stamps
+        self._pq[self._stored:need] = self._rows
+        self._stored = need
+        self._stamps, self._rows = [], []
 
     @property
     def stamps(self) -> np.ndarray:
-        return self._t[:self.n]
+        self._flush()
+        return self._t[:self._stored]
 
-    def sample(self, times_ns, max_gap_ns: int) -> Tuple[np.ndarray, Rotation]:
-        """Positions (K, 3) and rotations at ``times_ns`` (sorted), or raise NoCoverage."""
-        times = np.asarray(times_ns, dtype=np.int64)
-        t = self._t[:self.n]
-        if self.n < 2:
-            raise NoCoverage('no pose', f'{self.n} poses in the stream so far')
-        if times[0] < t[0]:
-            raise NoCoverage('no pose at image time',
-                             f'image at {times[0] / 1e9:.3f} s precedes the first pose '
-                             f'at {t[0] / 1e9:.3f} s')
-        if times[-1] > t[-1]:
-            raise NoCoverage('not enough future',
-                             f'needs poses until {times[-1] / 1e9:.3f} s, stream ends at '
-                             f'{t[-1] / 1e9:.3f} s')
-        first = int(np.searchsorted(t, times[0], side='right')) - 1
-        last = int(np.searchsorted(t, times[-1], side='left'))
-        if last > first:
-            gaps = np.diff(t[first:last + 1])
-            worst = int(gaps.max())
-            if worst > max_gap_ns:
-                at = t[first + int(gaps.argmax())]
-                raise NoCoverage('pose gap', f'{worst / 1e9:.3f} s without a pose after '
-                                 f'{at / 1e9:.3f} s (max_gap {max_gap_ns / 1e9:g} s)')
-        return interpolate_poses(t, self._p[:self.n], self._q[:self.n], times)
+    def _bad_gaps(self, max_gap_ns: int) -> np.ndarray:
+        """Indices i with stamps[i + 1] - stamps[i] > max_gap_ns (kept up to date)."""
+        upto, found = self._gaps.get(max_gap_ns, (0, []))
+        t = self._t[:self._stored]
+        if len(t) - 1 > upto:
+            found = found + (upto + np.flatnonzero(np.diff(t[upto:]) > max_gap_ns)).tolist()
+            upto = len(t) - 1
+            self._gaps[max_gap_ns] = (upto, found)
+        return np.asarray(found, dtype=np.int64)
+
+    def sample_batch(self, times_ns, max_gap_ns: int):
+        """Sample F windows of K sorted times at once.
+
+        Returns positions (F, K, 3), quaternions (F, K, 4) and, per window, None or the
+        ``NoCoverage`` saying why it cannot be sampled (its rows are then meaningless).
+        """
+        self._flush()
+        times = np.atleast_2d(np.asarray(times_ns, dtype=np.int64))
+        f, k = times.shape
+        t = self._t[:self._stored]
+        problems: List[Optional[NoCoverage]] = [None] * f
+        if len(t) < 2:
+            problem = NoCoverage('no pose', f'{len(t)} poses in the stream so far')
+            return np.zeros((f, k, 3)), np.tile([0.0, 0, 0, 1], (f, k, 1)), [problem] * f
+        first = np.searchsorted(t, times[:, 0], side='right') - 1
+        last = np.searchsorted(t, times[:, -1], side='left')
+        bad = self._bad_gaps(max_gap_ns)
+        gap_hit = np.searchsorted(bad, first, 'left') < np.searchsorted(bad, last, 'left')
+        for i in np.flatnonzero((times[:, 0] < t[0]) | (times[:, -1] > t[-1]) | gap_hit):
+            if times[i, 0] < t[0]:
+                problems[i] = NoCoverage('no pose at image time',
+                                         f'image at {times[i, 0] / 1e9:.3f} s precedes the '
+                                         f'first pose at {t[0] / 1e9:.3f} s')
+            elif times[i, -1] > t[-1]:
+                problems[i] = NoCoverage('not enough future',
+                                         f'needs poses until {times[i, -1] / 1e9:.3f} s, '
+                                         f'stream ends at {t[-1] / 1e9:.3f} s')
+            else:
+                gaps = np.diff(t[first[i]:last[i] + 1])
+                at = t[first[i] + int(gaps.argmax())]
+                problems[i] = NoCoverage('pose gap', f'{gaps.max() / 1e9:.3f} s without a '
+                                         f'pose after {at / 1e9:.3f} s (max_gap '
+                                         f'{max_gap_ns / 1e9:g} s)')
+        flat = np.clip(times.reshape(-1), t[0], t[-1])
+        p, q = interpolate_poses(t, self._pq[:self._stored, :3], self._pq[:self._stored, 3:],
+                                 flat)
+        return p.reshape(f, k, 3), q.reshape(f, k, 4), problems
+
+    def sample(self, times_ns, max_gap_ns: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Positions (K, 3) and xyzw quaternions (K, 4) at ``times_ns`` (sorted), or raise
+        NoCoverage."""
+        p, q, problems = self.sample_batch([times_ns], max_gap_ns)
+        if problems[0] is not None:
+            raise problems[0]
+        return p[0], q[0]
 
 
-def interpolate_poses(stamps, positions, quats_xyzw, times) -> Tuple[np.ndarray, Rotation]:
+def quat_multiply(a, b) -> np.ndarray:
+    """Hamilton product of (..., 4) xyzw quaternions (rotation a after b)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def quat_conjugate(q) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
+
+
+def quat_rotate(q, v) -> np.ndarray:
+    """Rotate (..., 3) vectors by unit (..., 4) xyzw quaternions."""
+    q, v = np.asarray(q, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def slerp(qa, qb, frac) -> np.ndarray:
+    """Spherical linear interpolation of unit xyzw quaternions, row by row (shortest arc)."""
+    qa, qb = np.asarray(qa, dtype=np.float64), np.asarray(qb, dtype=np.float64)
+    frac = np.asarray(frac, dtype=np.float64)[..., None]
+    dot = np.sum(qa * qb, axis=-1, keepdims=True)
+    qb = np.where(dot < 0, -qb, qb)
+    dot = np.clip(np.abs(dot), 0.0, 1.0)
+    theta = np.arccos(dot)
+    sin = np.sin(theta)
+    small = sin < 1e-9
+    safe = np.where(small, 1.0, sin)
+    wa = np.where(small, 1.0 - frac, np.sin((1.0 - frac) * theta) / safe)
+    wb = np.where(small, frac, np.sin(frac * theta) / safe)
+    q = wa * qa + wb * qb
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def interpolate_poses(stamps, positions, quats_xyzw, times) -> Tuple[np.ndarray, np.ndarray]:
     """Interpolate poses at ``times`` inside ``[stamps[0], stamps[-1]]``.
 
-    Position: linear between the bracketing poses; rotation: slerp (constant angular rate on the
-    shortest arc). ``stamps`` strictly increasing, at least two. Pure numpy/scipy.
+    Position: linear between the bracketing poses; rotation: slerp (constant angular rate on
+    the shortest arc). ``stamps`` strictly increasing, at least two. Returns positions (K, 3)
+    and unit xyzw quaternions (K, 4). Pure numpy.
     """
     stamps = np.asarray(stamps, dtype=np.int64)
     times = np.asarray(times, dtype=np.int64)
@@ -440,16 +539,14 @@ def interpolate_poses(stamps, positions, quats_xyzw, times) -> Tuple[np.ndarray,
     pos = np.asarray(positions)
     p = pos[idx] + frac[:, None] * (pos[idx + 1] - pos[idx])
     quats = np.asarray(quats_xyzw)
-    rot_a = Rotation.from_quat(quats[idx])
-    rot_b = Rotation.from_quat(quats[idx + 1])
-    delta = (rot_a.inv() * rot_b).as_rotvec()
-    return p, rot_a * Rotation.from_rotvec(delta * frac[:, None])
+    return p, slerp(quats[idx], quats[idx + 1], frac)
 
 
-def relative_waypoints(positions, rotations: Rotation) -> np.ndarray:
+def relative_waypoints(positions, quats_xyzw) -> np.ndarray:
     """Future positions (rows 1..) in the body frame of the first pose, REP-103 axes."""
     p = np.asarray(positions, dtype=np.float64)
-    return rotations[0].inv().apply(p[1:] - p[0])
+    q0 = np.asarray(quats_xyzw, dtype=np.float64)[0]
+    return quat_rotate(np.broadcast_to(quat_conjugate(q0), (len(p) - 1, 4)), p[1:] - p[0])
 
 
 class _Static:
@@ -508,22 +605,35 @@ class TfBuffer:
             return None
         return min(stamps) if stamps else np.iinfo(np.int64).max
 
-    def sample(self, chain, times_ns, max_gap_ns: int) -> Tuple[np.ndarray, Rotation]:
-        times = np.asarray(times_ns, dtype=np.int64)
-        p = np.zeros((len(times), 3))
-        rot = Rotation.identity(len(times))
+    def sample_batch(self, chain, times_ns, max_gap_ns: int):
+        """Compose the chain's transforms over F windows of K times: positions (F, K, 3),
+        quaternions (F, K, 4), per-window problems (see ``PoseTrack.sample_batch``)."""
+        times = np.atleast_2d(np.asarray(times_ns, dtype=np.int64))
+        f, k = times.shape
+        p = np.zeros((f, k, 3))
+        q = np.tile([0.0, 0.0, 0.0, 1.0], (f, k, 1))
+        problems: List[Optional[NoCoverage]] = [None] * f
         for frame, forward in chain:
             if frame in self.static:
-                ep = np.tile(self.static[frame].p, (len(times), 1))
-                er = Rotation.from_quat(np.tile(self.static[frame].q, (len(times), 1)))
+                ep = np.broadcast_to(self.static[frame].p, (f, k, 3))
+                eq = np.broadcast_to(self.static[frame].q / np.linalg.norm(self.static[frame].q),
+                                     (f, k, 4))
             else:
-                ep, er = self.dynamic[frame].sample(times, max_gap_ns)
+                ep, eq, edge_problems = self.dynamic[frame].sample_batch(times, max_gap_ns)
+                problems = [a or b for a, b in zip(problems, edge_problems)]
             if not forward:
-                er = er.inv()
-                ep = -er.apply(ep)
-            p = p + rot.apply(ep)
-            rot = rot * er
-        return p, rot
+                eq = quat_conjugate(eq)
+                ep = -quat_rotate(eq, ep)
+            p = p + quat_rotate(q, ep)
+            q = quat_multiply(q, eq)
+        return p, q, problems
+
+    def sample(self, chain, times_ns, max_gap_ns: int) -> Tuple[np.ndarray, np.ndarray]:
+        """One window: positions (K, 3) and quaternions (K, 4), or raise NoCoverage."""
+        p, q, problems = self.sample_batch(chain, [times_ns], max_gap_ns)
+        if problems[0] is not None:
+            raise problems[0]
+        return p[0], q[0]
 
     def world_frame(self, base: str, preferred: Optional[str] = None) -> Optional[str]:
         ups = self._ancestors(base)
@@ -550,6 +660,70 @@ def header_stamp_ns(data: bytes) -> Optional[int]:
     order = '<' if data[1] & 1 else '>'
     sec, nsec = struct.unpack_from(order + 'iI', data, 4)
     return sec * 1_000_000_000 + nsec
+
+
+def _skip_string(data, pos: int, order: str) -> int:
+    """Offset after a CDR string starting at ``pos`` (uint32 length with the NUL, then bytes)."""
+    pos += (-(pos - 4)) % 4
+    (length,) = struct.unpack_from(order + 'I', data, pos)
+    return pos + 4 + length
+
+
+def pose_from_cdr(data, msgtype: str) -> Optional[Tuple[int, Tuple, Tuple]]:
+    """(stamp ns, position, xyzw quaternion) read straight from the CDR bytes of an Odometry,
+    PoseStamped or PoseWithCovarianceStamped message, or None when the layout does not fit.
+
+    Deserializing a whole Odometry (covariances, twist) costs ~10x more; odometry comes at
+    50-100 Hz, so this is the conversion's hot path. Alignment is relative to the byte after
+    the 4-byte encapsulation header, as CDR defines it.
+    """
+    try:
+        order = '<' if data[1] & 1 else '>'
+        sec, nsec = struct.unpack_from(order + 'iI', data, 4)
+        pos = _skip_string(data, 12, order)          # header.frame_id
+        if msgtype == ODOMETRY_TYPE:
+            pos = _skip_string(data, pos, order)     # child_frame_id
+        pos += (-(pos - 4)) % 8
+        values = struct.unpack_from(order + '7d', data, pos)
+    except (struct.error, IndexError, TypeError):
+        return None
+    return sec * 1_000_000_000 + nsec, values[:3], values[3:]
+
+
+def camera_info_from_cdr(data) -> Optional[Tuple[str, np.ndarray]]:
+    """(header.frame_id, K 3x3) straight from a CameraInfo's CDR bytes, or None."""
+    try:
+        order = '<' if data[1] & 1 else '>'
+        (length,) = struct.unpack_from(order + 'I', data, 12)
+        frame_id = bytes(data[16:16 + length]).rstrip(b'\0').decode()
+        pos = 16 + length
+        pos += (-(pos - 4)) % 4
+        pos += 8                                      # height, width
+        pos = _skip_string(data, pos, order)          # distortion_model
+        pos += (-(pos - 4)) % 4
+        (n_d,) = struct.unpack_from(order + 'I', data, pos)
+        pos += 4
+        pos += (-(pos - 4)) % 8
+        pos += 8 * n_d                                # d
+        k = struct.unpack_from(order + '9d', data, pos)
+    except (struct.error, IndexError, TypeError, UnicodeDecodeError):
+        return None
+    return frame_id, np.asarray(k, dtype=np.float64).reshape(3, 3)
+
+
+def compressed_payload(data) -> Optional[bytes]:
+    """The image bytes of a CompressedImage straight from its CDR (None if it does not fit)."""
+    try:
+        order = '<' if data[1] & 1 else '>'
+        pos = _skip_string(data, 12, order)          # header.frame_id
+        pos = _skip_string(data, pos, order)         # format
+        pos += (-(pos - 4)) % 4
+        (length,) = struct.unpack_from(order + 'I', data, pos)
+    except (struct.error, IndexError, TypeError):
+        return None
+    if pos + 4 + length > len(data):
+        return None
+    return bytes(data[pos + 4:pos + 4 + length])
 
 
 def _stamp(msg_header, log_ns: int) -> int:
@@ -629,19 +803,75 @@ def compressed_kind(data: bytes) -> Optional[str]:
 
 
 def _write_atomic(path: Path, payload: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix='.' + path.name, suffix='.tmp')
+    """Write via a temp file in the same folder and a rename (readers never see half a file).
+    """
+    target = os.fspath(path)
+    folder, name = os.path.split(target)
+    tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
     try:
-        with os.fdopen(fd, 'wb') as out:
+        with open(tmp, 'wb') as out:
             out.write(payload)
-        os.replace(tmp, path)
+    except FileNotFoundError:
+        os.makedirs(folder, exist_ok=True)
+        with open(tmp, 'wb') as out:
+            out.write(payload)
+    try:
+        os.replace(tmp, target)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
 
 
-def extract_image(msg, msgtype: str, out_stem: Path) -> Path:
+def _png_params(png_level) -> List[int]:
+    import cv2
+
+    if png_level == FAST_PNG:
+        return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
+                cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    if not isinstance(png_level, int) or not 0 <= png_level <= 9:
+        raise ValueError(f"png_level must be 'fast' or a zlib level 0..9, got {png_level!r}")
+    if png_level == 0:  # stored: row filters would only cost time
+        return [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER,
+                cv2.IMWRITE_PNG_FILTER_NONE]
+    return [cv2.IMWRITE_PNG_COMPRESSION, png_level]
+
+
+def write_png(rgb: np.ndarray, path: Path, png_level=FAST_PNG) -> Path:
+    """Encode an RGB array as PNG (lossless) and write it atomically."""
+    return _write_bgr_png(np.ascontiguousarray(rgb[..., ::-1]), path, png_level)
+
+
+def _write_bgr_png(bgr: np.ndarray, path: Path, png_level) -> Path:
+    import cv2
+
+    ok, buf = cv2.imencode('.png', bgr, _png_params(png_level))
+    if not ok:
+        raise ValueError(f'PNG encoding failed for a {bgr.shape} image')
+    _write_atomic(path, buf)
+    return path
+
+
+def image_to_bgr(msg) -> np.ndarray:
+    """``sensor_msgs/Image`` -> contiguous (H, W, 3) uint8 BGR with the fewest copies (what
+    OpenCV encodes); other encodings go through ``image_to_rgb``."""
+    import cv2
+
+    enc = str(msg.encoding).lower()
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if enc in ('rgb8', 'bgr8', '8uc3'):
+        data = msg.data
+        if not isinstance(data, np.ndarray):
+            data = np.frombuffer(data, np.uint8)
+        if h > 0 and w > 0 and step >= 3 * w and data.size >= h * step:
+            px = data[:h * step].reshape(h, step)[:, :3 * w].reshape(h, w, 3)
+            if enc == 'bgr8':
+                return np.ascontiguousarray(px)
+            return cv2.cvtColor(np.ascontiguousarray(px), cv2.COLOR_RGB2BGR)
+    return np.ascontiguousarray(image_to_rgb(msg)[..., ::-1])
+
+
+def extract_image(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG) -> Path:
     """Write an image message to ``out_stem`` + ``.png``/``.jpg`` once; return the file.
 
     CompressedImage bytes (JPEG or PNG) are written as they are (no decode, no re-encode); raw
@@ -650,29 +880,41 @@ def extract_image(msg, msgtype: str, out_stem: Path) -> Path:
     Raises:
         ValueError: for an unsupported encoding or compressed format.
     """
+    job = image_job(msg, msgtype, out_stem, png_level)
+    return job() if callable(job) else job
+
+
+def image_job(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG,
+              payload: Optional[bytes] = None):
+    """The file for an image message: a Path when nothing (more) is to be done, else a
+    callable that converts, encodes and writes it and returns the Path (safe to run in a
+    worker thread: OpenCV releases the GIL while encoding).
+
+    Raises:
+        ValueError: for an unsupported compressed format (raw encodings fail in the job).
+    """
     if msgtype.endswith('CompressedImage'):
-        data = msg.data
-        payload = data.tobytes() if isinstance(data, np.ndarray) else bytes(data)
+        if payload is None:
+            data = msg.data
+            payload = data.tobytes() if isinstance(data, np.ndarray) else bytes(data)
         ext = compressed_kind(payload)
         if ext is None:
-            raise ValueError(f'unsupported compressed image format {str(msg.format)!r} '
+            fmt = getattr(msg, 'format', '?') if msg is not None else '?'
+            raise ValueError(f'unsupported compressed image format {str(fmt)!r} '
                              '(neither JPEG nor PNG bytes)')
         path = out_stem.with_suffix(ext)
-        if not (path.exists() and path.stat().st_size == len(payload)):
+        try:
+            same = path.stat().st_size == len(payload)
+        except OSError:
+            same = False
+        if not same:
             _write_atomic(path, payload)
         return path
-    import cv2
-
     path = out_stem.with_suffix('.png')
     if path.exists():
         return path
-    rgb = image_to_rgb(msg)
-    ok, buf = cv2.imencode('.png', np.ascontiguousarray(rgb[..., ::-1]),
-                           [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
-    if not ok:
-        raise ValueError(f'PNG encoding failed for a {rgb.shape} image')
-    _write_atomic(path, buf.tobytes())
-    return path
+    _png_params(png_level)  # a bad level fails here, not in a worker
+    return lambda: _write_bgr_png(image_to_bgr(msg), path, png_level)
 
 
 def default_camera_pose(camera_xyz: Sequence[float] = DEFAULT_CAMERA_XYZ,
@@ -801,7 +1043,8 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
                     base_frame: str = 'base_link', world_frame: Optional[str] = None,
                     camera_xyz: Sequence[float] = DEFAULT_CAMERA_XYZ,
                     camera_rpy: Sequence[float] = (0.0, 0.0, 0.0), strict: bool = True,
-                    progress: bool = False, info: Optional[dict] = None) -> Iterator[Frame]:
+                    progress: bool = False, info: Optional[dict] = None,
+                    png_level=FAST_PNG, workers: Optional[int] = None) -> Iterator[Frame]:
     """Yield one ``Frame`` per usable camera image of a bag, in stamp order.
 
     Args:
@@ -823,6 +1066,9 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
             corrupt; else log it and count it in ``report`` under ``bag read error``.
         progress: show a tqdm bar over messages.
         info: filled with what was read (topics, counts, error) for reports.
+        png_level: PNG settings for raw images: ``'fast'`` (default) or a zlib level 0..9.
+        workers: threads encoding PNGs while the bag is read (default: up to 4 by CPU
+            count; 0 encodes in the calling thread). A frame is yielded once its file exists.
 
     Raises:
         ValueError: bad arguments or topics (named, with what the bag offers).
@@ -841,14 +1087,15 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
     try:
         yield from _convert(source, Path(image_dir), image_topic, pose_topic, num_waypoints, dt,
                             report, max_gap, split, sequence, base_frame, world_frame,
-                            (camera_xyz, camera_rpy), strict, progress, info)
+                            (camera_xyz, camera_rpy), strict, progress, info,
+                            (png_level, workers))
     finally:
         source.close()
 
 
 def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_waypoints, dt,
              report: SkipReport, max_gap, split, sequence, base_frame, world_frame,
-             camera_mount, strict, progress, info) -> Iterator[Frame]:
+             camera_mount, strict, progress, info, encoding) -> Iterator[Frame]:
     path = source.path
     image_topic, pose_topic = select_topics(source.topics, path, image_topic, pose_topic)
     image_type = source.topics[image_topic]
@@ -895,14 +1142,15 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
             info['world_frame'] = world
         return chain_cache['chain']
 
-    def sample(times):
+    def sample_batch(times):
         if not use_tf:
-            return track.sample(times, max_gap_ns)
+            return track.sample_batch(times, max_gap_ns)
         chain = vehicle_chain()
         if chain is None:
-            raise NoCoverage('no pose', f'no /tf chain from {world_frame or "odom/map"} to '
-                             f'{base_frame}')
-        return tf.sample(chain, times, max_gap_ns)
+            problem = NoCoverage('no pose', f'no /tf chain from {world_frame or "odom/map"} '
+                                 f'to {base_frame}')
+            return None, None, [problem] * len(times)
+        return tf.sample_batch(chain, times, max_gap_ns)
 
     def calibration(stamp_ns: int) -> Optional[Calibration]:
         if camera.K is None:
@@ -914,7 +1162,7 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         if chain and all(f in tf.static for f, _ in chain):
             p, r = tf.sample(chain, [stamp_ns], max_gap_ns)
             pose = np.eye(4)
-            pose[:3, :3] = r[0].as_matrix()
+            pose[:3, :3] = Rotation.from_quat(r[0]).as_matrix()
             pose[:3, 3] = p[0]
             camera.source = 'tf'
         if pose is None:
@@ -925,26 +1173,63 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         info['camera_pose_source'] = camera.source
         return camera.calib
 
-    def decide(item: _Pending) -> Optional[Frame]:
-        key = f'{split}_{sequence}_{item.timestamp}'
-        try:
-            positions, rotations = sample(item.stamp_ns + offsets)
-        except NoCoverage as exc:
-            report.skip(key, str(exc), exc.category)
-            return None
-        waypoints = ros_to_model(relative_waypoints(positions, rotations))
-        try:
-            msg = source.decode(item.raw)
-            image_path = extract_image(msg, image_type, out_dir / item.timestamp)
-        except Exception as exc:  # one bad image never stops the conversion
-            report.skip(key, f'bad image: {type(exc).__name__}: {exc}', 'bad image')
-            return None
-        report.keep()
-        return Frame(dataset='bag', split=split, sequence=sequence, timestamp=item.timestamp,
-                     image_path=image_path, waypoints=waypoints, dt=dt,
-                     calib=calibration(item.stamp_ns), target='poses',
-                     extra={'stamp_ns': item.stamp_ns, 'bag': str(path),
-                            'image_topic': image_topic, 'pose_topic': pose_topic})
+    png_level, workers = encoding
+    if workers is None:
+        workers = min(4, os.cpu_count() or 1)
+    pool = None
+    compressed = image_type.endswith('CompressedImage')
+    if workers > 0 and not compressed:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix='png')
+    inflight: collections.deque = collections.deque()  # (key, frame, future) in stamp order
+
+    def decide(items: List[_Pending]) -> None:
+        """Waypoints for a batch of images at once; kept ones go into ``inflight``."""
+        stamps = np.array([item.stamp_ns for item in items], dtype=np.int64)
+        positions, quats, problems = sample_batch(stamps[:, None] + offsets[None, :])
+        if positions is not None:
+            q0 = np.broadcast_to(quat_conjugate(quats[:, :1]), (len(items), num_waypoints, 4))
+            rel = ros_to_model(quat_rotate(q0, positions[:, 1:] - positions[:, :1]))
+        for i, item in enumerate(items):
+            key = f'{split}_{sequence}_{item.timestamp}'
+            if problems[i] is not None:
+                report.skip(key, str(problems[i]), problems[i].category)
+                continue
+            stem = out_dir / item.timestamp
+            try:
+                payload = compressed_payload(item.raw.data) if compressed else None
+                msg = source.decode(item.raw) if payload is None else None
+                job = image_job(msg, image_type, stem, png_level, payload)
+                if callable(job) and pool is None:
+                    job = job()
+            except Exception as exc:  # one bad image never stops the conversion
+                report.skip(key, f'bad image: {type(exc).__name__}: {exc}', 'bad image')
+                continue
+            frame = Frame(dataset='bag', split=split, sequence=sequence,
+                          timestamp=item.timestamp,
+                          image_path=job if isinstance(job, Path) else stem,
+                          waypoints=rel[i], dt=dt, calib=calibration(item.stamp_ns),
+                          target='poses',
+                          extra={'stamp_ns': item.stamp_ns, 'bag': str(path),
+                                 'image_topic': image_topic, 'pose_topic': pose_topic})
+            inflight.append((key, frame, pool.submit(job) if callable(job) else None))
+
+    def drain(limit: int) -> Iterator[Frame]:
+        """Yield finished frames in order, waiting while more than ``limit`` are in flight."""
+        while inflight and (len(inflight) > limit or inflight[0][2] is None
+                            or inflight[0][2].done()):
+            key, frame, future = inflight.popleft()
+            if future is not None:
+                try:
+                    frame.image_path = future.result()
+                except Exception as exc:
+                    report.skip(key, f'bad image: {type(exc).__name__}: {exc}', 'bad image')
+                    continue
+            report.keep()
+            yield frame
+
+    decidable: List[_Pending] = []
 
     def ready(final: bool) -> Iterator[Frame]:
         latest = None if final else poses_latest()
@@ -953,62 +1238,80 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
             if not final and len(pending) <= MAX_PENDING_IMAGES and (
                     latest is None or head.stamp_ns + horizon_ns > latest):
                 break
-            pending.popleft()
-            frame = decide(head)
-            if frame is not None:
-                yield frame
+            decidable.append(pending.popleft())
+        # Frames are decided in batches: the numpy work per batch costs about one frame's.
+        if decidable and (final or len(decidable) >= DECIDE_BATCH):
+            decide(decidable)
+            decidable.clear()
+        yield from drain(0 if final else 2 * workers)
 
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=source.message_count, desc=f'bag {sequence}', unit='msg')
-    for raw in source.messages(wanted):
-        counts[raw.topic] += 1
-        last_log_ns = raw.log_ns
-        if bar is not None:
-            bar.update(1)
-        try:
-            if raw.topic == image_topic:
-                stamp = header_stamp_ns(raw.data) or raw.log_ns
-                ts = ms_timestamp(stamp)
-                key = f'{split}_{sequence}_{ts}'
-                if last_image_ns is not None and stamp <= last_image_ns:
-                    report.skip(key, f'out-of-order image stamp: {stamp / 1e9:.3f} s after '
-                                f'{last_image_ns / 1e9:.3f} s', 'out-of-order image stamp')
-                    continue
-                last_image_ns = stamp
-                if ts in seen_ts:
-                    report.skip(key, 'duplicate timestamp: two images in one millisecond',
-                                'duplicate timestamp')
-                    continue
-                seen_ts.add(ts)
-                pending.append(_Pending(stamp, ts, raw))
-            elif raw.topic == info_topic:
-                if camera.K is None:
+    try:
+        for raw in source.messages(wanted):
+            counts[raw.topic] += 1
+            last_log_ns = raw.log_ns
+            if bar is not None:
+                bar.update(1)
+            try:
+                if raw.topic == image_topic:
+                    stamp = header_stamp_ns(raw.data) or raw.log_ns
+                    ts = ms_timestamp(stamp)
+                    key = f'{split}_{sequence}_{ts}'
+                    if last_image_ns is not None and stamp <= last_image_ns:
+                        report.skip(key, f'out-of-order image stamp: {stamp / 1e9:.3f} s after '
+                                    f'{last_image_ns / 1e9:.3f} s', 'out-of-order image stamp')
+                        continue
+                    last_image_ns = stamp
+                    if ts in seen_ts:
+                        report.skip(key, 'duplicate timestamp: two images in one millisecond',
+                                    'duplicate timestamp')
+                        continue
+                    seen_ts.add(ts)
+                    pending.append(_Pending(stamp, ts, raw))
+                elif raw.topic == info_topic:
+                    if camera.K is None:
+                        fast = camera_info_from_cdr(raw.data)
+                        if fast is None:
+                            msg = source.decode(raw)
+                            fast = (str(msg.header.frame_id),
+                                    np.asarray(msg.k, dtype=np.float64).reshape(3, 3))
+                        camera.frame_id, camera.K = fast[0].lstrip('/'), fast[1]
+                elif raw.topic in (TF_TOPIC, TF_STATIC_TOPIC):
                     msg = source.decode(raw)
-                    camera.K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
-                    camera.frame_id = str(msg.header.frame_id).lstrip('/')
-            elif raw.topic in (TF_TOPIC, TF_STATIC_TOPIC):
-                msg = source.decode(raw)
-                for tr in msg.transforms:
-                    tf.add(tr.header.frame_id, tr.child_frame_id, _stamp(tr.header, raw.log_ns),
-                           _vec(tr.transform.translation), _quat(tr.transform.rotation),
-                           static=raw.topic == TF_STATIC_TOPIC)
-            if raw.topic == pose_topic and not use_tf:
-                msg = source.decode(raw)
-                pose = msg.pose.pose if pose_type != POSE_TYPES[0] else msg.pose
-                track.append(_stamp(msg.header, raw.log_ns), _vec(pose.position),
-                             _quat(pose.orientation))
-        except Exception as exc:  # an undecodable message: count it, go on
-            counts['undecodable'] += 1
-            LOG.debug('undecodable message on %s: %s', raw.topic, exc)
-            continue
-        if raw.topic == pose_topic or raw.topic == image_topic:
-            yield from ready(final=False)
-    if bar is not None:
-        bar.close()
-    yield from ready(final=True)
+                    for tr in msg.transforms:
+                        tf.add(tr.header.frame_id, tr.child_frame_id,
+                               _stamp(tr.header, raw.log_ns), _vec(tr.transform.translation),
+                               _quat(tr.transform.rotation), static=raw.topic == TF_STATIC_TOPIC)
+                if raw.topic == pose_topic and not use_tf:
+                    fast = pose_from_cdr(raw.data, pose_type)
+                    if fast is not None:
+                        track.append(fast[0] if fast[0] > 0 else raw.log_ns, fast[1], fast[2])
+                    else:
+                        msg = source.decode(raw)
+                        pose = msg.pose.pose if pose_type != POSE_TYPES[0] else msg.pose
+                        track.append(_stamp(msg.header, raw.log_ns), _vec(pose.position),
+                                     _quat(pose.orientation))
+            except Exception as exc:  # an undecodable message: count it, go on
+                counts['undecodable'] += 1
+                LOG.debug('undecodable message on %s: %s', raw.topic, exc)
+                continue
+            if raw.topic == pose_topic or raw.topic == image_topic:
+                # Cheap test first: most messages make no image decidable.
+                head = pending[0] if pending else None
+                if head is not None and (len(pending) > MAX_PENDING_IMAGES or (
+                        (latest := poses_latest()) is not None
+                        and head.stamp_ns + horizon_ns <= latest)):
+                    yield from ready(final=False)
+        if bar is not None:
+            bar.close()
+        yield from ready(final=True)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     info.update(messages=dict(counts), pose_out_of_order=track.out_of_order,
                 pose_invalid=track.invalid, tf_conflicts=tf.conflicts,
                 frames=report.kept - kept_before)

@@ -16,8 +16,8 @@ from bag_drives import (analytic_future, base_image, image_for,  # noqa: E402
 
 from offroad_vla_planner.trajectory import ros_to_model  # noqa: E402
 from offroad_vla_training.bags import (BagReadError, interpolate_poses,  # noqa: E402
-                                       iter_bag_frames, ms_timestamp, read_bag_frames,
-                                       select_topics)
+                                       iter_bag_frames, ms_timestamp, quat_rotate,
+                                       read_bag_frames, select_topics, slerp)
 from offroad_vla_training.frames import SkipReport  # noqa: E402
 
 START_NS = 1_700_000_000_000_000_000
@@ -148,9 +148,20 @@ def test_slerp_interpolation_is_exact_on_uniform_rotation():
 
     stamps = np.array([0, 1_000_000_000])
     quats = Rotation.from_euler('z', [[0.0], [1.0]]).as_quat()
-    p, r = interpolate_poses(stamps, [[0, 0, 0], [2, 4, 6]], quats, [250_000_000])
+    p, q = interpolate_poses(stamps, [[0, 0, 0], [2, 4, 6]], quats, [250_000_000])
     np.testing.assert_allclose(p[0], [0.5, 1.0, 1.5])
-    np.testing.assert_allclose(r[0].as_euler('xyz')[2], 0.25)
+    np.testing.assert_allclose(Rotation.from_quat(q[0]).as_euler('xyz')[2], 0.25)
+    # Against scipy on random rotations, including the sign-flipped (long-way) quaternion.
+    rng = np.random.default_rng(1)
+    a, b = Rotation.random(20, random_state=rng), Rotation.random(20, random_state=rng)
+    qb = b.as_quat() * np.where(rng.random(20) < 0.5, -1, 1)[:, None]
+    frac = rng.random(20)
+    got = slerp(a.as_quat(), qb, frac)
+    want = a * Rotation.from_rotvec((a.inv() * b).as_rotvec() * frac[:, None])
+    np.testing.assert_allclose((Rotation.from_quat(got).inv() * want).magnitude(), 0,
+                               atol=1e-9)
+    v = rng.normal(size=(20, 3))
+    np.testing.assert_allclose(quat_rotate(a.as_quat(), v), a.apply(v), atol=1e-12)
 
 
 @pytest.mark.parametrize('damage', ['truncate', 'garbage'])
@@ -218,3 +229,42 @@ def test_synthetic_drive_as_orad3d_and_as_mcap_gives_the_same_trajectories(
             missing = {k for k in orad if f'_{sequence}_' in k} - {f.key for f in frames}
             assert len(missing) <= 1, missing
     assert compared >= 4 * 25
+
+
+@pytest.mark.parametrize('little_endian', [True, False])
+def test_cdr_fast_paths_agree_with_full_deserialization(little_endian):
+    from offroad_vla_training.bag_writer import Messages
+    from offroad_vla_training.bags import (camera_info_from_cdr, compressed_payload,
+                                           pose_from_cdr)
+
+    msgs = Messages()
+    store = msgs.store
+    for frame_id in ('', 'o', 'odom', 'odom_frame', 'a' * 13):
+        for child in ('', 'base_link', 'bl'):
+            odom = msgs.odometry(1_700_000_000_123_456_789, (1.5, -2.25, 3.0),
+                                 (0.1, 0.2, 0.3, 0.9), frame_id=frame_id, child=child)
+            data = store.serialize_cdr(odom, 'nav_msgs/msg/Odometry', little_endian=little_endian)
+            stamp, p, q = pose_from_cdr(data, 'nav_msgs/msg/Odometry')
+            assert stamp == 1_700_000_000_123_456_789
+            assert p == (1.5, -2.25, 3.0) and q == (0.1, 0.2, 0.3, 0.9)
+        ps = msgs.pose_stamped(5, (4.0, 5.0, 6.0), (0.0, 0.0, 1.0, 0.0), frame_id=frame_id)
+        data = store.serialize_cdr(ps, 'geometry_msgs/msg/PoseStamped',
+                                   little_endian=little_endian)
+        assert pose_from_cdr(data, 'geometry_msgs/msg/PoseStamped') == (
+            5, (4.0, 5.0, 6.0), (0.0, 0.0, 1.0, 0.0))
+        for fmt in ('jpeg', 'rgb8; jpeg compressed bgr8'):
+            payload = bytes(range(7)) + b'\xff\xd8\xff'
+            img = msgs.compressed_image(9, payload, fmt=fmt, frame_id=frame_id)
+            data = store.serialize_cdr(img, 'sensor_msgs/msg/CompressedImage',
+                                       little_endian=little_endian)
+            assert compressed_payload(data) == payload
+        for width in (64, 1280):
+            K = np.array([[700.5, 0, width / 2], [0, 701.25, 360.0], [0, 0, 1]])
+            info = msgs.camera_info(3, K, width, 720, frame_id=frame_id or 'c')
+            data = store.serialize_cdr(info, 'sensor_msgs/msg/CameraInfo',
+                                       little_endian=little_endian)
+            got_frame, got_k = camera_info_from_cdr(data)
+            assert got_frame == (frame_id or 'c')
+            np.testing.assert_array_equal(got_k, K)
+    assert pose_from_cdr(b'\x00\x01\x00\x00\x01', 'nav_msgs/msg/Odometry') is None
+    assert compressed_payload(b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\xff\xff\xff\x7f') is None
