@@ -29,13 +29,19 @@ def torchrun(module, model_dir, train_file, out):
                OMP_NUM_THREADS='1', HF_HUB_OFFLINE='1', PYTHONUNBUFFERED='1')
     env['PYTHONPATH'] = os.pathsep.join(p for p in (str(REPO), env.get('PYTHONPATH')) if p)
     cmd = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node', '2',
-           '--master_addr', '127.0.0.1', '--master_port', str(_free_port()), '-m', module,
+           '--master_addr', '127.0.0.1', '--master_port', '{port}', '-m', module,
            '--model_name_or_path', str(model_dir), '--train_file', str(train_file),
            '--output_dir', str(out), '--max_steps', '2', '--save_steps', '2',
            '--per_device_train_batch_size', '2', '--gradient_accumulation_steps', '1',
            '--logging_steps', '1', '--learning_rate', '1e-3', '--device', 'cpu',
            '--gradient_checkpointing', 'false']
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    for attempt in range(2):
+        port = str(_free_port())
+        proc = subprocess.run([port if c == '{port}' else c for c in cmd], cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=300)
+        # The free port can be taken by another process before torchrun binds it: retry once.
+        if proc.returncode == 0 or 'Address already in use' not in proc.stderr:
+            break
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 
