@@ -233,12 +233,11 @@ def plot_summary(records: Sequence[dict], metrics: dict, path, title: str = ''
         ax = axes[1, 1]
         for r in records:
             gt = np.asarray(r['gt'], dtype=np.float64).reshape(-1, 3)
-            ax.plot(np.r_[0, gt[:, 0]], np.r_[0, gt[:, 1]], '-', color=_hex(GT_COLOR),
-                    lw=1, alpha=0.6)
+            ax.plot(np.r_[0, gt[:, 0]], np.r_[0, gt[:, 1]], '-', color=_hex(GT_COLOR), lw=1.5)
             if r.get('pred') is not None:
                 pred = np.asarray(r['pred'], dtype=np.float64).reshape(-1, 3)
                 ax.plot(np.r_[0, pred[:, 0]], np.r_[0, pred[:, 1]], '-',
-                        color=_hex(PRED_COLOR), lw=1, alpha=0.6)
+                        color=_hex(PRED_COLOR), lw=1.5)
         ax.set_aspect('equal', adjustable='datalim')
         ax.set_xlabel('x right (m)')
         ax.set_ylabel('y forward (m)')
