@@ -8,7 +8,7 @@ in one run on the same files with a warm page cache:
 - ``build_sft`` (refined language, the default; raw language), ``build_orpo`` (refined);
 
 and prints frames/s and the ratio of each builder's per-frame cost to ``read`` (target < 2).
-Peak memory (max RSS of a child process, minus the same child that only imports) is measured
+Peak memory (VmHWM of a child process, minus the same child that only imports) is measured
 for two world sizes to show it does not grow with the frame count. Finally the negative
 mining cost for a 40,000-frame split is measured on synthetic trajectories.
 
@@ -113,16 +113,17 @@ def main() -> int:
         for name, t in times.items():
             print(f'{name:22s} {n / t:10.0f} {1e3 * t / n:9.3f} {t / t_read:14.2f}')
 
-        # Peak memory vs frame count: the same builders on a world 4x larger (small images,
-        # which records never decode anyway).
+        # Peak memory vs frame count: the same builders on a world with 4x the frames (more
+        # sequences of the same length; small images, which records never decode anyway).
+        # build_orpo holds one sequence's metadata, so its peak follows the longest sequence.
         print('\npeak RSS above an import-only child (MB):')
-        print(f'{"":22s}' + ''.join(f'{f"{k} frames":>14s}' for k in (100, 400)))
+        print(f'{"":22s}' + ''.join(f'{f"{2 * k * 100} frames":>14s}' for k in (1, 4)))
         sizes = {}
-        for frames in (100, 400):
-            world = tmp / f'mem{frames}' / 'ORAD-3D'
-            generate_world(world, scenes={'training': 2}, frames=frames, seed=1, width=160,
+        for scenes in (2, 8):
+            world = tmp / f'mem{scenes}' / 'ORAD-3D'
+            generate_world(world, scenes={'training': scenes}, frames=100, seed=1, width=160,
                            height=90, splits=('training',))
-            sizes[frames] = world
+            sizes[scenes] = world
         for name in ('build_sft', 'build_orpo'):
             base = peak_rss_mb([name], only_import=True)
             row = []

@@ -9,7 +9,7 @@ frame itself: a path that looks right from above but goes the wrong way vertical
 over the points valid in both trajectories. Ties go to the earliest candidate.
 
 Cost: per sequence, all pairs: O(n^2 * N) for n frames of N waypoints, evaluated in numpy
-chunks sized to ~32 MB of temporaries. ORAD-3D's training split (39,489 frames in 100
+chunks sized to ~8 MB of temporaries. ORAD-3D's training split (39,489 frames in 100
 sequences, ~400 frames each, the longest a few thousand) is ~1.6e7 pairs, well under a minute
 on one core (see ``benchmarks/bench_convert.py``); only a single sequence as long as the whole
 split (1.6e9 pairs) would take tens of minutes. Memory: the waypoints of one sequence.
@@ -21,7 +21,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 DEFAULT_LAMBDA_GEO = 1.0  # the paper gives no value; assumed, keep it configurable
-_CHUNK_BYTES = 32 * 2 ** 20
+_CHUNK_BYTES = 8 * 2 ** 20
 
 
 def score(tau, tau_plus, lambda_geo: float = DEFAULT_LAMBDA_GEO) -> float:
