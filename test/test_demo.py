@@ -1,0 +1,97 @@
+"""The demo pipeline at tiny sizes, end to end: every stage's outputs exist and feed the next."""
+import json
+from pathlib import Path
+
+import pytest
+
+from offroad_vla_training import demo
+
+
+def _lines(path: Path) -> list:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+@pytest.mark.slow
+@pytest.mark.ros
+def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
+    out = tmp_path / 'demo'
+    report = demo.run_demo(out, 'tiny')
+    scale = demo.SCALES['tiny']
+    layout = demo.Layout(out.resolve())
+
+    # Stage bookkeeping: every stage finished and recorded its settings.
+    for stage in demo.STAGES:
+        info = json.loads((layout.stages / f'{stage}.json').read_text())
+        assert info['stage'] == stage and info['seconds'] >= 0
+
+    # world -> records: records point at images of the training split of this world.
+    sequences = sorted(p.name for p in (layout.root / 'training').iterdir())
+    assert len(sequences) == scale.train_scenes
+    bags = sorted((layout.bags / 'testing').iterdir())
+    assert len(bags) == scale.test_scenes and all((b / 'metadata.yaml').is_file() for b in bags)
+    raw = _lines(layout.records / 'sft_raw_train.jsonl')
+    refined = _lines(layout.records / 'sft_refined_train.jsonl')
+    pairs = _lines(layout.records / 'orpo_train.jsonl')
+    pretrain = _lines(layout.records / 'pretrain_train.jsonl')
+    assert raw and len(raw) == len(refined) == len(pretrain)
+    for record in raw + refined + pairs:
+        image = Path(record['images'][0])
+        assert image.is_file() and image.parts[-4] in sequences
+    # Same frames, same trajectory; only the language differs.
+    assert [r['meta']['waypoints'] for r in raw] == [r['meta']['waypoints'] for r in refined]
+    assert raw[0]['completion'] != refined[0]['completion']
+    assert all('<trajectory>' not in r['completion'][0]['content'][0]['text'] for r in pretrain)
+    assert all(p['chosen'] != p['rejected'] for p in pairs)
+
+    # records -> base -> adapters: the base is a full model, adapters are LoRA on it.
+    assert (layout.models / 'base' / 'model.safetensors').is_file()
+    for name in demo.ADAPTERS:
+        config = json.loads((layout.models / name / 'adapter_config.json').read_text())
+        assert Path(config['base_model_name_or_path']).resolve() == (layout.models / 'base')
+        log = json.loads((layout.models / name / 'training_log.json').read_text())
+        expected = scale.orpo_steps if name == 'orpo' else scale.adapter_steps
+        assert log['global_step'] == expected
+
+    # adapters -> evaluate: every run scored the same held-out frames with its own model.
+    keys = None
+    for name, (adapter, _) in demo.EVAL_RUNS.items():
+        folder = demo._eval_dir(layout, name)
+        content = json.loads((folder / 'metrics.json').read_text())
+        assert content['metrics']['num_frames'] == scale.eval_frames
+        assert (content['run']['adapter'] or None) == (
+            str(layout.models / adapter) if adapter else None)
+        run_keys = [r['key'] for r in _lines(folder / 'predictions.jsonl')]
+        assert all(k.startswith('testing_') for k in run_keys)
+        keys = keys or run_keys
+        assert run_keys == keys
+        assert (folder / 'summary.png').stat().st_size > 1000
+
+    # node: the ORPO adapter answered over DDS for the replayed bag frames.
+    node_dirs = sorted(layout.evals.glob('node_*'))
+    assert len(node_dirs) == scale.test_scenes
+    node = json.loads((node_dirs[0] / 'metrics.json').read_text())
+    assert node['run']['through_node'] and node['metrics']['num_frames'] == scale.node_frames
+    answered = [r for r in _lines(node_dirs[0] / 'predictions.jsonl') if r['raw_text']]
+    assert answered, 'the node answered no frame'
+
+    # report: both tables for every model, with the measured numbers of metrics.json.
+    text = report.read_text()
+    for name in demo.EVAL_RUNS:
+        assert f'| {name} |' in text
+    assert 'through planner_node' in text and 'training_curves.png' in text
+    assert (out / 'figures' / 'training_curves.png').is_file()
+
+    # A second run reuses every finished stage.
+    capsys.readouterr()
+    demo.run_demo(out, 'tiny')
+    assert capsys.readouterr().out.count('reusing the finished stage') == len(demo.STAGES)
+
+
+def test_failing_stage_stops_with_its_name(tmp_path, monkeypatch):
+    def broken(layout, scale):
+        raise ValueError('no drives')
+
+    monkeypatch.setitem(demo.STAGE_FUNCS, 'world', broken)
+    with pytest.raises(demo.StageFailed, match='stage world failed: ValueError: no drives'):
+        demo.run_demo(tmp_path / 'demo', 'tiny')
+    assert not (tmp_path / 'demo' / 'stages' / 'world.json').exists()
