@@ -99,7 +99,7 @@ MAX_WAYPOINTS = 64
 DIAGNOSTICS_PERIOD_S = 1.0
 STATS_WINDOW_S = 5.0
 LOG_THROTTLE_S = 5.0
-STOP_TIMEOUT_S = 1.5
+STOP_TIMEOUT_S = 0.8  # SIGINT/SIGTERM must end the process within 2 s
 
 
 class PlannerLoadError(RuntimeError):
@@ -488,6 +488,7 @@ class PlannerNode(Node):
             values[f'latency_{key}_ms'] = 1e3 * float(np.mean(column)) if column else math.nan
         values['last_rejection'], values['last_error'], values['last_invalid'] = last
         values['input_topic'] = self._topic
+        values['input_publishers'] = self._image_sub.get_publisher_count()
         values['planner'] = type(self._planner).__name__
         values['model'] = self._params['model'] if self._loaded_model else ''
         return values

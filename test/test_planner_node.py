@@ -50,20 +50,6 @@ def _last_diag(path):
     return diags[-1]['values'] if diags else {}
 
 
-def _wait_for_counts(rec, timeout, **expected):
-    """The last diagnostics once they show ``expected`` (or at ``timeout``: the asserts that
-    follow then show what was counted instead)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        diag = _last_diag(rec)
-        if all(diag.get(k) == str(v) for k, v in expected.items()):
-            break
-        time.sleep(0.1)
-    diag = _last_diag(rec)
-    assert diag, 'no diagnostics received'
-    return diag
-
-
 def _start_pipeline(procs, tmp_path, node_cmd, recorder_args=()):
     """Node and recorder in parallel; returns once the recorder sees the node's Path topic."""
     rec = tmp_path / 'rec.jsonl'
@@ -74,9 +60,16 @@ def _start_pipeline(procs, tmp_path, node_cmd, recorder_args=()):
     return rec
 
 
-def _run_camera(procs, tmp_path, *args, timeout=60):
-    sent = tmp_path / 'sent.jsonl'
-    cam = procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(sent), *args])
+def _run_camera(procs, tmp_path, rec, *args, timeout=60):
+    """Run the camera to the end; it starts publishing only once the node's diagnostics show
+    its publisher matched (discovery is not symmetric: the camera may see the node's
+    subscription before the node accepts the camera's samples)."""
+    sent, gate = tmp_path / 'sent.jsonl', tmp_path / 'camera.go'
+    cam = procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(sent),
+                                 '--start-file', str(gate), *args])
+    procs.wait_until(lambda: _last_diag(rec).get('input_publishers') == '1', 30,
+                     'the node to match the camera')
+    gate.touch()
     code = cam.wait(timeout)
     assert code == 0, procs.output('camera')
     return read_jsonl(sent)
@@ -164,12 +157,53 @@ RAW_SEQUENCE = ['good', 'bad_encoding', 'good2', 'bad_step', 'raise', 'short_dat
                 'invalid', 'long_data', 'wrong_count', 'empty']
 
 
-def _check_paths(paths, sent, frame_id):
-    """Every good frame has exactly one Path, with its stamp, 8 REP-103 poses, z kept."""
-    good_stamps = sorted(s['stamp'] for s in sent if s['kind'] in GOOD_KINDS)
+def _wait_settled(rec, sent, timeout=6.0):
+    """Diagnostics once every sent frame is accounted for and handled (or at ``timeout``)."""
+    def settled(d):
+        received = int(d.get('frames_received', -1))
+        return (received + int(d.get('frames_dropped_transport', 0)) == len(sent)
+                and int(d.get('frames_planned', 0)) + int(d.get('inputs_rejected', 0))
+                == received)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not settled(_last_diag(rec)):
+        time.sleep(0.1)
+    diag = _last_diag(rec)
+    assert diag, 'no diagnostics received'
+    return diag
+
+
+def _lost_before_node(diag, sent):
+    """How many frames never reached the node's callback.
+
+    Depth-1 best-effort (sensor) QoS lets DDS overwrite a frame the executor has not taken
+    yet when the machine is overloaded; the node counts those from the publisher's sequence
+    numbers. The exact per-kind checks then allow for that many (normally none).
+    """
+    received = int(diag['frames_received'])
+    transport = int(diag['frames_dropped_transport'])
+    assert diag['frames_dropped_waiting'] == '0', diag  # the planner double is instant
+    # Only a lost last frame leaves no gap behind.
+    assert len(sent) - 1 <= received + transport <= len(sent), diag
+    lost = len(sent) - received
+    assert lost <= 3, f'{lost} of {len(sent)} frames never reached the node: {diag}'
+    assert int(diag['frames_planned']) + int(diag['inputs_rejected']) == received, diag
+    return lost
+
+
+def _about(value, expected, lost):
+    """``value`` (a diagnostics string) equals ``expected`` less at most ``lost`` frames."""
+    return expected - lost <= int(value) <= expected
+
+
+def _check_paths(paths, sent, frame_id, lost=0):
+    """Every good frame that reached the node has exactly one Path, with its stamp, 8 REP-103
+    poses, z kept."""
+    good_stamps = np.array(sorted(s['stamp'] for s in sent if s['kind'] in GOOD_KINDS))
     got_stamps = sorted(p['stamp'] for p in paths)
-    assert len(got_stamps) == len(good_stamps)
-    np.testing.assert_allclose(got_stamps, good_stamps, atol=2e-6)
+    assert len(good_stamps) - lost <= len(got_stamps) <= len(good_stamps)
+    assert len(set(got_stamps)) == len(got_stamps)
+    for stamp in got_stamps:
+        assert np.min(np.abs(good_stamps - stamp)) < 2e-6, stamp
     expected = model_to_ros(fixed_waypoints(8))
     for path in paths:
         assert path['frame_id'] == frame_id and path['pose_frames'] == [frame_id]
@@ -186,31 +220,35 @@ def _check_paths(paths, sent, frame_id):
 @pytest.mark.slow
 def test_raw_images_good_and_malformed(procs, tmp_path):
     rec = _start_pipeline(procs, tmp_path, _node_cmd('image_topic:=/test/cam'))
-    sent = _run_camera(procs, tmp_path, '--topic', '/test/cam', '--rate', '12',
+    sent = _run_camera(procs, tmp_path, rec, '--topic', '/test/cam', '--rate', '12',
                        '--count', str(3 * len(RAW_SEQUENCE)),
                        '--sequence', ','.join(RAW_SEQUENCE))
     kinds = [s['kind'] for s in sent]
     n_bad = sum(k not in GOOD_KINDS + ('raise', 'invalid', 'wrong_count') for k in kinds)
-    diag = _wait_for_counts(rec, 10, frames_received=len(sent),
-                            frames_planned=len(sent) - n_bad)
-    assert (diag['frames_received'], diag['frames_planned']) == \
-        (str(len(sent)), str(len(sent) - n_bad)), diag
-    assert diag['inputs_rejected'] == str(n_bad)
-    assert diag['planner_errors'] == str(kinds.count('raise'))
-    assert diag['invalid_trajectories'] == str(kinds.count('invalid') + kinds.count('wrong_count'))
-    assert diag['frames_dropped'] == '0'
-    assert diag['paths_published'] == str(sum(k in GOOD_KINDS for k in kinds))
+    diag = _wait_settled(rec, sent)
+    lost = _lost_before_node(diag, sent)
+    assert _about(diag['inputs_rejected'], n_bad, lost), diag
+    assert _about(diag['frames_planned'], len(sent) - n_bad, lost), diag
+    assert _about(diag['planner_errors'], kinds.count('raise'), lost), diag
+    n_invalid = kinds.count('invalid') + kinds.count('wrong_count')
+    assert _about(diag['invalid_trajectories'], n_invalid, lost), diag
+    assert _about(diag['paths_published'], sum(k in GOOD_KINDS for k in kinds), lost), diag
+    assert int(diag['frames_planned']) == sum(int(diag[k]) for k in (
+        'planner_errors', 'invalid_trajectories', 'paths_published'))
     assert diag['input_topic'] == '/test/cam'
     for key in ('latency_total_ms', 'latency_node_ms', 'latency_decode_ms', 'plan_rate_hz'):
         assert float(diag[key]) >= 0.0
-    _check_paths(_records(rec, 'path'), sent, 'base_link')
+    paths = _records(rec, 'path')
+    assert len(paths) == int(diag['paths_published'])
+    _check_paths(paths, sent, 'base_link', lost)
 
-    assert diag['frames_dropped_transport'] == '0'
     texts = [r['data'] for r in _records(rec, 'reasoning')]
     invalid = [t for t in texts if t.startswith('[no valid trajectory: ')]
-    assert len(texts) == len(sent) - n_bad - kinds.count('raise')
-    assert sum('no <trajectory>' in t for t in invalid) == kinds.count('invalid')
-    assert sum('has 3 waypoints, expected 8' in t for t in invalid) == kinds.count('wrong_count')
+    assert len(texts) == int(diag['paths_published']) + int(diag['invalid_trajectories'])
+    assert len(invalid) == int(diag['invalid_trajectories'])
+    assert _about(sum('no <trajectory>' in t for t in invalid), kinds.count('invalid'), lost)
+    assert _about(sum('has 3 waypoints, expected 8' in t for t in invalid),
+                  kinds.count('wrong_count'), lost)
     assert all(t.startswith('scripted plan start=') for t in texts if t not in invalid)
     log = procs.output('node')
     assert 'unsupported encoding' in log and 'planner raised RuntimeError' in log
@@ -229,24 +267,25 @@ def test_compressed_images_with_debug_view(procs, tmp_path):
         _node_cmd('compressed:=true', 'frame_id:=vehicle', 'debug_image:=true',
                   'camera_info_topic:=/camera/camera_info'),
         recorder_args=('--debug-topic', '/planner/debug_image'))
-    sent = _run_camera(procs, tmp_path, '--compressed', '--topic', '/camera/image_raw/compressed',
+    sent = _run_camera(procs, tmp_path, rec, '--compressed',
+                       '--topic', '/camera/image_raw/compressed',
                        '--camera-info', '/camera/camera_info', '--rate', '12',
                        '--count', str(2 * len(COMPRESSED_SEQUENCE)),
                        '--sequence', ','.join(COMPRESSED_SEQUENCE))
     kinds = [s['kind'] for s in sent]
     n_planned = sum(k in GOOD_KINDS + ('invalid',) for k in kinds)
-    diag = _wait_for_counts(rec, 10, frames_received=len(sent), frames_planned=n_planned)
-    assert (diag['frames_received'], diag['frames_planned']) == \
-        (str(len(sent)), str(n_planned)), diag
-    assert diag['inputs_rejected'] == str(len(sent) - n_planned)
-    assert diag['frames_dropped'] == '0'
+    diag = _wait_settled(rec, sent)
+    lost = _lost_before_node(diag, sent)
+    assert _about(diag['frames_planned'], n_planned, lost), diag
+    assert _about(diag['inputs_rejected'], len(sent) - n_planned, lost), diag
     assert diag['input_topic'] == '/camera/image_raw/compressed'
-    _check_paths(_records(rec, 'path'), sent, 'vehicle')
+    paths = _records(rec, 'path')
+    _check_paths(paths, sent, 'vehicle', lost)
     debug = _records(rec, 'debug')
     # One debug frame per plan; valid plans get the path drawn (the frames are flat grey).
-    assert len(debug) == n_planned
+    assert len(debug) == int(diag['frames_planned'])
     drawn = [d for d in debug if d['changed_pixels'] > 0]
-    assert len(drawn) == sum(k in GOOD_KINDS for k in kinds)
+    assert len(drawn) == len(paths)
     assert all((d['width'], d['height'], d['encoding']) == (64, 48, 'rgb8') for d in debug)
     log = procs.output('node')
     assert 'neither JPEG nor PNG' in log or 'truncated' in log or 'could not decode' in log

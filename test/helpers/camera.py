@@ -8,8 +8,8 @@ do) or a malformed message of a named kind; the sequence repeats until ``--count
 ``--duration`` seconds. Every frame is stamped with the wall clock at publish time and logged
 as a JSON line ``{"i", "kind", "stamp"}``; with ``--camera-info`` a CameraInfo goes out before
 each frame. Publishing starts once the node's subscription
-is seen (``--wait-subscribers``) and ``--settle`` seconds passed, so no frame is lost to
-discovery.
+is seen (``--wait-subscribers``), ``--settle`` seconds passed and, with ``--start-file``,
+that file exists, so no frame is lost to discovery.
 """
 import argparse
 import array
@@ -91,6 +91,9 @@ def main() -> int:
     parser.add_argument('--log', required=True)
     parser.add_argument('--wait-subscribers', type=int, default=1)
     parser.add_argument('--settle', type=float, default=0.5)
+    parser.add_argument('--start-file', default='',
+                        help='wait for this file to exist before publishing (the test creates '
+                             'it once the node reports this publisher as matched)')
     parser.add_argument('--camera-info', default='',
                         help='also publish CameraInfo (fx = fy = width, centred) on this topic')
     opts = parser.parse_args()
@@ -112,6 +115,10 @@ def main() -> int:
         while pub.get_subscription_count() < opts.wait_subscribers:
             time.sleep(0.02)
         time.sleep(opts.settle)
+        while opts.start_file and not os.path.exists(opts.start_file) and rclpy.ok():
+            if info_pub is not None:
+                info_pub.publish(info)  # so the node has intrinsics before the first frame
+            time.sleep(0.05)
         period = 1.0 / opts.rate
         t_begin = time.monotonic()
         i = 0
@@ -138,7 +145,7 @@ def main() -> int:
                 delay = t_begin + i * period - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-        time.sleep(0.2)  # let the last sample leave before the participant goes away
+        time.sleep(1.0)  # the last samples live in this participant's segment: keep it
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
