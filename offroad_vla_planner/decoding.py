@@ -340,18 +340,19 @@ class TrajectoryGrammar:
         return cached
 
 
-_GRAMMAR_CACHE: Dict[tuple, TrajectoryGrammar] = {}
+_GRAMMAR_CACHE: Dict[tuple, tuple] = {}
 
 
 def grammar_for(tokenizer, config: GrammarConfig = GrammarConfig(),
                 eos_token_id: Optional[int] = None) -> TrajectoryGrammar:
     """A cached TrajectoryGrammar for this tokenizer object and configuration."""
     key = (id(tokenizer), len(tokenizer), config, eos_token_id)
-    grammar = _GRAMMAR_CACHE.get(key)
-    if grammar is None:
-        grammar = TrajectoryGrammar(tokenizer, config, eos_token_id)
-        _GRAMMAR_CACHE[key] = grammar
-    return grammar
+    cached = _GRAMMAR_CACHE.get(key)
+    # The tokenizer is kept with its grammar so its id cannot be reused by another object.
+    if cached is None or cached[0] is not tokenizer:
+        cached = (tokenizer, TrajectoryGrammar(tokenizer, config, eos_token_id))
+        _GRAMMAR_CACHE[key] = cached
+    return cached[1]
 
 
 def reason_token_budget(config: GrammarConfig = GrammarConfig(),

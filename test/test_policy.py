@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from offroad_vla_planner.decoding import GrammarConfig, reason_token_budget
 from offroad_vla_planner.model_io import ModelNotFoundError, fit_pixel_budget, render_prompt
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.policy import VlaPlanner
@@ -17,7 +18,17 @@ def _images(n, seed=0, sizes=((144, 256), (96, 128), (120, 200))):
 
 @pytest.fixture(scope='module')
 def planner(tiny_model_dir):
-    return VlaPlanner(tiny_model_dir, device='cpu')
+    # The untrained model never writes the marker itself: a short description budget keeps
+    # the test fast (the marker is forced when only the trajectory still fits).
+    return VlaPlanner(tiny_model_dir, device='cpu',
+                      max_new_tokens=reason_token_budget(GrammarConfig(8, 2), 16))
+
+
+@pytest.fixture(scope='module')
+def small(planner):
+    """4 waypoints at 1 decimal: a third of the tokens, for tests about plumbing."""
+    return VlaPlanner(planner.model, processor=planner.processor, num_waypoints=4, decimals=1,
+                      max_new_tokens=reason_token_budget(GrammarConfig(4, 1), 8))
 
 
 def test_plan_returns_finite_waypoints_description_and_timings(planner):
@@ -34,10 +45,11 @@ def test_plan_returns_finite_waypoints_description_and_timings(planner):
 
 def test_default_budget_covers_description_and_trajectory(planner, tiny_model_dir):
     # 127 tokens for 8 points at 2 decimals and ~92 (max 124) for a description, measured.
-    assert planner.max_new_tokens >= 127 + 124 + len(TRAJECTORY_MARKER)
+    default = VlaPlanner(planner.model, processor=planner.processor)
+    assert default.max_new_tokens >= 127 + 124 + len(TRAJECTORY_MARKER)
     short = VlaPlanner(tiny_model_dir, device='cpu', mode='trajectory_only',
                        processor=planner.processor)
-    assert 127 < short.max_new_tokens < planner.max_new_tokens
+    assert 127 < short.max_new_tokens < default.max_new_tokens
     plan = short.plan(_images(1, seed=5)[0])
     assert plan.valid and plan.raw_text.startswith(TRAJECTORY_MARKER)
     assert plan.description == ''
@@ -63,15 +75,11 @@ def test_prompt_is_the_records_prompt(planner, tmp_path):
     assert completion_text.endswith('<|im_end|>')
 
 
-def test_plan_batch_equals_plan_one_by_one(planner):
+def test_plan_batch_equals_plan_one_by_one(small):
     """Greedy decoding with left padding gives each image the answer it gets alone.
 
     The images have different sizes, so prompts differ in length and padding is exercised.
     """
-    from offroad_vla_planner.decoding import GrammarConfig, reason_token_budget
-
-    small = VlaPlanner(planner.model, processor=planner.processor, num_waypoints=4, decimals=1,
-                       max_new_tokens=reason_token_budget(GrammarConfig(4, 1), 16))
     images = _images(3, seed=1)
     batched = small.plan_batch(images)
     single = [small.plan(img) for img in images]
@@ -108,23 +116,24 @@ def test_missing_model_or_adapter_gives_one_clear_error(tiny_model_dir, tmp_path
         VlaPlanner('Qwen/NoSuchModel-0B', device='cpu')
 
 
-def test_pixel_budget_shrinks_large_images(planner):
+def test_pixel_budget_shrinks_large_images(small):
     from PIL import Image
 
     big = Image.fromarray(np.zeros((720, 1280, 3), np.uint8))
-    small = fit_pixel_budget(big, 65536)
-    assert small.size[0] * small.size[1] <= 65536
-    assert abs(small.size[0] / small.size[1] - 1280 / 720) < 0.02
-    assert fit_pixel_budget(small, 65536) is small
+    shrunk = fit_pixel_budget(big, 65536)
+    assert shrunk.size[0] * shrunk.size[1] <= 65536
+    assert abs(shrunk.size[0] / shrunk.size[1] - 1280 / 720) < 0.02
+    assert fit_pixel_budget(shrunk, 65536) is shrunk
     try:
         from offroad_vla_training.collate import fit_pixel_budget as training_fit
     except ImportError:
         training_fit = None
     if training_fit is not None:
         # Training and inference must see images at the same size.
-        assert training_fit(big, 65536).size == small.size
-    plan = planner.plan(np.zeros((720, 1280, 3), np.uint8))
+        assert training_fit(big, 65536).size == shrunk.size
+    plan = small.plan(np.zeros((720, 1280, 3), np.uint8))
     assert plan.valid
+    assert small.processor.image_processor.size['longest_edge'] <= 65536
 
 
 @pytest.mark.slow
@@ -149,16 +158,17 @@ def test_lora_adapter_loads_and_merges(tiny_model_dir, tmp_path, planner):
     assert (adapter_dir / 'adapter_model.safetensors').is_file()
 
     image = _images(1, seed=2)[0]
-    base_plan = planner.plan(image)
-    adapted = VlaPlanner(tiny_model_dir, adapter=adapter_dir, device='cpu',
-                         processor=planner.processor)
+    settings = dict(num_waypoints=4, decimals=1, processor=planner.processor, device='cpu',
+                    max_new_tokens=reason_token_budget(GrammarConfig(4, 1), 8))
+    base_plan = VlaPlanner(planner.model, **{k: v for k, v in settings.items()
+                                             if k != 'device'}).plan(image)
+    adapted = VlaPlanner(tiny_model_dir, adapter=adapter_dir, **settings)
     assert type(adapted.model).__name__ == 'PeftModel'
     plan = adapted.plan(image)
-    assert plan.valid and plan.waypoints.shape == (8, 3)
+    assert plan.valid and plan.waypoints.shape == (4, 3)
     assert plan.raw_text != base_plan.raw_text
 
-    merged = VlaPlanner(tiny_model_dir, adapter=adapter_dir, merge_adapter=True, device='cpu',
-                        processor=planner.processor)
+    merged = VlaPlanner(tiny_model_dir, adapter=adapter_dir, merge_adapter=True, **settings)
     assert type(merged.model).__name__ == 'Qwen3VLForConditionalGeneration'
     assert not any('lora' in n for n, _ in merged.model.named_parameters())
     merged_plan = merged.plan(image)

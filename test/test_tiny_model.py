@@ -117,3 +117,17 @@ def test_bad_settings_and_missing_paths_are_named(tmp_path):
         load_model(tmp_path / 'nope')
     with pytest.raises(ModelNotFoundError, match=str(tmp_path / 'nope')):
         load_processor(str(tmp_path / 'nope'))
+
+
+def test_cli_writes_a_loadable_model(tmp_path, capsys):
+    from offroad_vla_training.tiny_model import main
+
+    out = tmp_path / 'cli'
+    assert main(['--out', str(out), '--tokenizer', 'byte', '--seed', '2',
+                 '--set', 'text_layers=1', '--set', 'mrope_section=4,2,2']) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    spec = json.loads((out / 'tiny_model_spec.json').read_text())
+    assert spec['text_layers'] == 1 and spec['seed'] == 2 and spec['tokenizer'] == 'byte'
+    assert load_model(out, device='cpu').config.text_config.num_hidden_layers == 1
+    with pytest.raises(SystemExit):
+        main(['--out', str(out), '--set', 'no_such=1'])
