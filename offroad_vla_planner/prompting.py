@@ -11,22 +11,20 @@ from typing import List, Optional, Sequence, Tuple
 
 MODES = ('reason', 'trajectory_only')
 
+# Kept short on purpose: every prompt token is paid on every plan, onboard and in training.
 SYSTEM_PROMPT = (
-    'You are the planner of an off-road ground vehicle. You see one image from its front '
-    'camera. Coordinates are metres in the vehicle frame at the image time: x to the right, '
-    'y forward, z up.'
+    'You plan the path of an off-road vehicle from its front camera image. Coordinates are '
+    'metres in the vehicle frame at the image time: x right, y forward, z up.'
 )
 
 _REASON_TASK = (
-    'First describe, in one or two sentences, how the vehicle must drive here: turning '
-    'direction and strength, obstacles to keep clear of, and whether the ground goes uphill, '
-    'downhill or stays flat. Then write {marker} on its own line followed by the future '
-    'trajectory as {n} waypoints [x,y,z] at {dt:g} s intervals, {decimals} {decimal_word}, '
-    'separated by commas.'
+    'Say briefly how to drive here: turn direction and strength, obstacles to avoid, and '
+    'whether the ground goes uphill, downhill or stays flat. Then write {marker} and '
+    '{n} waypoints [x,y,z] at {dt:g} s intervals with {decimals} {decimal_word}.'
 )
 _TRAJECTORY_ONLY_TASK = (
-    'Write {marker} on its own line followed by the future trajectory as {n} waypoints '
-    '[x,y,z] at {dt:g} s intervals, {decimals} decimals, separated by commas.'
+    'Write {marker} and {n} waypoints [x,y,z] at {dt:g} s intervals with {decimals} '
+    '{decimal_word}.'
 )
 
 
