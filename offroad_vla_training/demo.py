@@ -34,6 +34,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -217,36 +218,43 @@ def run_jobs(jobs: Sequence[Job], parallel: int = 2) -> Dict[str, float]:
     running: Dict[str, tuple] = {}
     seconds: Dict[str, float] = {}
     last_note = time.monotonic()
-    while pending or running:
-        while pending and len(running) < parallel:
-            job = pending.pop(0)
-            job.log.parent.mkdir(parents=True, exist_ok=True)
-            handle = open(job.log, 'w')
-            proc = subprocess.Popen([sys.executable, *job.argv], stdout=handle,
-                                    stderr=subprocess.STDOUT, env=child_env(job.threads))
-            running[job.name] = (proc, handle, time.monotonic(), job)
-            say(f'  started {job.name} (log: {job.log})')
-        time.sleep(0.5)
-        for name in list(running):
-            proc, handle, t0, job = running[name]
-            code = proc.poll()
-            if code is None:
-                continue
+    try:
+        while pending or running:
+            while pending and len(running) < parallel:
+                job = pending.pop(0)
+                job.log.parent.mkdir(parents=True, exist_ok=True)
+                handle = open(job.log, 'w')
+                proc = subprocess.Popen([sys.executable, *job.argv], stdout=handle,
+                                        stderr=subprocess.STDOUT, env=child_env(job.threads))
+                running[job.name] = (proc, handle, time.monotonic(), job)
+                say(f'  started {job.name} (log: {job.log})')
+            time.sleep(0.5)
+            for name in list(running):
+                proc, handle, t0, job = running[name]
+                code = proc.poll()
+                if code is None:
+                    continue
+                handle.close()
+                del running[name]
+                seconds[name] = time.monotonic() - t0
+                if code != 0:
+                    raise StageFailed(f'{name} exited with code {code}; end of {job.log}:\n'
+                                      + _tail(job.log))
+                say(f'  finished {name} in {seconds[name]:.0f} s')
+            if running and time.monotonic() - last_note > 30:
+                last_note = time.monotonic()
+                for name, (_, _, t0, job) in running.items():
+                    say(f'  {name} ({time.monotonic() - t0:.0f} s): {_last_line(job.log)}')
+    finally:
+        # Failure, Ctrl-C or SIGTERM: no child outlives the demo.
+        for proc, handle, _, _ in running.values():
+            proc.terminate()
+        for proc, handle, _, _ in running.values():
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
             handle.close()
-            del running[name]
-            seconds[name] = time.monotonic() - t0
-            if code != 0:
-                for other in running.values():
-                    other[0].terminate()
-                for other in running.values():
-                    other[0].wait(timeout=30)
-                raise StageFailed(f'{name} exited with code {code}; end of {job.log}:\n'
-                                  + _tail(job.log))
-            say(f'  finished {name} in {seconds[name]:.0f} s')
-        if running and time.monotonic() - last_note > 30:
-            last_note = time.monotonic()
-            for name, (_, _, t0, job) in running.items():
-                say(f'  {name} ({time.monotonic() - t0:.0f} s): {_last_line(job.log)}')
     return seconds
 
 
@@ -342,8 +350,10 @@ def stage_records(layout: Layout, scale: DemoScale) -> dict:
 def _corpus(layout: Layout) -> List[str]:
     from offroad_vla_planner.prompting import SYSTEM_PROMPT, user_prompt
 
-    texts = [SYSTEM_PROMPT, PRETRAIN_SYSTEM, PRETRAIN_USER]
-    texts += [user_prompt(m, 8, 0.5, d) for m in ('reason', 'trajectory_only') for d in (1, 2)]
+    # The prompts are in every sample: repeat them so their words become single tokens.
+    texts = [SYSTEM_PROMPT, PRETRAIN_SYSTEM, PRETRAIN_USER] * 50
+    texts += [user_prompt(m, 8, 0.5, d) for m in ('reason', 'trajectory_only')
+              for d in (1, 2)] * 50
     for name in ('sft_raw_train.jsonl', 'sft_refined_train.jsonl', 'pretrain_train.jsonl'):
         with open(layout.records / name) as handle:
             for i, line in enumerate(handle):
@@ -503,6 +513,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help=f'redo these stages (and those after them); one of {STAGES}')
     parser.add_argument('--fresh', action='store_true', help='delete OUT and start over')
     args = parser.parse_args(argv)
+    # SIGTERM unwinds like Ctrl-C, so running stages stop their child processes.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         run_demo(Path(args.out), args.scale, args.force, args.fresh)
     except StageFailed as exc:
