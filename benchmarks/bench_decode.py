@@ -228,22 +228,28 @@ def section_tiny(model_dir, samples, device, dtype_name, repeats) -> None:
           f'{len(samples)} real answers ==')
     print(f'  {"":32s} {"tokens/plan":>11s} {"s/plan":>8s} {"ms/token":>9s} '
           f'{"in grammar ms/call":>18s} {"parsed":>7s}')
+    # Interleaved (sample, repeat, mode) so that load changes on a shared machine hit every
+    # mode alike; the best of the repeats counts per sample and mode.
+    best = {}
+    for index, (description, points) in enumerate(samples):
+        targets = {mode: tokenizer(format_completion(description if mode == 'reason' else '',
+                                                     points, 2),
+                                   add_special_tokens=False)['input_ids']
+                   for mode in ('reason', 'trajectory_only')}
+        for _ in range(repeats):
+            for label, mode, constrained in runs:
+                run = generate_forced(model, inputs[mode], targets[mode], eos,
+                                      grammar if constrained else None, mode, device=device,
+                                      clock=True)
+                key = (label, index)
+                if key not in best or run[1] < best[key][1]:
+                    best[key] = run
     results = {}
     for label, mode, constrained in runs:
         tokens, seconds, inside, steps, parsed = [], [], [], [], 0
-        for description, points in samples:
-            text = format_completion(description if mode == 'reason' else '', points, 2)
-            target = tokenizer(text, add_special_tokens=False)['input_ids']
-            best = None
-            for _ in range(repeats):
-                run = generate_forced(model, inputs[mode], target, eos,
-                                      grammar if constrained else None, mode, device=device,
-                                      clock=True)
-                if best is None or run[1] < best[1]:
-                    best = run
-            ids, secs, in_grammar, step_s = best
-            n = len(ids)
-            tokens.append(n)
+        for index in range(len(samples)):
+            ids, secs, in_grammar, step_s = best[(label, index)]
+            tokens.append(len(ids))
             seconds.append(secs)
             inside.append(in_grammar)
             steps.append(statistics.median(step_s))
@@ -372,20 +378,19 @@ def section_2b(tokenizer_dir, device, dtype_name, tokens, repeats) -> None:
     target = target[:tokens]
     n = len(target)
 
-    def measure(constrained: bool):
-        best = None
-        for _ in range(repeats):
+    generate_forced(model, inputs, target[:2], eos, None, max_new_tokens=2, device=device)
+    best = {}
+    for _ in range(repeats):
+        # Alternating, so that both see the same machine load.
+        for constrained in (False, True):
             run = generate_forced(model, inputs, target, eos, grammar if constrained else None,
                                   'trajectory_only', max_new_tokens=n, device=device,
                                   clock=True)
             step = statistics.median(run[3])
-            if best is None or step < best[0]:
-                best = (step, run[2], run[1])
-        return best
-
-    generate_forced(model, inputs, target[:2], eos, None, max_new_tokens=2, device=device)
-    free_step, _, free_total = measure(False)
-    cons_step, inside, cons_total = measure(True)
+            if constrained not in best or step < best[constrained][0]:
+                best[constrained] = (step, run[2], run[1])
+    free_step, _, free_total = best[False]
+    cons_step, inside, cons_total = best[True]
     print(f'  prompt {inputs["input_ids"].shape[1]} tokens; {n} forced trajectory tokens; '
           f'per token = median time between decoding steps (best of {repeats})')
     print(f'  unconstrained: {1e3 * free_step:9.2f} ms/token   generate {free_total:.2f} s')
