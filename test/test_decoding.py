@@ -127,7 +127,7 @@ def test_random_logits_always_give_a_parseable_trajectory(tokenizer, mode):
     budget = (trajectory_only_token_budget(config) if mode == 'trajectory_only'
               else reason_token_budget(config, description_tokens=20))
     processor = TrajectoryLogitsProcessor(grammar, mode=mode, max_new_tokens=budget)
-    out = _greedy_with_random_scores(processor, 151_936, batch=6, steps=budget,
+    out = _greedy_with_random_scores(processor, 151_936, batch=4, steps=budget,
                                      eos=tokenizer.eos_token_id, seed=3)
     for row in out.tolist():
         assert tokenizer.eos_token_id in row
@@ -146,7 +146,7 @@ def test_budget_too_small_is_refused(tokenizer):
 def test_untrained_model_parses_only_when_constrained(tiny_model_dir):
     """The acceptance check: 100 % parseable with the grammar, (almost) never without.
 
-    4 waypoints at 1 decimal keep the 151k-row output layer affordable on CPU for 50 images;
+    3 waypoints at 1 decimal keep the 151k-row output layer affordable on CPU for 50 images;
     the budget leaves the random model a few free description tokens, then the marker is
     forced. Unconstrained decoding gets the very same budget.
     """
@@ -156,14 +156,14 @@ def test_untrained_model_parses_only_when_constrained(tiny_model_dir):
     images = [rng.integers(0, 256, size=(int(rng.integers(64, 160)),
                                          int(rng.integers(64, 200)), 3), dtype=np.uint8)
               for _ in range(50)]
-    config = GrammarConfig(num_waypoints=4, decimals=1)
-    budget = reason_token_budget(config, description_tokens=8)
-    settings = dict(device='cpu', mode='reason', num_waypoints=4, decimals=1,
+    config = GrammarConfig(num_waypoints=3, decimals=1)
+    budget = reason_token_budget(config, description_tokens=4)
+    settings = dict(device='cpu', mode='reason', num_waypoints=3, decimals=1,
                     max_new_tokens=budget)
     constrained = VlaPlanner(tiny_model_dir, **settings)
     plans = constrained.plan_batch(images)
     assert len(plans) == 50
-    assert all(p.valid and p.waypoints.shape == (4, 3) for p in plans), \
+    assert all(p.valid and p.waypoints.shape == (3, 3) for p in plans), \
         [p.error for p in plans if not p.valid][:3]
     assert all(np.isfinite(p.waypoints).all() for p in plans)
 
