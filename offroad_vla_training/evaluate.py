@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument('--baseline', default=None, metavar='RECORDS',
                        help='SFT records to pick in-context demos from; lenient parsing')
     model.add_argument('--mode', default='reason', choices=('reason', 'trajectory_only'))
+    model.add_argument('--decoding', default='auto', choices=('auto', 'constrained', 'free'),
+                       help='constrained trajectory grammar or free text; auto: free with '
+                            '--baseline (the paper\'s protocol), constrained otherwise')
     model.add_argument('--device', default='auto')
     model.add_argument('--dtype', default='auto')
     model.add_argument('--max-new-tokens', type=int, default=None)
@@ -208,7 +211,15 @@ def make_planner(args: argparse.Namespace):
 
     return VlaPlanner(args.model, adapter=args.adapter, device=args.device, dtype=args.dtype,
                       num_waypoints=args.num_waypoints, mode=args.mode, dt=args.dt,
-                      max_new_tokens=args.max_new_tokens, baseline_demos=args.baseline)
+                      max_new_tokens=args.max_new_tokens, baseline_demos=args.baseline,
+                      constrained=constrained_decoding(args))
+
+
+def constrained_decoding(args: argparse.Namespace) -> bool:
+    """Whether the planner decodes with the trajectory grammar (see ``--decoding``)."""
+    if args.decoding == 'auto':
+        return not args.baseline
+    return args.decoding == 'constrained'
 
 
 def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
@@ -687,7 +698,8 @@ def run_evaluation(args: Union[argparse.Namespace, Sequence[str], None] = None) 
     if not selected:
         raise ValueError(f'no usable frames to evaluate:\n{report.summary()}')
     run_info = {'model': args.model, 'adapter': args.adapter, 'baseline': args.baseline,
-                'mode': args.mode, 'through_node': bool(args.through_node), 'source': source,
+                'mode': args.mode, 'constrained_decoding': constrained_decoding(args),
+                'through_node': bool(args.through_node), 'source': source,
                 'num_frames_available': len(frames), 'num_frames_evaluated': len(selected),
                 'num_waypoints': args.num_waypoints, 'dt': args.dt}
     t0 = time.perf_counter()

@@ -205,3 +205,14 @@ def test_bag_through_node_end_to_end_with_the_tiny_model(synthetic_root, tiny_mo
     assert '| L2 1s (m) |' in (out / 'results.md').read_text()
     _check_figures(result)
     shutil.rmtree(out / 'images')
+
+
+def test_baselines_decode_freely_and_our_models_with_the_grammar():
+    from offroad_vla_training.evaluate import build_parser, constrained_decoding
+
+    parse = build_parser().parse_args
+    assert constrained_decoding(parse(['--out', 'o', '--model', 'm']))
+    assert not constrained_decoding(parse(['--out', 'o', '--model', 'm', '--baseline', 'r']))
+    assert constrained_decoding(parse(['--out', 'o', '--model', 'm', '--baseline', 'r',
+                                       '--decoding', 'constrained']))
+    assert not constrained_decoding(parse(['--out', 'o', '--model', 'm', '--decoding', 'free']))
