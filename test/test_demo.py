@@ -36,7 +36,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     assert raw and len(raw) == len(refined) == len(pretrain)
     for record in raw + refined + pairs:
         image = Path(record['images'][0])
-        assert image.is_file() and image.parts[-4] in sequences
+        assert image.is_file() and image.parts[-3] in sequences
     # Same frames, same trajectory; only the language differs.
     assert [r['meta']['waypoints'] for r in raw] == [r['meta']['waypoints'] for r in refined]
     assert raw[0]['completion'] != refined[0]['completion']
