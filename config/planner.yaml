@@ -15,6 +15,7 @@ planner_node:
     dtype: auto             # auto | float32 | float16 | bfloat16
     mode: reason            # reason (description, then trajectory) | trajectory_only
     num_waypoints: 8        # 0.5 s apart: t+0.5 ... t+4.0 s
+    decimals: -1            # -1 = as the adapter was trained (its answer_format.json), else 2
     max_new_tokens: 0       # 0 = the planner's own budget for the mode and waypoint count
     image_topic: /camera/image_raw
     compressed: false       # true: sensor_msgs/CompressedImage on <image_topic>/compressed

@@ -52,6 +52,7 @@ PARAMETER_DEFAULTS: Dict[str, object] = {
     'dtype': 'auto',
     'mode': 'reason',
     'num_waypoints': 8,
+    'decimals': -1,
     'max_new_tokens': 0,
     'image_topic': '/camera/image_raw',
     'compressed': False,
@@ -74,6 +75,8 @@ PARAMETER_DESCRIPTIONS = {
     'dtype': 'auto, float32, float16 or bfloat16 (read at start-up)',
     'mode': 'reason (description, then trajectory) or trajectory_only (read at start-up)',
     'num_waypoints': 'waypoints per trajectory, 0.5 s apart (read at start-up)',
+    'decimals': 'decimals of the trajectory text; -1 = as the adapter was trained '
+                '(answer_format.json), else 2 (read at start-up)',
     'max_new_tokens': 'generation budget; 0 = the planner picks one (read at start-up)',
     'image_topic': 'camera topic; with compressed:=true, <image_topic>/compressed is used',
     'compressed': 'subscribe to sensor_msgs/CompressedImage (JPEG/PNG) instead of Image',
@@ -116,6 +119,8 @@ def validate_parameter(name: str, value) -> Optional[str]:
         return f'dtype must be one of {DTYPES}, got {value!r}'
     if name == 'num_waypoints' and not 1 <= value <= MAX_WAYPOINTS:
         return f'num_waypoints must be in 1..{MAX_WAYPOINTS}, got {value}'
+    if name == 'decimals' and not -1 <= value <= 6:
+        return f'decimals must be in -1..6 (-1 = from the adapter), got {value}'
     if name == 'max_new_tokens' and value < 0:
         return f'max_new_tokens must be >= 0 (0 = planner default), got {value}'
     if name == 'min_period_s' and not (math.isfinite(value) and value >= 0.0):
@@ -296,6 +301,8 @@ class PlannerNode(Node):
             return VlaPlanner(model, adapter=adapter or None, device=params['device'],
                               dtype=params['dtype'], num_waypoints=int(params['num_waypoints']),
                               mode=params['mode'],
+                              decimals=None if int(params['decimals']) < 0
+                              else int(params['decimals']),
                               max_new_tokens=int(params['max_new_tokens']) or None)
         except Exception as exc:  # noqa: BLE001 - any failure means "cannot load"
             reason = ' '.join(f'{type(exc).__name__}: {exc}'.split())

@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from offroad_vla_planner import model_io
+from offroad_vla_planner import answer_format, model_io
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.prompting import check_mode, prompt_messages
 from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_DT,
@@ -61,7 +62,8 @@ class VlaPlanner:
             then pass ``processor`` too).
         adapter: optional LoRA adapter folder (peft).
         device, dtype: where and in which precision to run ('auto': GPU + bf16 when possible).
-        num_waypoints, dt, decimals: the trajectory asked for (must match training).
+        num_waypoints, dt, decimals: the trajectory asked for (must match training);
+            ``decimals=None`` takes the adapter's ``answer_format.json`` (else 2).
         mode: 'reason' (description then trajectory) or 'trajectory_only'.
         max_new_tokens: generation budget; default covers the longest legal answer.
         max_pixels: images with more pixels are shrunk (aspect kept) before the processor.
@@ -81,7 +83,7 @@ class VlaPlanner:
     def __init__(self, model, adapter: Optional[Union[str, os.PathLike]] = None,
                  device: str = 'auto', dtype='auto', num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
                  mode: str = 'reason', max_new_tokens: Optional[int] = None,
-                 decimals: int = DEFAULT_DECIMALS, dt: float = DEFAULT_DT,
+                 decimals: Optional[int] = None, dt: float = DEFAULT_DT,
                  max_pixels: Optional[int] = 65536, constrained: bool = True,
                  baseline_demos: Optional[Union[Sequence[Demo], str, os.PathLike]] = None,
                  merge_adapter: bool = False, int_digits: int = 2, processor=None):
@@ -91,7 +93,13 @@ class VlaPlanner:
         if num_waypoints < 1:
             raise ValueError(f'num_waypoints must be >= 1, got {num_waypoints}')
         self.num_waypoints = int(num_waypoints)
-        self.decimals = int(decimals)
+        self.answer_format = (answer_format.read_format(adapter)
+                              or answer_format.read_format(model if isinstance(
+                                  model, (str, os.PathLike)) else None))
+        self.decimals = int(self._from_format('decimals', decimals, DEFAULT_DECIMALS))
+        self._from_format('mode', self.mode, None)
+        self._from_format('num_waypoints', self.num_waypoints, None)
+        self._from_format('dt', float(dt), None)
         self.dt = float(dt)
         self.max_pixels = None if max_pixels is None else int(max_pixels)
         self.constrained = bool(constrained)
@@ -141,6 +149,21 @@ class VlaPlanner:
             # Fails early (ValueError) when the budget cannot fit a whole trajectory.
             self._logits_processor()
         self.prompt_text = model_io.render_prompt(self.processor, self.messages())
+
+    def _from_format(self, name: str, given, default):
+        """``given`` if set, else the trained answer format's value, else ``default``.
+
+        A given value that differs from what the adapter was trained on is allowed (e.g. for
+        experiments) but warned about: the prompt and grammar then differ from training.
+        """
+        trained = getattr(self.answer_format, name) if self.answer_format else None
+        if given is None:
+            return trained if trained is not None else default
+        if trained is not None and given != trained:
+            warnings.warn(f'{name}={given!r} differs from the {trained!r} the model was '
+                          f'trained with ({answer_format.FORMAT_FILE}); plans will suffer',
+                          stacklevel=3)
+        return given
 
     # ----- prompt -----
 

@@ -80,8 +80,8 @@ class DemoScale:
 SCALES = {
     'full': DemoScale(
         train_scenes=8, val_scenes=1, test_scenes=2, frames=200, width=256, height=192,
-        image_max_pixels=128 * 96, decimals=1, pretrain_steps=300, adapter_steps=400,
-        orpo_steps=200, batch_size=16, learning_rate=1e-3, pretrain_learning_rate=1e-3,
+        image_max_pixels=128 * 96, decimals=1, pretrain_steps=200, adapter_steps=250,
+        orpo_steps=200, batch_size=16, learning_rate=2e-3, pretrain_learning_rate=1e-3,
         lora_r=32, eval_frames=160, node_frames=60,
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
                    num_key_value_heads=2, head_dim=32, text_intermediate_size=384,
@@ -407,9 +407,13 @@ def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
     jobs = []
     for name, (kind, records) in ADAPTERS.items():
         steps = scale.orpo_steps if kind == 'orpo' else scale.adapter_steps
+        # An ORPO pair is two rows (chosen and rejected): half the pairs per step keeps the
+        # rows per step, and so the cost per step, equal to SFT's.
+        extra = (['--per_device_train_batch_size', max(1, scale.batch_size // 2)]
+                 if kind == 'orpo' else [])
         jobs.append(Job(name, _train_argv(kind, base, layout.records / records,
                                           layout.models / name, scale, steps,
-                                          scale.learning_rate, 'lora'),
+                                          scale.learning_rate, 'lora', extra),
                         layout.logs / f'train_{name}.log'))
     return {'jobs': run_jobs(jobs, parallel=2)}
 
@@ -434,6 +438,7 @@ def stage_evaluate(layout: Layout, scale: DemoScale) -> dict:
         argv = ['--dataset', layout.root, '--split', 'testing', '--model',
                 layout.models / 'base', '--out', _eval_dir(layout, name), '--name', name,
                 '--max-frames', scale.eval_frames, '--batch-size', 8, '--plots', 6,
+                '--decimals', scale.decimals,
                 '--device', 'cpu', '--no-progress']
         if adapter:
             argv += ['--adapter', layout.models / adapter]
@@ -452,6 +457,7 @@ def stage_node(layout: Layout, scale: DemoScale) -> dict:
         argv = ['--bag', bag, '--through-node', '--model', layout.models / 'base',
                 '--adapter', layout.models / 'orpo', '--out', layout.evals / f'node_{bag.name}',
                 '--name', name, '--max-frames', scale.node_frames, '--plots', 4,
+                '--decimals', scale.decimals,
                 '--device', 'cpu', '--no-progress']
         jobs.append(Job(name, module('offroad_vla_training.evaluate', *argv),
                         layout.logs / f'node_{bag.name}.log', threads=2))

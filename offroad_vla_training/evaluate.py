@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument('--baseline', default=None, metavar='RECORDS',
                        help='SFT records to pick in-context demos from; lenient parsing')
     model.add_argument('--mode', default='reason', choices=('reason', 'trajectory_only'))
+    model.add_argument('--decimals', type=int, default=None,
+                       help="decimals of the trajectory text (default: the adapter's "
+                            'answer_format.json, else 2)')
     model.add_argument('--decoding', default='auto', choices=('auto', 'constrained', 'free'),
                        help='constrained trajectory grammar or free text; auto: free with '
                             '--baseline (the paper\'s protocol), constrained otherwise')
@@ -211,6 +214,7 @@ def make_planner(args: argparse.Namespace):
 
     return VlaPlanner(args.model, adapter=args.adapter, device=args.device, dtype=args.dtype,
                       num_waypoints=args.num_waypoints, mode=args.mode, dt=args.dt,
+                      decimals=args.decimals,
                       max_new_tokens=args.max_new_tokens, baseline_demos=args.baseline,
                       constrained=constrained_decoding(args))
 
@@ -368,6 +372,8 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
         params['adapter'] = str(args.adapter)
     if args.max_new_tokens:
         params['max_new_tokens'] = str(args.max_new_tokens)
+    if args.decimals is not None:
+        params['decimals'] = str(args.decimals)
     node_cmd = [sys.executable, '-m', 'offroad_vla_planner.planner_node', '--ros-args']
     for key, value in params.items():
         node_cmd += ['-p', f'{key}:={value}']

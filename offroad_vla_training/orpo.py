@@ -33,7 +33,7 @@ from typing import Dict, Optional, Sequence, Tuple
 from offroad_vla_training.train_common import (LOG, check_lora_placement, describe_trainable,
                                                device_flags, finish, load_base, lora_config,
                                                records_dataset, resolve_resume, run_cli,
-                                               training_arguments)
+                                               save_answer_format, training_arguments)
 from offroad_vla_training.train_config import OrpoConfig
 
 METRICS = ('nll', 'or_loss', 'log_odds_chosen', 'log_odds_rejected', 'log_odds_margin',
@@ -220,6 +220,7 @@ def run_orpo(cfg: OrpoConfig) -> dict:
     if resume:
         LOG.info('resuming from %s', resume)
     trainer.train(resume_from_checkpoint=resume)
+    save_answer_format(trainer, cfg, records)
     return finish(trainer, cfg, 'orpo', report, resume)
 
 

@@ -27,7 +27,7 @@ from typing import Optional, Sequence
 from offroad_vla_training.train_common import (LOG, check_lora_placement, describe_trainable,
                                                device_flags, finish, load_base, lora_config,
                                                records_dataset, resolve_resume, run_cli,
-                                               training_arguments)
+                                               save_answer_format, training_arguments)
 from offroad_vla_training.train_config import SftConfig
 
 
@@ -74,6 +74,7 @@ def run_sft(cfg: SftConfig) -> dict:
     if resume:
         LOG.info('resuming from %s', resume)
     trainer.train(resume_from_checkpoint=resume)
+    save_answer_format(trainer, cfg, records)
     return finish(trainer, cfg, 'sft', report, resume)
 
 

@@ -207,6 +207,19 @@ def atomic_write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def save_answer_format(trainer, cfg: TrainConfig, records: Sequence[dict]) -> None:
+    """Write ``answer_format.json`` (trajectory format of the records) beside the adapter.
+
+    The planner reads it, so it asks for exactly the trajectory the adapter learnt. Records
+    without planner meta (generic caption pretraining) write nothing.
+    """
+    from offroad_vla_planner.answer_format import format_from_records, write_format
+
+    fmt = format_from_records(records)
+    if fmt is not None and trainer.is_world_process_zero():
+        write_format(cfg.output_dir, fmt)
+
+
 def finish(trainer, cfg: TrainConfig, kind: str, report, resumed_from: Optional[str]) -> dict:
     """Save the final adapter (or model) + processor and the training curve; main process only.
 
