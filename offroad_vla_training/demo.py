@@ -82,7 +82,7 @@ SCALES = {
         train_scenes=8, val_scenes=1, test_scenes=2, frames=200, width=256, height=192,
         image_max_pixels=128 * 96, decimals=1, pretrain_steps=200, adapter_steps=250,
         orpo_steps=200, batch_size=16, learning_rate=2e-3, pretrain_learning_rate=1e-3,
-        lora_r=32, eval_frames=160, node_frames=60,
+        lora_r=32, eval_frames=120, node_frames=40,
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
                    num_key_value_heads=2, head_dim=32, text_intermediate_size=384,
                    mrope_section=(8, 4, 4), vision_depth=2, vision_hidden_size=64,

@@ -126,7 +126,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     lines += ['## What ran', '']
     world = stages.get('world', {})
     records = stages.get('records', {})
-    lines.append(f'- World: {world.get("scenes")} drives of {scale.frames} frames at '
+    scenes = ', '.join(f'{n} {split}' for split, n in (world.get('scenes') or {}).items())
+    lines.append(f'- World: drives ({scenes}) of {scale.frames} frames at '
                  f'{scale.width}x{scale.height} (ORAD-3D layout), testing drives also as MCAP '
                  'bags.')
     if records.get('counts'):
@@ -143,9 +144,9 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
                  f'(vision tower frozen), lr {scale.learning_rate:g}, batch '
                  f'{scale.batch_size}, {scale.adapter_steps} steps for SFT and '
                  f'{scale.orpo_steps} for ORPO (each ORPO step scores chosen and rejected); '
-                 'ORPO starts from the base model, as the paper\'s authors did. lr is 10x the '
-                 'paper\'s 1e-4 because this base model is tiny and trained from scratch; '
-                 'it is the same for all adapters.')
+                 'ORPO starts from the base model, as the paper\'s authors did. lr is '
+                 f'{scale.learning_rate / 1e-4:g}x the paper\'s 1e-4 because this base model '
+                 'is tiny and trained from scratch; it is the same for all adapters.')
     lines.append(f'- Trajectories: 8 waypoints at 0.5 s, {scale.decimals} decimal(s), images '
                  f'resized to {scale.image_max_pixels} pixels.')
     lines += ['', '## Timings', '', '| Stage | Seconds |', '|---|---:|']
@@ -177,6 +178,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
             if node:
                 lines.append(f'- {name}: ' + ', '.join(
                     f'{k} {v}' for k, v in node.items() if not isinstance(v, (dict, list))))
+        lines.append('- Bags carry no occupancy grid, so S_trav is undefined through the node; '
+                     'the in-process table scores the same drives with their occupancy.')
     else:
         lines.append('No node run was found.')
 
@@ -185,7 +188,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     base_name = next((n for n in by_name if n.startswith('Base model + in-context')), None)
     plain_base = next((n for n in by_name if n == 'Base model (no adapter)'), None)
     for trained in ('SFT, raw language', 'SFT, refined language', 'Terrain-aware ORPO'):
-        for untrained in (base_name, plain_base):
+        # The in-context row has no trajectory to compare with (see below) when it never parses.
+        for untrained in (plain_base or base_name,):
             if trained in by_name and untrained:
                 lines.append('- ' + _compare(trained, by_name[trained], untrained,
                                              by_name[untrained]))
@@ -195,6 +199,11 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     if 'Terrain-aware ORPO' in by_name and 'SFT, refined language' in by_name:
         lines.append('- ' + _compare('ORPO', by_name['Terrain-aware ORPO'], 'refined SFT',
                                      by_name['SFT, refined language']))
+    for name, metrics in runs:
+        if metrics['num_frames'] and metrics['num_parse_failures'] == metrics['num_frames']:
+            lines.append(f'- {name}: no answer held a trajectory ({metrics["num_frames"]} of '
+                         f'{metrics["num_frames"]} unparseable even with lenient parsing): the '
+                         'model answers with a caption, the only task it was pretrained on.')
     lines.append('- The paper reports (ORAD-3D, Qwen3-VL-2B): refined SFT 0.97 m / 6.05 %, raw '
                  'SFT 1.01 m / 6.67 %; S_trav / S_z ORPO 0.644 / 0.322, refined SFT 0.621 / '
                  '0.428. This demo is a 1-million-parameter model trained for minutes on a '
