@@ -71,7 +71,8 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     assert len(node_dirs) == scale.test_scenes
     node = json.loads((node_dirs[0] / 'metrics.json').read_text())
     assert node['run']['through_node'] and node['metrics']['num_frames'] == scale.node_frames
-    answered = [r for r in _lines(node_dirs[0] / 'predictions.jsonl') if r['raw_text']]
+    # The node's answer is its Path (the String may be empty for a barely trained model).
+    answered = [r for r in _lines(node_dirs[0] / 'predictions.jsonl') if r['pred'] is not None]
     assert answered, 'the node answered no frame'
 
     # report: both tables for every model, with the measured numbers of metrics.json.
