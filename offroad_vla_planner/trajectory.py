@@ -37,6 +37,9 @@ _MINUS_LOOKALIKES = str.maketrans({'\u2212': '-', '\u2013': '-', '\u2014': '-', 
                                    '\uff0d': '-'})
 
 
+_NEGATIVE_ZERO = re.compile(r'(?<=[\[,])-(?=0(?:\.0*)?[,\]])')
+
+
 def format_trajectory(waypoints, decimals: int = 2) -> str:
     """Format (N, 3) waypoints as ``[x,y,z],[x,y,z],...`` with fixed decimals and no spaces.
 
@@ -48,15 +51,10 @@ def format_trajectory(waypoints, decimals: int = 2) -> str:
     if decimals < 0:
         raise ValueError(f'decimals must be >= 0, got {decimals}')
     fmt = f'{{:.{decimals}f}}'
-
-    def num(v: float) -> str:
-        text = fmt.format(v)
-        # '-0.00' carries no information and costs a token.
-        if float(text) == 0.0:
-            text = fmt.format(0.0)
-        return text
-
-    return ','.join('[' + ','.join(num(v) for v in p) + ']' for p in points)
+    point = f'[{fmt},{fmt},{fmt}]'
+    body = ','.join([point.format(*p) for p in points.tolist()])
+    # '-0.00' carries no information and costs a token.
+    return _NEGATIVE_ZERO.sub('', body) if '-' in body else body
 
 
 def format_completion(description: str, waypoints, decimals: int = 2) -> str:

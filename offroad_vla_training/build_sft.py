@@ -23,7 +23,8 @@ from typing import Dict, Optional, Sequence
 from offroad_vla_training.frames import Frame, SkipReport
 from offroad_vla_training.records import (add_source_arguments, atomic_output,
                                           check_arguments, drop, dumps, progress, sft_record,
-                                          source_from_args, write_report)
+                                          source_from_args, targets_of_frames,
+                                          write_report)
 from offroad_vla_training.refine import MotionPool
 
 
@@ -56,10 +57,13 @@ class Describer:
 def fit_pool(source, refiner, show_progress: bool = True) -> MotionPool:
     """Stage 2 statistics from a geometry-only pass over the source."""
     config = getattr(refiner, 'config', None) or getattr(refiner.offline, 'config')
+    iter_targets = getattr(source, 'iter_targets', None)
+    batches = (iter_targets() if iter_targets is not None
+               else targets_of_frames(source.iter_frames(report=SkipReport(), light=True)))
     pool = MotionPool(config)
-    for frame in progress(source.iter_frames(report=SkipReport(), light=True), show_progress,
-                          'refiner statistics'):
-        pool.add(frame.sequence, frame.waypoints, frame.key)
+    for sequence, keys, waypoints in progress(batches, show_progress, 'refiner statistics',
+                                              unit='sequence'):
+        pool.add_many(sequence, waypoints, keys)
     refiner.pool = pool
     return pool
 

@@ -87,10 +87,14 @@ def read_calib(path) -> Calibration:
         ValueError: naming the line and key that is malformed (no ``key:``, non-numeric or
             non-finite value, wrong count) or the required key (cam_K, cam_RT) that is missing.
     """
-    values: Dict[str, np.ndarray] = {}
     with open(path, 'r', encoding='utf-8', errors='replace') as handle:
-        lines = handle.read().splitlines()
-    for number, line in enumerate(lines, 1):
+        return parse_calib(handle.read())
+
+
+def parse_calib(text: str) -> Calibration:
+    """Parse the text of a calibration file (see :func:`read_calib`)."""
+    values: Dict[str, np.ndarray] = {}
+    for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(':')
@@ -114,9 +118,31 @@ def read_calib(path) -> Calibration:
     for key in ('cam_K', 'cam_RT'):
         if key not in values:
             raise ValueError(f'calib: missing {key}')
+    for array in values.values():
+        array.flags.writeable = False  # one parsed calibration may serve many frames
     return Calibration(K=values['cam_K'].reshape(3, 3), RT=values['cam_RT'].reshape(4, 4),
                        lidar_R=values['lidar_R'].reshape(3, 3) if 'lidar_R' in values else None,
                        lidar_T=values['lidar_T'] if 'lidar_T' in values else None)
+
+
+class _CalibCache:
+    """Parsed calibrations by file text: the files of a sequence are nearly always identical,
+    so each distinct text is parsed once (the read is still per frame)."""
+
+    def __init__(self, size: int = 8):
+        self._parsed: Dict[str, Calibration] = {}
+        self._size = size
+
+    def read(self, path) -> Calibration:
+        with open(path, 'r', encoding='utf-8', errors='replace') as handle:
+            text = handle.read()
+        calib = self._parsed.get(text)
+        if calib is None:
+            calib = parse_calib(text)  # raises on a malformed file: nothing is cached then
+            if len(self._parsed) >= self._size:
+                self._parsed.pop(next(iter(self._parsed)))
+            self._parsed[text] = calib
+        return calib
 
 
 @dataclass
@@ -140,6 +166,24 @@ class Poses:
         return len(self.ts_ms)
 
 
+def _poses_if_clean(lines: List[str]) -> Optional[Poses]:
+    """The common case in one vectorised parse: every non-empty line has 7 fields, an integer
+    timestamp first, finite numbers and increasing stamps. None sends the file through the
+    line-by-line parser of :func:`read_poses`, which names each problem."""
+    rows = [line.replace(',', ' ').split() for line in lines if line.strip()]
+    if not rows or any(len(row) != len(_POSE_FIELDS) or not row[0].isdigit() for row in rows):
+        return None
+    try:
+        array = np.asarray([row[1:] for row in rows], dtype=np.float64)
+    except ValueError:
+        return None
+    ts_ms = np.asarray([int(row[0]) for row in rows], dtype=np.int64)
+    if not np.all(np.isfinite(array)) or np.any(np.diff(ts_ms) <= 0):
+        return None
+    return Poses(ts_ms=ts_ms, xyz=array[:, :3], rpy_deg=array[:, 3:],
+                 bad_ms=np.zeros(0, dtype=np.int64), problems=[])
+
+
 def read_poses(path) -> Poses:
     """Parse ``poses.txt``: ``ts,x,y,z,roll,pitch,yaw`` per line (commas or whitespace).
 
@@ -153,6 +197,9 @@ def read_poses(path) -> Poses:
     """
     with open(path, 'r', encoding='utf-8', errors='replace') as handle:
         lines = handle.read().splitlines()
+    clean = _poses_if_clean(lines)
+    if clean is not None:
+        return clean
     rows: List[List[float]] = []
     stamps: List[int] = []
     bad: List[Tuple[int, Optional[int]]] = []  # (index among good rows, ts or None)
@@ -376,6 +423,12 @@ def _list_dir(path: Path) -> Dict[str, str]:
         return {}
 
 
+def _good_stamps(images: Dict[str, str]) -> List[str]:
+    """Sorted stems of ``image_data`` that are 13-digit timestamps of PNG files."""
+    return [ts for ts in sorted(images)
+            if _TS_RE.match(ts) and images[ts].lower().endswith('.png')]
+
+
 class OradDataset:
     """An ORAD-3D root folder.
 
@@ -446,31 +499,53 @@ class OradDataset:
             yield from self._iter_sequence(split, name, target, num_waypoints, dt, report,
                                            load_caption and not light, light, max_gap)
 
+    def iter_targets(self, split: str, num_waypoints: int = 8, dt: float = 0.5,
+                     sequences: Optional[Sequence[str]] = None, max_gap: float = 1.0
+                     ) -> Iterator[Tuple[str, List[str], np.ndarray]]:
+        """``(sequence, frame keys, waypoints (F, N, 3))`` per sequence: the time-sampled
+        ground truth of every frame that has one, as :meth:`iter_frames` with
+        ``light=True`` yields it, without building frames (a geometry-only first pass such
+        as fitting the refiner's statistics reads nothing but the listing and poses.txt).
+        Skips are not reported here; the full pass reports them."""
+        names = self.sequences(split)
+        if sequences is not None:
+            names = [n for n in names if n in set(sequences)]
+        for name in names:
+            folder = self.root / split / name
+            good = _good_stamps(_list_dir(folder / 'image_data'))
+            if not good:
+                continue
+            try:
+                poses = read_poses(folder / 'poses.txt')
+            except (OSError, ValueError):
+                continue
+            future, _, reasons = poses_targets(poses, [int(t) for t in good], num_waypoints,
+                                               dt, max_gap)
+            keep = [i for i, reason in enumerate(reasons) if reason is None]
+            if keep:
+                yield name, [f'{split}_{name}_{good[i]}' for i in keep], future[keep]
+
     def _iter_sequence(self, split, name, target, num_waypoints, dt, report, load_caption,
                        light, max_gap) -> Iterator[Frame]:
         folder = self.root / split / name
         images = _list_dir(folder / 'image_data')
         stamps = sorted(images)
-        good = []
-        for ts in stamps:
-            key = f'{split}_{name}_{ts}'
-            if not _TS_RE.match(ts) or not images[ts].lower().endswith('.png'):
-                _skip(report, key, f'image: unexpected file name '
+        good = _good_stamps(images)
+        if len(good) < len(stamps):
+            for ts in sorted(set(stamps).difference(good)):
+                _skip(report, f'{split}_{name}_{ts}', f'image: unexpected file name '
                       f'({os.path.basename(images[ts])!r})')
-            else:
-                good.append(ts)
         if not good:
             if not stamps:
                 report.skip(f'{split}_{name}', 'sequence: no images in image_data',
                             category='sequence: no images')
             return
         calibs = {} if light else _list_dir(folder / 'calib')
+        calib_cache = _CalibCache()
         captions = _list_dir(folder / 'scene_data') if load_caption else {}
         paths = _list_dir(folder / 'local_path')
-        occupancy = {}
-        for stem, path in _list_dir(folder / 'occupancy').items():
-            if path.endswith(_OCC_SUFFIXES):
-                occupancy[stem] = Path(path)
+        occupancy = {stem: path for stem, path in _list_dir(folder / 'occupancy').items()
+                     if path.endswith(_OCC_SUFFIXES)}
 
         future = past = reasons = None
         if target == 'poses':
@@ -487,6 +562,7 @@ class OradDataset:
                             category='poses: malformed line (dropped)')
             future, past, reasons = poses_targets(poses, [int(t) for t in good],
                                                   num_waypoints, dt, max_gap)
+            past_ok = np.all(np.isfinite(past), axis=2)
 
         for index, ts in enumerate(good):
             key = f'{split}_{name}_{ts}'
@@ -496,7 +572,7 @@ class OradDataset:
                     _skip(report, key, reasons[index])
                     continue
                 waypoints = future[index]
-                frame_past = past[index][np.all(np.isfinite(past[index]), axis=1)]
+                frame_past = past[index][past_ok[index]]
             if ts in paths:
                 extra['local_path'] = Path(paths[ts])
             if target == 'local_path':
@@ -524,7 +600,7 @@ class OradDataset:
                     _skip(report, key, 'calib: missing')
                     continue
                 try:
-                    calib = read_calib(calibs[ts])
+                    calib = calib_cache.read(calibs[ts])
                 except OSError as exc:
                     _skip(report, key, f'calib: unreadable ({exc.strerror})')
                     continue
@@ -544,5 +620,6 @@ class OradDataset:
                         image_path=Path(images[ts]),
                         waypoints=np.asarray(waypoints, dtype=np.float64),
                         dt=float(dt), caption=caption, calib=calib,
-                        occupancy_path=occupancy.get(ts), past=frame_past, target=target,
+                        occupancy_path=Path(occupancy[ts]) if ts in occupancy else None,
+                        past=frame_past, target=target,
                         extra=extra)

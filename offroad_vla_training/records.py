@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import os
 import sys
 import tempfile
 from pathlib import Path
-from typing import Dict, Iterable, Iterator, List, Optional, Sequence
+from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -122,6 +123,29 @@ class OradSource:
         return self.dataset.iter_frames(self.split, target=self.target,
                                         num_waypoints=self.num_waypoints, dt=self.dt,
                                         report=report, sequences=self.sequences, light=light)
+
+    def iter_targets(self) -> Iterator[Tuple[str, List[str], np.ndarray]]:
+        """``(sequence, keys, waypoints (F, N, 3))`` per sequence, geometry only (a cheap
+        first pass; see :meth:`OradDataset.iter_targets`). ``local_path`` targets read one
+        file per frame, so they come from a light frame pass."""
+        if self.target == 'poses':
+            yield from self.dataset.iter_targets(self.split, self.num_waypoints, self.dt,
+                                                 self.sequences)
+            return
+        yield from targets_of_frames(self.iter_frames(SkipReport(), light=True))
+
+
+def targets_of_frames(frames: Iterable[Frame]) -> Iterator[Tuple[str, List[str], np.ndarray]]:
+    """Group consecutive frames of one sequence (and waypoint count) into target batches."""
+    batch: List[Frame] = []
+    for frame in itertools.chain(frames, [None]):
+        if batch and (frame is None or frame.sequence != batch[0].sequence
+                      or np.shape(frame.waypoints) != np.shape(batch[0].waypoints)):
+            yield (batch[0].sequence, [f.key for f in batch],
+                   np.stack([np.asarray(f.waypoints, dtype=np.float64) for f in batch]))
+            batch = []
+        if frame is not None:
+            batch.append(frame)
 
 
 class BagSource:

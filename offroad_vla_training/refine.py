@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import re
 from dataclasses import dataclass
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from offroad_vla_training.frames import Frame
 from offroad_vla_training.metrics import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
@@ -180,6 +180,86 @@ def motion_features(waypoints, config: RefineConfig = RefineConfig()) -> Motion:
                   float(grade), slope, merged, roughness)
 
 
+def motion_features_batch(waypoints, config: RefineConfig = RefineConfig()) -> List[Motion]:
+    """:func:`motion_features` of F paths of the same length at once ((F, N, 3) array).
+
+    The same quantities, computed with array operations over all paths instead of a dozen
+    small numpy calls per path (the per-call overhead dominates for 8-point paths). Paths
+    with non-finite points or a zero-length step (where ``np.interp`` needs the scalar code's
+    exact handling of repeated knots) go through :func:`motion_features`.
+    """
+    w = np.asarray(waypoints, dtype=np.float64)
+    if w.ndim != 3 or w.shape[-1] != 3:
+        raise ValueError(f'waypoints must be (F, N, 3), got shape {w.shape}')
+    F, N = w.shape[:2]
+    if F == 0:
+        return []
+    p = np.concatenate([np.zeros((F, 1, 3)), w], axis=1)  # (F, N+1, 3), ego origin first
+    seg = p[:, 1:, :2] - p[:, :-1, :2]
+    seg_len = np.hypot(seg[..., 0], seg[..., 1])
+    s = np.concatenate([np.zeros((F, 1)), np.cumsum(seg_len, axis=1)], axis=1)
+    length = s[:, -1]
+    x, z = p[..., 0], p[..., 2]
+    scalar = ~np.all(np.isfinite(w), axis=(1, 2)) | np.any(seg_len == 0.0, axis=1)
+    still = length < max(config.min_length, 1e-6)
+    safe_len = np.where(still | scalar, 1.0, length)
+    rows = np.arange(F)
+    lateral = x[rows, np.argmax(np.abs(x), axis=1)]
+    ratio = lateral / safe_len
+    moving = seg_len > 0.05
+    heading = np.degrees(np.arctan2(seg[..., 0], seg[..., 1]))
+    any_moving = moving.any(axis=1)
+    turn_deg = np.where(any_moving, np.max(np.where(moving, np.abs(heading), -np.inf), axis=1),
+                        0.0)
+    turning = (np.abs(ratio) >= config.straight_ratio) & any_moving
+    sign = np.where(ratio > 0, 1.0, -1.0)
+    reached = moving & (sign[:, None] * heading >= 0.2 * turn_deg[:, None])
+    first = np.argmax(reached, axis=1)
+    onset = np.where(reached.any(axis=1),
+                     s[rows, first + 1] / safe_len - seg_len[rows, first] / safe_len, 0.0)
+    counter = np.max(-sign[:, None] * x, axis=1) > np.maximum(
+        0.5 * np.abs(lateral), config.straight_ratio * safe_len)
+    dz = z[:, -1]
+    grade = dz / safe_len
+    # Linear interpolation of z at the thirds of the path (np.interp's formula, row-wise).
+    q = length[:, None] * np.linspace(0.0, 1.0, 4)[None, :]
+    q[:, -1] = length
+    j = np.clip(np.sum(s[:, None, :] <= q[:, :, None], axis=2) - 1, 0, N - 1)
+    s0, s1 = np.take_along_axis(s, j, 1), np.take_along_axis(s, j + 1, 1)
+    z0, z1 = np.take_along_axis(z, j, 1), np.take_along_axis(z, j + 1, 1)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        thirds = (z1 - z0) / (s1 - s0) * (q - s0) + z0
+    thirds = np.where(q == s0, z0, thirds)
+    thirds[:, -1] = z[:, -1]
+    trend = (dz / safe_len)[:, None] * s
+    trend[:, -1] = dz
+    roughness = np.std(z - trend, axis=1)
+    out = []
+    for i in range(F):
+        if scalar[i]:
+            out.append(motion_features(w[i], config))
+            continue
+        if still[i]:
+            out.append(Motion(float(length[i]), 0.0, 0.0, 'still', 0.0, 0.0, False,
+                              float(dz[i]), 0.0, 'flat', ('flat',), 0.0))
+            continue
+        turn = 'straight'
+        if abs(ratio[i]) >= config.straight_ratio:
+            turn = 'right' if ratio[i] > 0 else 'left'
+        third = float(length[i]) / 3.0
+        phases = [_slope_class(float(thirds[i, k + 1] - thirds[i, k]), third,
+                               config.segment_grade, config.segment_dz) for k in range(3)]
+        merged = tuple(c for k, c in enumerate(phases) if k == 0 or c != phases[k - 1])
+        out.append(Motion(float(length[i]), float(lateral[i]), float(ratio[i]), turn,
+                          float(turn_deg[i]), max(float(onset[i]), 0.0) if turning[i] else 0.0,
+                          bool(counter[i]) if turning[i] else False, float(dz[i]),
+                          float(grade[i]),
+                          _slope_class(float(dz[i]), float(length[i]), config.flat_grade,
+                                       config.flat_dz),
+                          merged, float(roughness[i])))
+    return out
+
+
 def _slope_class(dz: float, length: float, grade: float, min_dz: float) -> str:
     if length <= 0:
         return 'flat'
@@ -210,59 +290,123 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig =
                         labels: Sequence[int] = NON_TRAVERSABLE_LABELS) -> List[Obstacle]:
     """Stage 1 obstacles: non-traversable BEV cells within ``config.corridor`` of the path.
 
-    One entry per (label, side), the closest first. Cells beyond the end of the path are
-    ignored (the path does not reach them).
+    Distances are exact, from each cell centre to the polyline through the ego origin and
+    the waypoints. One entry per (label, side), the closest first. Cells beyond the end of
+    the path (projecting past its last point by more than a cell) are ignored: the path does
+    not reach them.
     """
-    p = _with_origin(waypoints)
-    s = _arc_length(p)
-    if s[-1] < 1e-6:
+    path = _Polyline(waypoints)
+    box = path.corridor_box(occupancy.shape, config, origin, resolution)
+    if box is None:
         return []
-    samples = np.arange(0.0, s[-1] + 1e-9, 0.25)
-    path = np.stack([np.interp(samples, s, p[:, 0]), np.interp(samples, s, p[:, 1])], axis=1)
-    # Only the columns the corridor can reach are looked at (a memory-mapped grid is then read
-    # only there); the mask comes from the metrics' fast lowest-voxel lookup.
-    lo_ix = int(np.floor((path[:, 0].min() - config.corridor - origin[0]) / resolution)) - 1
-    hi_ix = int(np.ceil((path[:, 0].max() + config.corridor - origin[0]) / resolution)) + 1
-    lo_iy = int(np.floor((path[:, 1].min() - config.corridor - origin[1]) / resolution)) - 1
-    hi_iy = int(np.ceil((path[:, 1].max() + config.corridor - origin[1]) / resolution)) + 1
-    nx, ny = occupancy.shape[:2]
-    lo_ix, lo_iy = max(lo_ix, 0), max(lo_iy, 0)
-    hi_ix, hi_iy = min(hi_ix, nx), min(hi_iy, ny)
-    if lo_ix >= hi_ix or lo_iy >= hi_iy:
-        return []
-    crop = np.ascontiguousarray(occupancy[lo_ix:hi_ix, lo_iy:hi_iy])
+    lo_ix, hi_ix, lo_iy, hi_iy = box
+    return _obstacles_in(path, occupancy[lo_ix:hi_ix, lo_iy:hi_iy], lo_ix, lo_iy, config, origin,
+                         resolution, labels)
+
+
+class _Polyline:
+    """The path through the ego origin and the waypoints, in XY."""
+
+    def __init__(self, waypoints):
+        self.p = _with_origin(waypoints)[:, :2]
+        self.seg = self.p[1:] - self.p[:-1]
+        self.seg_len = np.hypot(self.seg[:, 0], self.seg[:, 1])
+        self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+
+    def corridor_box(self, shape, config: RefineConfig, origin, resolution
+                     ) -> Optional[Tuple[int, int, int, int]]:
+        """Grid index ranges ``(lo_ix, hi_ix, lo_iy, hi_iy)`` the corridor can reach (None:
+        no path, or the corridor misses the grid)."""
+        if self.s[-1] < 1e-6:
+            return None
+        lo = self.p.min(axis=0) - config.corridor
+        hi = self.p.max(axis=0) + config.corridor
+        lo_ix, lo_iy = np.floor((lo - origin[:2]) / resolution).astype(int) - 1
+        hi_ix, hi_iy = np.ceil((hi - origin[:2]) / resolution).astype(int) + 1
+        lo_ix, lo_iy = max(int(lo_ix), 0), max(int(lo_iy), 0)
+        hi_ix, hi_iy = min(int(hi_ix), shape[0]), min(int(hi_iy), shape[1])
+        if lo_ix >= hi_ix or lo_iy >= hi_iy:
+            return None
+        return lo_ix, hi_ix, lo_iy, hi_iy
+
+
+def _obstacles_in(path: _Polyline, crop: np.ndarray, lo_ix: int, lo_iy: int,
+                  config: RefineConfig, origin, resolution, labels) -> List[Obstacle]:
+    """Obstacles of :func:`obstacles_near_path` in a crop whose first cell is (lo_ix, lo_iy)."""
+    crop = np.ascontiguousarray(crop)
     bad = bev_nontraversable(crop, non_traversable_labels=labels)
     if not bad.any():
         return []
+    p, seg, seg_len, s = path.p, path.seg, path.seg_len, path.s
     ix, iy = np.nonzero(bad)
-    ix, iy = ix + lo_ix, iy + lo_iy
-    occupancy = crop
-    cells = np.stack([origin[0] + (ix + 0.5) * resolution, origin[1] + (iy + 0.5) * resolution],
-                     axis=1)
-    lo = path.min(axis=0) - config.corridor - resolution
-    hi = path.max(axis=0) + config.corridor + resolution
-    keep = np.all((cells >= lo) & (cells <= hi), axis=1)
-    if not keep.any():
+    cells = np.stack([origin[0] + (ix + lo_ix + 0.5) * resolution,
+                      origin[1] + (iy + lo_iy + 0.5) * resolution], axis=1)
+    # Point-to-segment distances, every cell against every segment (a handful of each).
+    v = cells[:, None, :] - p[None, :-1, :]  # (cells, segments, 2)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t_raw = np.where(seg_len > 0, (v * seg[None]).sum(axis=2) / seg_len ** 2, 0.0)
+    t = np.clip(t_raw, 0.0, 1.0)
+    gap = v - t[:, :, None] * seg[None]
+    dist2 = (gap ** 2).sum(axis=2)
+    nearest = np.argmin(dist2, axis=1)
+    rows = np.arange(len(cells))
+    dist = np.sqrt(dist2[rows, nearest])
+    along = (s[nearest] + t[rows, nearest] * seg_len[nearest]) / s[-1]
+    last = int(np.flatnonzero(seg_len > 0)[-1])
+    past_end = (nearest == last) & ((t_raw[rows, nearest] - 1.0) * seg_len[last] > resolution)
+    near = np.flatnonzero((dist <= config.corridor) & ~past_end)
+    if not near.size:
         return []
-    cells, ix, iy = cells[keep], ix[keep], iy[keep]
-    columns = occupancy[ix - lo_ix, iy - lo_iy, :]
-    cell_labels = columns[np.arange(len(ix)), (columns != EMPTY_LABEL).argmax(axis=1)]
-    dist, nearest = cKDTree(path).query(cells)
-    tangent = np.gradient(path, axis=0) if len(path) > 1 else np.array([[0.0, 1.0]])
-    t = tangent[nearest]
-    v = cells - path[nearest]
-    along_t = (t * v).sum(axis=1) / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)
-    past_end = (nearest == len(path) - 1) & (along_t > resolution)
-    cross = t[:, 0] * v[:, 1] - t[:, 1] * v[:, 0]  # > 0: left of the direction of travel
-    near = (dist <= config.corridor) & ~past_end
-    groups: Dict[Tuple[int, str], Obstacle] = {}
-    for c in np.flatnonzero(near):
-        side = 'on' if dist[c] < config.on_path else ('left' if cross[c] > 0 else 'right')
-        key = (int(cell_labels[c]), side)
-        found = Obstacle(key[0], side, float(dist[c]), float(samples[nearest[c]] / s[-1]))
-        if key not in groups or found.distance < groups[key].distance:
-            groups[key] = found
-    return sorted(groups.values(), key=lambda o: (o.distance, o.label, o.side))
+    d, vv = seg[nearest[near]], v[near, nearest[near]]
+    cross = d[:, 0] * vv[:, 1] - d[:, 1] * vv[:, 0]  # > 0: left of the direction of travel
+    side = np.where(dist[near] < config.on_path, 0, np.where(cross > 0, 1, 2))
+    columns = crop[ix[near], iy[near], :]
+    cell_labels = columns[np.arange(len(near)), (columns != EMPTY_LABEL).argmax(axis=1)]
+    # The closest cell of each (label, side); equal distances: the first cell in grid order.
+    order = np.lexsort((near, dist[near]))
+    _, first = np.unique((cell_labels.astype(np.int64) * 3 + side)[order], return_index=True)
+    names = ('on', 'left', 'right')
+    found = [Obstacle(int(cell_labels[i]), names[side[i]], float(dist[near[i]]),
+                      float(along[near[i]])) for i in order[first]]
+    return sorted(found, key=lambda o: (o.distance, o.label, o.side))
+
+
+def obstacles_near_path_file(waypoints, path, config: RefineConfig = RefineConfig(),
+                             origin: Sequence[float] = GRID_ORIGIN,
+                             resolution: float = GRID_RESOLUTION,
+                             labels: Sequence[int] = NON_TRAVERSABLE_LABELS) -> List[Obstacle]:
+    """:func:`obstacles_near_path` for an occupancy file, reading only what the corridor needs.
+
+    A dense C-order uint8 ``.npy`` grid (how ORAD-3D and our world store it) is read with
+    positioned reads of just the x-rows the corridor reaches (a fraction of the file: np.load
+    or a memory map would cost more in header parsing and page mapping than the 50 kB read
+    takes); any other file goes through ``metrics.load_occupancy``.
+
+    Raises:
+        OSError, ValueError: the file cannot be read or is not an occupancy grid.
+    """
+    polyline = _Polyline(waypoints)
+    if str(path).endswith('.npy'):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            layout = _npy_layout(os.pread(fd, 256, 0), os.fstat(fd).st_size)
+            if layout is not None:
+                offset, shape = layout
+                box = polyline.corridor_box(shape, config, origin, resolution)
+                if box is None:
+                    return []
+                lo_ix, hi_ix, lo_iy, hi_iy = box
+                row = shape[1] * shape[2]
+                data = os.pread(fd, (hi_ix - lo_ix) * row, offset + lo_ix * row)
+                if len(data) != (hi_ix - lo_ix) * row:
+                    raise ValueError(f'{path}: occupancy file is shorter than its header says')
+                slab = np.frombuffer(data, dtype=np.uint8).reshape(hi_ix - lo_ix, *shape[1:])
+                return _obstacles_in(polyline, slab[:, lo_iy:hi_iy], lo_ix, lo_iy, config,
+                                     origin, resolution, labels)
+        finally:
+            os.close(fd)
+    return obstacles_near_path(waypoints, load_occupancy(path), config, origin, resolution,
+                               labels)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -272,9 +416,11 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig =
 class MotionPool:
     """Motion of every frame of a dataset, for scene-relative strength words.
 
-    ``add`` frames (sequence + waypoints), then query :meth:`turn_percentile` and
-    :meth:`slope_percentile`. Neighbours come from other sequences only (falling back to
-    all sequences when other ones are too few, e.g. a single bag).
+    ``add`` frames (sequence + waypoints; :meth:`add_many` for a sequence at once), then query
+    :meth:`percentiles` (or :meth:`turn_percentile` / :meth:`slope_percentile`). Neighbours
+    come from other sequences only (falling back to all sequences when other ones are too
+    few, e.g. a single bag). The percentiles of a pooled frame are computed for its whole
+    sequence at once, as array operations, the first time one of them is asked for.
     """
 
     def __init__(self, config: RefineConfig = RefineConfig()):
@@ -283,35 +429,75 @@ class MotionPool:
         self._frozen: Optional[dict] = None
         # key -> (waypoint bytes, Motion): the second pass reuses the first pass's features.
         self._motions: Dict[str, Tuple[bytes, Motion]] = {}
+        self._keys_of: Dict[str, List[str]] = {}  # sequence -> keys added with it
+        self._cached: Dict[str, Tuple[Optional[float], Optional[float]]] = {}  # key -> pct
+        self._cached_sequences: set = set()
 
     def __len__(self) -> int:
         return len(self._rows)
 
     def add(self, sequence: str, waypoints, key: Optional[str] = None) -> Motion:
         motion = motion_features(waypoints, self.config)
+        self._remember(sequence, waypoints, key, motion)
+        return motion
+
+    def add_many(self, sequence: str, waypoints, keys: Optional[Sequence[str]] = None
+                 ) -> List[Motion]:
+        """Add F frames of one sequence ((F, N, 3) waypoints) with one vectorised pass."""
+        w = np.asarray(waypoints, dtype=np.float64)
+        motions = motion_features_batch(w, self.config)
+        for i, motion in enumerate(motions):
+            self._remember(sequence, w[i], None if keys is None else keys[i], motion)
+        return motions
+
+    def _remember(self, sequence: str, waypoints, key: Optional[str], motion: Motion) -> None:
         self.add_motion(sequence, motion)
         if key is not None:
             self._motions[key] = (np.asarray(waypoints, dtype=np.float64).tobytes(), motion)
-        return motion
+            self._keys_of.setdefault(sequence, []).append(key)
 
     def motion(self, key: str, waypoints) -> Motion:
         """The features of ``waypoints``, from the cache when ``key`` was added with them."""
-        cached = self._motions.get(key)
+        cached = self._cached_motion(key, waypoints)
+        return cached if cached is not None else motion_features(waypoints, self.config)
+
+    def _cached_motion(self, key: Optional[str], waypoints) -> Optional[Motion]:
+        cached = self._motions.get(key) if key is not None else None
         if cached is not None and cached[0] == np.asarray(waypoints, dtype=np.float64).tobytes():
             return cached[1]
-        return motion_features(waypoints, self.config)
+        return None
 
     def add_motion(self, sequence: str, motion: Motion) -> None:
         self._rows.append((sequence, motion.length, motion.turn_deg, abs(motion.grade),
                            motion.turn, motion.slope))
         self._frozen = None
+        self._cached.clear()
+        self._cached_sequences.clear()
 
     @classmethod
     def from_frames(cls, frames: Iterable[Frame], config: RefineConfig = RefineConfig()
                     ) -> 'MotionPool':
+        """A pool of frames, added a sequence (run of consecutive same-sequence frames) at
+        a time."""
         pool = cls(config)
+        batch: List[Frame] = []
+
+        def flush():
+            if batch:
+                shapes = {np.shape(f.waypoints) for f in batch}
+                if len(shapes) == 1:
+                    pool.add_many(batch[0].sequence, np.stack([f.waypoints for f in batch]),
+                                  [f.key for f in batch])
+                else:
+                    for f in batch:
+                        pool.add(f.sequence, f.waypoints, f.key)
+                batch.clear()
+
         for frame in frames:
-            pool.add(frame.sequence, frame.waypoints, frame.key)
+            if batch and (frame.sequence != batch[0].sequence or len(batch) >= 4096):
+                flush()
+            batch.append(frame)
+        flush()
         return pool
 
     def _arrays(self) -> dict:
@@ -332,40 +518,92 @@ class MotionPool:
             }
         return self._frozen
 
-    def _percentile(self, kind: str, value: float, query: np.ndarray, sequence: str
-                    ) -> Optional[float]:
-        seqs, values, space = self._arrays()[kind]
+    @staticmethod
+    def _queries(motions: Sequence[Motion]) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
+        length = np.array([m.length for m in motions], dtype=np.float64)
+        turn_deg = np.array([m.turn_deg for m in motions], dtype=np.float64)
+        grade = np.abs(np.array([m.grade for m in motions], dtype=np.float64))
+        log_len = np.log(np.maximum(length, 0.5))
+        return {'turn': (turn_deg, np.stack([log_len, grade / 0.03], axis=1)),
+                'slope': (grade, np.stack([log_len, turn_deg / 30.0], axis=1))}
+
+    def _percentiles(self, kind: str, values: np.ndarray, queries: np.ndarray, sequence: str
+                     ) -> Optional[np.ndarray]:
+        """Percentile of each value among the ``k`` nearest pooled drives (by the query's
+        distance in the retrieval space; ties by pool order) of other sequences."""
+        seqs, ref_values, space = self._arrays()[kind]
         k = self.config.neighbours
         other = seqs != sequence
         if other.sum() >= max(4, k // 2):
-            seqs_ok = other
-        elif len(values) >= 4:
-            seqs_ok = np.ones(len(values), dtype=bool)
+            ok = other
+        elif len(ref_values) >= 4:
+            ok = np.ones(len(ref_values), dtype=bool)
         else:
             return None
-        candidates = np.flatnonzero(seqs_ok)
-        d = space[candidates] - query[None, :]
-        dist = np.einsum('nk,nk->n', d, d)
-        if len(candidates) > k:
-            # Sorted by distance, ties by index: the same neighbours on every run.
-            order = np.lexsort((candidates, dist))[:k]
-            candidates = candidates[order]
-        ref = values[candidates]
-        return float((np.sum(ref < value) + 0.5 * np.sum(ref == value)) / len(ref))
+        space, ref_values = space[ok], ref_values[ok]
+        n = len(ref_values)
+        out = np.empty(len(values))
+        rows = max(1, 1_000_000 // max(n, 1))  # bounded (rows x candidates) work arrays
+        for a in range(0, len(values), rows):
+            d = space[None, :, :] - queries[a:a + rows, None, :]
+            dist = np.einsum('fnk,fnk->fn', d, d)
+            if n > k:
+                # The k smallest distances, ties broken by pool order: everything below the
+                # k-th distance, then the first tied entries until k are taken.
+                kth = np.partition(dist, k - 1, axis=1)[:, k - 1:k]
+                tied = dist == kth
+                need = k - np.sum(dist < kth, axis=1, keepdims=True)
+                chosen = (dist < kth) | (tied & (np.cumsum(tied, axis=1) <= need))
+            else:
+                chosen = np.ones_like(dist, dtype=bool)
+            v = values[a:a + rows, None]
+            below = np.sum(chosen & (ref_values[None, :] < v), axis=1)
+            equal = np.sum(chosen & (ref_values[None, :] == v), axis=1)
+            out[a:a + rows] = (below + 0.5 * equal) / np.sum(chosen, axis=1)
+        return out
+
+    def percentiles(self, motion: Motion, sequence: str, key: Optional[str] = None
+                    ) -> Tuple[Optional[float], Optional[float]]:
+        """``(turn percentile, slope percentile)`` of a frame's motion (None where there is
+        nothing to compare with; the turn one only for left/right turns).
+
+        A frame pooled under ``key`` with this very motion is answered from its sequence's
+        batch, computed once.
+        """
+        if not self._rows:
+            return None, None
+        cached = self._motions.get(key) if key is not None else None
+        if cached is not None and cached[1] is motion and key in self._keys_of.get(sequence, ()):
+            if sequence not in self._cached_sequences:
+                keys = self._keys_of[sequence]
+                self._cached.update(zip(keys, self._batch([self._motions[k][1] for k in keys],
+                                                          sequence)))
+                self._cached_sequences.add(sequence)
+            return self._cached[key]
+        return self._batch([motion], sequence)[0]
+
+    def _batch(self, motions: Sequence[Motion], sequence: str
+               ) -> List[Tuple[Optional[float], Optional[float]]]:
+        queries = self._queries(motions)
+        turning = np.array([m.turn in ('left', 'right') for m in motions], dtype=bool)
+        turn = np.full(len(motions), np.nan)
+        if turning.any():
+            values, q = queries['turn']
+            found = self._percentiles('turn', values[turning], q[turning], sequence)
+            if found is not None:
+                turn[turning] = found
+        values, q = queries['slope']
+        slope = self._percentiles('slope', values, q, sequence)
+        return [(None if np.isnan(t) else float(t),
+                 None if slope is None else float(slope[i])) for i, t in enumerate(turn)]
 
     def turn_percentile(self, motion: Motion, sequence: str) -> Optional[float]:
         """Percentile of the turn among retrieved turning drives of other sequences."""
-        if motion.turn not in ('left', 'right') or not self._rows:
-            return None
-        query = np.array([math.log(max(motion.length, 0.5)), abs(motion.grade) / 0.03])
-        return self._percentile('turn', motion.turn_deg, query, sequence)
+        return self.percentiles(motion, sequence)[0]
 
     def slope_percentile(self, motion: Motion, sequence: str) -> Optional[float]:
         """Percentile of |grade| among retrieved sloped drives of other sequences."""
-        if not self._rows:
-            return None
-        query = np.array([math.log(max(motion.length, 0.5)), motion.turn_deg / 30.0])
-        return self._percentile('slope', abs(motion.grade), query, sequence)
+        return self.percentiles(motion, sequence)[1]
 
 
 def _band(value: float, bands: Tuple[float, float], words: Tuple[str, str, str]) -> str:
@@ -493,14 +731,19 @@ _SCENE = ('the vehicle drives on {surface}{light}', 'the scene is {surface}{ligh
 
 _SURFACE_RE = re.compile(r'\b(' + '|'.join(word for word, _ in _SURFACES) + ')')
 _SURFACE_PHRASE = dict(_SURFACES)
-_LIGHT_RES = tuple((re.compile(rf'\b(?:{word})'), phrase) for word, phrase in _LIGHT)
+# (substring every match contains, pattern, phrase): the substring test skips most searches.
+_LIGHT_RES = tuple((re.match(r'[a-z]+', word).group(0)[:3], re.compile(rf'\b(?:{word})'), phrase)
+                   for word, phrase in _LIGHT)
+assert all(hint in alternative for hint, pattern, _ in _LIGHT_RES
+           for alternative in pattern.pattern[5:-1].split('|')), 'a _LIGHT hint is not in a word'
 
 
 def _scene_sentence(caption: str, key: str) -> Optional[str]:
     text = caption.lower()
     match = _SURFACE_RE.search(text)  # leftmost: captions name the road before the background
     surface = _SURFACE_PHRASE[match.group(1)] if match else None
-    light = next((phrase for pattern, phrase in _LIGHT_RES if pattern.search(text)), None)
+    light = next((phrase for hint, pattern, phrase in _LIGHT_RES
+                  if hint in text and pattern.search(text)), None)
     if surface is None and light is None:
         return None
     surface = surface or 'an off-road track'
@@ -588,22 +831,20 @@ _NPY_HEADER = re.compile(r"\{'descr': '\|u1', 'fortran_order': False, "
                          r"'shape': \((\d+), (\d+), (\d+)\), \}")
 
 
-def _open_occupancy(path) -> np.ndarray:
-    """A dense grid. The common case, a C-order uint8 3-D ``.npy``, is read with one read and
-    a regular expression on its header (``np.load`` spends more time parsing the header than
-    reading 160 kB); everything else goes through ``metrics.load_occupancy``.
-    """
-    if str(path).endswith('.npy'):
-        with open(path, 'rb') as handle:
-            data = handle.read()
-        if data[:6] == b'\x93NUMPY' and data[6] == 1:
-            size = int.from_bytes(data[8:10], 'little')
-            match = _NPY_HEADER.match(data[10:10 + size].decode('latin1'))
-            if match:
-                shape = tuple(int(v) for v in match.groups())
-                if 10 + size + int(np.prod(shape)) == len(data):
-                    return np.frombuffer(data, dtype=np.uint8, offset=10 + size).reshape(shape)
-    return load_occupancy(path)
+def _npy_layout(head: bytes, size: int) -> Optional[Tuple[int, Tuple[int, int, int]]]:
+    """``(data offset, shape)`` of a version-1 ``.npy`` holding a C-order uint8 3-D array of
+    exactly ``size`` bytes, from the file's first bytes; None for anything else (which then
+    goes through numpy's own reader)."""
+    if head[:6] != b'\x93NUMPY' or len(head) < 10 or head[6] != 1:
+        return None
+    length = int.from_bytes(head[8:10], 'little')
+    match = _NPY_HEADER.match(head[10:10 + length].decode('latin1'))
+    if match is None or len(head) < 10 + length:
+        return None
+    shape = tuple(int(v) for v in match.groups())
+    if 10 + length + shape[0] * shape[1] * shape[2] != size:
+        return None
+    return 10 + length, shape
 
 
 class OfflineRefiner:
@@ -631,17 +872,19 @@ class OfflineRefiner:
         return self
 
     def describe_waypoints(self, waypoints, key: str, sequence: str = '', caption: str = '',
-                           occupancy: Optional[np.ndarray] = None) -> Refinement:
-        """Refine from raw ingredients (what :meth:`describe` does for a frame)."""
+                           occupancy: Optional[np.ndarray] = None,
+                           obstacles: Optional[List[Obstacle]] = None) -> Refinement:
+        """Refine from raw ingredients (what :meth:`describe` does for a frame): an
+        ``occupancy`` grid, or the ``obstacles`` already found in it."""
         motion = (self.pool.motion(key, waypoints) if self.pool is not None
                   else motion_features(waypoints, self.config))
-        tp = self.pool.turn_percentile(motion, sequence) if self.pool is not None else None
-        sp = self.pool.slope_percentile(motion, sequence) if self.pool is not None else None
+        tp, sp = (self.pool.percentiles(motion, sequence, key) if self.pool is not None
+                  else (None, None))
         t_strength = (turn_strength(motion, tp, self.config)
                       if motion.turn in ('left', 'right') else None)
         s_strength = slope_strength(motion, sp, self.config)
-        obstacles = (obstacles_near_path(waypoints, occupancy, self.config)
-                     if occupancy is not None else None)
+        if obstacles is None and occupancy is not None:
+            obstacles = obstacles_near_path(waypoints, occupancy, self.config)
         sentences = []
         scene = _scene_sentence(caption, key) if self.use_caption and caption else None
         if scene:
@@ -657,14 +900,15 @@ class OfflineRefiner:
         return Refinement(text, motion, t_strength, s_strength, tp, sp, obstacles)
 
     def describe(self, frame: Frame) -> Refinement:
-        occupancy = None
+        obstacles = None
         if self.use_occupancy and frame.occupancy_path is not None:
             try:
-                occupancy = _open_occupancy(frame.occupancy_path)
+                obstacles = obstacles_near_path_file(frame.waypoints, frame.occupancy_path,
+                                                     self.config)
             except (OSError, ValueError):
                 self.occupancy_errors += 1  # no obstacle sentence rather than a lost frame
         return self.describe_waypoints(frame.waypoints, frame.key, frame.sequence,
-                                       frame.caption, occupancy)
+                                       frame.caption, obstacles=obstacles)
 
     def refine(self, frame: Frame) -> str:
         return self.describe(frame).text

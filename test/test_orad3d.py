@@ -217,3 +217,50 @@ def test_light_pass_reads_geometry_only(mini):
     assert [f.key for f in light] == [f.key for f in full]
     assert all(f.calib is None and f.caption == '' for f in light)
     np.testing.assert_allclose(light[3].waypoints, full[3].waypoints)
+
+
+def test_target_batches_equal_the_light_frames(mini):
+    root, _ = mini
+    ds = orad3d.OradDataset(root)
+    light = list(ds.iter_frames('training', light=True))
+    batches = list(ds.iter_targets('training'))
+    assert [name for name, _, _ in batches] == sorted({f.sequence for f in light})
+    keys = [k for _, ks, _ in batches for k in ks]
+    assert keys == [f.key for f in light]
+    np.testing.assert_array_equal(np.concatenate([w for _, _, w in batches]),
+                                  np.stack([f.waypoints for f in light]))
+
+
+def test_clean_poses_fast_path_equals_the_line_parser(mini, tmp_path):
+    root, _ = mini
+    path = root / 'training' / 'y0613_1509' / 'poses.txt'
+    fast = orad3d.read_poses(path)
+    assert orad3d._poses_if_clean(path.read_text().splitlines()) is not None
+    # A header line sends the same numbers through the careful line-by-line parser.
+    slow_path = tmp_path / 'poses.txt'
+    slow_path.write_text('ts,x,y,z,roll,pitch,yaw\n' + path.read_text())
+    assert orad3d._poses_if_clean(slow_path.read_text().splitlines()) is None
+    slow = orad3d.read_poses(slow_path)
+    np.testing.assert_array_equal(fast.ts_ms, slow.ts_ms)
+    np.testing.assert_array_equal(fast.xyz, slow.xyz)
+    np.testing.assert_array_equal(fast.rpy_deg, slow.rpy_deg)
+    assert fast.problems == slow.problems == [] and len(fast.bad_ms) == len(slow.bad_ms) == 0
+    # Anything unusual goes to the careful parser, which names it.
+    lines = path.read_text().splitlines()
+    for bad in (lines[3].replace(',', ',x', 1), lines[3] + ',7', lines[2]):
+        text = '\n'.join(lines[:3] + [bad] + lines[4:])
+        assert orad3d._poses_if_clean(text.splitlines()) is None
+        slow_path.write_text(text)
+        assert len(orad3d.read_poses(slow_path).problems) == 1
+
+
+def test_one_calibration_text_is_parsed_once_per_sequence(mini):
+    root, _ = mini
+    frames = list(orad3d.OradDataset(root).iter_frames('training'))
+    by_sequence = {}
+    for f in frames:
+        by_sequence.setdefault(f.sequence, set()).add(id(f.calib))
+    assert all(len(ids) == 1 for ids in by_sequence.values())  # the files are identical
+    assert not frames[0].calib.K.flags.writeable  # shared, so read-only
+    np.testing.assert_array_equal(frames[0].calib.K, orad3d.read_calib(
+        root / 'training' / frames[0].sequence / 'calib' / f'{frames[0].timestamp}.txt').K)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from offroad_vla_training import refine
 from offroad_vla_training.frames import SkipReport
 from offroad_vla_training.orad3d import OradDataset
 from offroad_vla_training.refine import (MotionPool, OfflineRefiner, RefineConfig,
@@ -327,3 +328,94 @@ def test_occupancy_formats_reach_the_obstacle_sentence(tmp_path):
     assert texts['dense.npy'] == texts['sparse.npy'] == texts['dense.npz']
     assert 'rock' in texts['dense.npy'] and 'left' in texts['dense.npy']
     assert 'rock' not in texts['broken.npy'] and refiner.occupancy_errors == 1
+
+
+def _random_paths(rng, n=400):
+    paths = np.cumsum(rng.normal(size=(n, 8, 3)) * [1.0, 2.0, 0.3], axis=1)
+    paths[::40] *= 0.01                      # barely moving
+    paths[1::37, 3] = paths[1::37, 2]        # a zero-length step
+    paths[2::53, 5, 0] = np.nan              # a non-finite point
+    paths[3::29, :, 0] = 0.0                 # dead straight
+    return paths
+
+
+def test_vectorised_motion_features_equal_the_scalar_ones(synthetic_frames):
+    rng = np.random.default_rng(7)
+    for paths in (np.stack([f.waypoints for f in synthetic_frames]), _random_paths(rng)):
+        batch = refine.motion_features_batch(paths)
+        assert len(batch) == len(paths)
+        for fast, path in zip(batch, paths):
+            slow = motion_features(path)
+            for name in fast.__dataclass_fields__:
+                a, b = getattr(fast, name), getattr(slow, name)
+                if isinstance(a, float):
+                    assert a == pytest.approx(b, rel=1e-12, abs=1e-12), name
+                else:
+                    assert a == b, name
+    assert {m.turn for m in refine.motion_features_batch(_random_paths(rng))} == set(
+        refine.TURNS)
+
+
+def _reference_percentile(rows, kind, motion, sequence, k=24):
+    """The Stage 2 rule written out plainly: the k nearest pooled drives of other
+    sequences (ties by pool order), then the share below the value (ties count half)."""
+    if kind == 'turn':
+        if motion.turn not in ('left', 'right'):
+            return None
+        rows = [r for r in rows if r[1].turn in ('left', 'right')]
+        value, key = motion.turn_deg, lambda m: m.turn_deg
+        query = lambda m: (np.log(max(m.length, 0.5)), abs(m.grade) / 0.03)  # noqa: E731
+    else:
+        rows = [r for r in rows if r[1].slope != 'flat']
+        value, key = abs(motion.grade), lambda m: abs(m.grade)
+        query = lambda m: (np.log(max(m.length, 0.5)), m.turn_deg / 30.0)  # noqa: E731
+    other = [r for r in rows if r[0] != sequence]
+    if len(other) < max(4, k // 2):
+        if len(rows) < 4:
+            return None
+        other = rows
+    q = np.array(query(motion))
+    dist = [float(np.sum((np.array(query(r[1])) - q) ** 2)) for r in other]
+    nearest = sorted(range(len(other)), key=lambda i: (dist[i], i))[:k]
+    ref = [key(other[i][1]) for i in nearest]
+    return (sum(v < value for v in ref) + 0.5 * sum(v == value for v in ref)) / len(ref)
+
+
+def test_batched_stage2_percentiles_equal_the_plain_rule(synthetic_frames):
+    rng = np.random.default_rng(3)
+    pool = MotionPool()
+    rows = []
+    for i, chunk in enumerate(np.array_split(_random_paths(rng, 300), 6)):
+        keys = [f's{i}_{j}' for j in range(len(chunk))]
+        for key, motion in zip(keys, pool.add_many(f's{i}', chunk, keys)):
+            rows.append((f's{i}', motion, key))
+    # Duplicated motions make exact distance ties: the pool order must break them.
+    for j in range(5):
+        rows.append(('s9', pool.add('s9', _random_paths(rng, 1)[0] * 0 + rows[0][1].length),
+                     None))
+    for sequence, motion, key in rows[::7] + rows[-5:]:
+        expected = (_reference_percentile(rows, 'turn', motion, sequence),
+                    _reference_percentile(rows, 'slope', motion, sequence))
+        for got in (pool.percentiles(motion, sequence, key), pool.percentiles(motion, sequence)):
+            assert got == pytest.approx(expected, abs=1e-12)
+
+
+def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_frames,
+                                                                    tmp_path):
+    from offroad_vla_training.metrics import load_occupancy
+
+    frames = [f for f in synthetic_frames if f.occupancy_path is not None]
+    found = 0
+    for f in frames:
+        grid = load_occupancy(f.occupancy_path)
+        whole = obstacles_near_path(f.waypoints, grid)
+        assert refine.obstacles_near_path_file(f.waypoints, f.occupancy_path) == whole
+        found += bool(whole)
+        if found == 1 and whole:
+            np.savez(tmp_path / 'grid.npz', occupancy=grid)  # the fallback reader
+            assert refine.obstacles_near_path_file(f.waypoints, tmp_path / 'grid.npz') == whole
+            data = f.occupancy_path.read_bytes()
+            (tmp_path / 'cut.npy').write_bytes(data[:len(data) // 2])
+            with pytest.raises(ValueError):
+                refine.obstacles_near_path_file(f.waypoints, tmp_path / 'cut.npy')
+    assert found >= 5, found
