@@ -1,25 +1,29 @@
-"""Bag -> training records speed against the floor of only iterating the bag with rosbags.
+"""Bag -> training frames speed against the floor of only iterating the bag with rosbags.
 
     .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--width 640 --height 360]
+                                              [--repeat 3] [--workers N]
 
 Writes two drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo): one with
 ``CompressedImage`` JPEG, one with raw ``Image`` rgb8. For each, side by side in one run:
 
 - floor: ``rosbags.highlevel.AnyReader.messages()`` over every message (no decoding);
-- ours: ``bags.iter_bag_frames`` into a fresh image folder (poses decoded and interpolated,
-  8 waypoints per frame, every kept image written: JPEG bytes as they are, raw images as one
+- ours: ``records.BagSource.iter_frames`` (what ``build_sft --bag`` reads frames from, i.e.
+  ``bags.iter_bag_frames``) into a fresh image folder: poses read and interpolated,
+  8 waypoints per frame, every kept image written (JPEG bytes as they are, raw images as one
   PNG encode each).
 
-Prints frames/s and the ratio ours/floor in wall time and in CPU time (targets: < 2 for
-CompressedImage, < 4 for raw), for raw images with the default fast PNG settings and with
-stored (level 0) PNG. Best of ``--repeat`` runs each. On a loaded machine wall times are noisy;
-CPU time (all threads of the process) is the steadier figure. PNG encoding runs in worker
-threads, so on a machine with free cores the wall ratio for raw images is lower than the CPU
-ratio.
+Prints frames/s and the ratio ours/floor in wall time and in CPU time, for raw images with
+the default fast PNG settings and with stored (level 0) PNG. The targets (< 2 for
+CompressedImage, < 4 for raw) are wall-clock ratios. Floor and ours alternate, best of
+``--repeat`` each. PNG encoding runs in worker threads, so the CPU ratio (all threads of the
+process) is above the wall ratio where cores are free; on a loaded machine wall times are noisy
+and the CPU ratio is the steadier figure.
 """
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import os
 import shutil
 import sys
 import tempfile
@@ -31,8 +35,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from offroad_vla_training.bag_writer import BagWriter, Messages  # noqa: E402
-from offroad_vla_training.bags import iter_bag_frames  # noqa: E402
+from offroad_vla_training.bags import default_workers  # noqa: E402
 from offroad_vla_training.frames import SkipReport  # noqa: E402
+from offroad_vla_training.records import BagSource  # noqa: E402
 
 
 def camera_images(n: int, width: int, height: int, seed: int = 0):
@@ -99,12 +104,16 @@ def floor(path: Path) -> tuple:
     return wall, cpu
 
 
-def ours(path: Path, work: Path, png_level) -> tuple:
-    """(wall s, CPU s, frames) of bag -> frames with images written to a fresh folder."""
+def ours(path: Path, work: Path, png_level, workers) -> tuple:
+    """(wall s, CPU s, frames) of bag -> frames with images written to a fresh folder.
+
+    Through ``records.BagSource``, the frame source ``build_sft --bag`` reads (record text and
+    language refinement, which do not depend on where frames come from, are not included).
+    """
     out = Path(tempfile.mkdtemp(dir=work))
     report = SkipReport()
-    wall, cpu, frames = _timed(lambda: sum(1 for _ in iter_bag_frames(
-        path, out, report=report, png_level=png_level)))
+    source = BagSource(path, out, png_level=png_level, workers=workers)
+    wall, cpu, frames = _timed(lambda: sum(1 for _ in source.iter_frames(report=report)))
     shutil.rmtree(out)
     return wall, cpu, frames
 
@@ -114,27 +123,40 @@ def main() -> int:
     parser.add_argument('--seconds', type=float, default=20.0)
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=360)
-    parser.add_argument('--repeat', type=int, default=2)
+    parser.add_argument('--repeat', type=int, default=3)
+    parser.add_argument('--workers', type=int, default=None,
+                        help='PNG encoding threads (default: the converter\'s, min(4, CPUs))')
     args = parser.parse_args()
+    workers = default_workers() if args.workers is None else args.workers
     work = Path(tempfile.mkdtemp(prefix='bench_bags_'))
     cases = (('CompressedImage', True, 'fast', 2.0), ('Image rgb8, fast PNG', False, 'fast', 4.0),
              ('Image rgb8, stored PNG', False, 0, 4.0))
     try:
         print(f'{args.seconds:g} s drives, {args.width}x{args.height}, camera 10 Hz, odometry '
-              f'50 Hz; best of {args.repeat}')
+              f'50 Hz; {os.cpu_count()} CPUs, {workers} PNG worker threads; best of '
+              f'{args.repeat} (floor and ours alternate). The targets are wall-clock ratios; '
+              f'CPU time counts all threads.')
         for label, compressed, png_level, target in cases:
             bag = work / ('jpeg' if compressed else 'raw')
             if not bag.exists():
-                images = write_drive(bag, args.seconds, args.width, args.height, compressed)
+                # Written in a child process: writing leaves this process's malloc heap in a
+                # state where every 700 kB message read afterwards page-faults its memory
+                # anew (measured: the floor of a raw bag 0.09 s right after writing it in the
+                # same process, 0.05 s otherwise).
+                with multiprocessing.get_context('fork').Pool(1) as pool:
+                    images = pool.apply(write_drive, (bag, args.seconds, args.width,
+                                                      args.height, compressed))
             size = sum(f.stat().st_size for f in bag.iterdir()) / 2**20
-            base = [floor(bag) for _ in range(args.repeat)]
-            runs = [ours(bag, work, png_level) for _ in range(args.repeat)]
+            base, runs = [], []
+            for _ in range(args.repeat):
+                base.append(floor(bag))
+                runs.append(ours(bag, work, png_level, workers))
             base_wall, base_cpu = min(b[0] for b in base), min(b[1] for b in base)
             wall, cpu, frames = min(r[0] for r in runs), min(r[1] for r in runs), runs[0][2]
             print(f'{label:23s} {images} images, {size:.0f} MiB: floor {base_wall:.3f} s wall '
-                  f'/ {base_cpu:.3f} s CPU; bag -> records {wall:.3f} s wall / {cpu:.3f} s CPU '
+                  f'/ {base_cpu:.3f} s CPU; bag -> frames {wall:.3f} s wall / {cpu:.3f} s CPU '
                   f'({frames} frames, {frames / wall:.0f} frames/s); ratio wall '
-                  f'{wall / base_wall:.2f}, CPU {cpu / base_cpu:.2f} (target < {target:g})')
+                  f'{wall / base_wall:.2f} (target < {target:g}), CPU {cpu / base_cpu:.2f}')
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

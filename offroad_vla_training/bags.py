@@ -13,9 +13,11 @@ in rotation. Images without enough future motion, with a gap in the pose stream 
 out-of-order stamps are skipped and counted in a ``SkipReport``.
 
 The bag is read once, in log order: images wait (as raw bytes) until the pose stream has passed
-their horizon, so nothing is decoded or written for frames that are skipped. A truncated or
-corrupt bag yields every frame of its readable part, then raises ``BagReadError`` naming the file
-and what could be read.
+their horizon, so nothing is decoded or written for frames that are skipped. Poses, CameraInfo
+and the kept images are read straight from their CDR bytes (the layouts are documented at the
+readers; a full rosbags decode only where they do not fit): JPEG bytes are written as recorded,
+raw images encoded to PNG in worker threads, in order. A truncated or corrupt bag yields every
+frame of its readable part, then raises ``BagReadError`` naming the file and what could be read.
 
 Example::
 
@@ -31,6 +33,7 @@ import math
 import os
 import struct
 import threading
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
@@ -62,8 +65,9 @@ DECIDE_BATCH = 16
 # Camera mount used when no transform base_link -> camera is in the bag (assumed, configurable;
 # the planner node's default camera_xyz).
 DEFAULT_CAMERA_XYZ = (0.0, 0.0, 1.5)
-# Fast lossless PNG: zlib level 1, Huffman-only after the 'up' filter is ~4x faster than plain
-# level 1 for a few % more bytes (measured on 640x360 camera-like frames).
+# Fast lossless PNG: zlib level 1, Huffman-only after the 'up' filter is ~3x faster than plain
+# level 1 for a few % more bytes (measured on 640x360 camera-like frames: 5.7 against 17 ms).
+# Level 0 (stored, our own writer) takes 0.5 ms but keeps every pixel byte.
 FAST_PNG = 'fast'
 
 _MODEL_TO_ROS = np.array([[0.0, 1.0, 0.0, 0.0],
@@ -150,14 +154,21 @@ def _jazzy_typestore():
 
 
 class _RosbagsSource(BagSource):
-    """rosbag2 directories (MCAP or sqlite3 storage) and ``.db3`` files through rosbags."""
+    """rosbag2 directories (MCAP or sqlite3 storage) and ``.db3`` files through rosbags.
+
+    Opened with ``rosbags.rosbag2.Reader`` rather than ``AnyReader``: the AnyReader parses every
+    connection's message definition into a typestore when it opens (about two thirds of its
+    opening time), which the conversion never needs when the CDR fast paths below read the
+    messages. The typestore of a type is built on its first ``decode``, from the definition the
+    bag carries (what the data was serialized with), else from the ROS 2 Jazzy store.
+    """
 
     def __init__(self, path: Path):
-        from rosbags.highlevel import AnyReader
+        from rosbags.rosbag2 import Reader
 
         self.path = path
         self.error = None
-        self._reader = AnyReader([path], default_typestore=_jazzy_typestore())
+        self._reader = Reader(path)
         self._reader.open()
         self.topics = {t: info.msgtype for t, info in self._reader.topics.items()
                        if info.msgtype}
@@ -166,8 +177,8 @@ class _RosbagsSource(BagSource):
         for conn in self._reader.connections:
             fmt = getattr(conn.msgdef.format, 'name', '').lower()
             if fmt in ('msg', 'idl') and conn.msgdef.data:
-                self.msgdefs[conn.msgtype] = (fmt, conn.msgdef.data)
-        self._typestore = self._reader.typestore
+                self.msgdefs.setdefault(conn.msgtype, (fmt, conn.msgdef.data))
+        self._stores: Dict[str, object] = {}  # msgtype -> typestore that decodes it
 
     def messages(self, topics=None):
         conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
@@ -180,12 +191,47 @@ class _RosbagsSource(BagSource):
             self.error = f'{type(exc).__name__}: {exc}'
 
     def decode(self, msg):
-        return self._typestore.deserialize_cdr(msg.data, msg.msgtype)
+        store = self._stores.get(msg.msgtype)
+        if store is None:
+            store = self._stores[msg.msgtype] = _typestore_for(msg.msgtype,
+                                                               self.msgdefs.get(msg.msgtype))
+        return store.deserialize_cdr(msg.data, msg.msgtype)
 
     def close(self):
         if self._reader is not None:
             self._reader.close()
             self._reader = None
+
+
+def _typestore_from_definition(msgtype: str, fmt: str, text: str):
+    """A typestore with the types of one rosbag2 message definition (``msg`` or ``idl`` text,
+    parsed the way rosbags' AnyReader parses them)."""
+    from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+    types: dict = {}
+    if fmt == 'msg':
+        types.update(get_types_from_msg(text, msgtype))
+    else:
+        sep = '=' * 80 + '\n'
+        if text.startswith(f'{sep}IDL: '):
+            for part in text.split(sep)[1:]:
+                types.update(get_types_from_idl(part.split('\n', 1)[1]))
+        else:
+            types.update(get_types_from_idl(text))
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)
+    return store
+
+
+def _typestore_for(msgtype: str, msgdef: Optional[Tuple[str, str]]):
+    """A typestore holding ``msgtype`` as defined by the bag (``(format, text)`` as in
+    ``BagSource.msgdefs``), else (no or unparsable definition) the Jazzy store."""
+    if msgdef is not None:
+        try:
+            return _typestore_from_definition(msgtype, *msgdef)
+        except Exception as exc:  # a broken definition: the standard type may still fit
+            LOG.debug('message definition of %s unusable (%s); using ROS 2 Jazzy', msgtype, exc)
+    return _jazzy_typestore()
 
 
 class _McapStreamSource(BagSource):
@@ -711,8 +757,9 @@ def camera_info_from_cdr(data) -> Optional[Tuple[str, np.ndarray]]:
     return frame_id, np.asarray(k, dtype=np.float64).reshape(3, 3)
 
 
-def compressed_payload(data) -> Optional[bytes]:
-    """The image bytes of a CompressedImage straight from its CDR (None if it does not fit)."""
+def compressed_payload(data) -> Optional[memoryview]:
+    """The image bytes of a CompressedImage straight from its CDR, as a zero-copy view of
+    ``data`` (None if the layout does not fit)."""
     try:
         order = '<' if data[1] & 1 else '>'
         pos = _skip_string(data, 12, order)          # header.frame_id
@@ -723,7 +770,53 @@ def compressed_payload(data) -> Optional[bytes]:
         return None
     if pos + 4 + length > len(data):
         return None
-    return bytes(data[pos + 4:pos + 4 + length])
+    return memoryview(data)[pos + 4:pos + 4 + length]
+
+
+@dataclass
+class CdrImage:
+    """The fields of a ``sensor_msgs/Image`` that image conversion reads (``image_to_bgr``,
+    ``image_to_rgb``); ``data`` is a read-only uint8 view into the message's CDR bytes."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: np.ndarray
+
+
+def image_from_cdr(data) -> Optional[CdrImage]:
+    """A ``sensor_msgs/Image`` read straight from its CDR bytes without copying the pixels, or
+    None when the layout does not fit (then decode the message in full).
+
+    The layout relied on (XCDR1 plain, as rosbag2 and rclpy write it): 4 bytes encapsulation
+    header (byte 1 bit 0: little endian), then, aligned relative to the byte after it,
+    ``header.stamp`` (int32 sec, uint32 nanosec), ``header.frame_id`` (uint32 length with NUL,
+    bytes), ``height``, ``width`` (uint32, 4-aligned), ``encoding`` (string), ``is_bigendian``
+    (uint8), ``step`` (uint32, 4-aligned) and ``data`` (uint32 length, 4-aligned, then the
+    bytes). rosbags' ``deserialize_cdr`` copies ``data`` into a new array (~0.2 ms for a
+    640x360 rgb8 frame); this reads the ~40 header bytes and slices the rest.
+    """
+    try:
+        order = '<' if data[1] & 1 else '>'
+        pos = _skip_string(data, 12, order)          # header.frame_id
+        pos += (-(pos - 4)) % 4
+        height, width = struct.unpack_from(order + 'II', data, pos)
+        start = pos + 12
+        pos = _skip_string(data, pos + 8, order)     # encoding
+        encoding = bytes(data[start:pos]).rstrip(b'\0').decode()
+        is_bigendian = data[pos]
+        pos += 1
+        pos += (-(pos - 4)) % 4
+        step, length = struct.unpack_from(order + 'II', data, pos)
+        pos += 8
+    except (struct.error, IndexError, TypeError, UnicodeDecodeError):
+        return None
+    if pos + length > len(data):
+        return None
+    pixels = np.frombuffer(data, dtype=np.uint8, count=length, offset=pos)
+    return CdrImage(height, width, encoding, is_bigendian, step, pixels)
 
 
 def _stamp(msg_header, log_ns: int) -> int:
@@ -802,25 +895,53 @@ def compressed_kind(data: bytes) -> Optional[str]:
     return None
 
 
-def _write_atomic(path: Path, payload: bytes) -> None:
-    """Write via a temp file in the same folder and a rename (readers never see half a file).
-    """
+def _write_atomic(path: Path, *buffers) -> None:
+    """Write bytes (or any buffers, concatenated) via a temp file in the same folder and a
+    rename (readers never see half a file), with unbuffered OS calls (no copy into a Python
+    file buffer; several buffers go out in one ``writev``)."""
     target = os.fspath(path)
     folder, name = os.path.split(target)
     tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, 'O_BINARY', 0)
     try:
-        with open(tmp, 'wb') as out:
-            out.write(payload)
+        fd = os.open(tmp, flags, 0o666)
     except FileNotFoundError:
         os.makedirs(folder, exist_ok=True)
-        with open(tmp, 'wb') as out:
-            out.write(payload)
+        fd = os.open(tmp, flags, 0o666)
     try:
+        try:
+            _write_all(fd, [memoryview(b).cast('B') for b in buffers])
+        finally:
+            os.close(fd)
         os.replace(tmp, target)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _write_all(fd: int, views: List[memoryview]) -> None:
+    writev = getattr(os, 'writev', None)
+    views = [v for v in views if len(v)]
+    while views:
+        if writev is None or len(views) == 1:
+            done = os.write(fd, views[0])
+        else:
+            done = writev(fd, views[:512])  # under every system's IOV_MAX
+        while views and done >= len(views[0]):
+            done -= len(views.pop(0))
+        if done:
+            views[0] = views[0][done:]
+
+
+def existing_files(folder) -> Dict[str, int]:
+    """Name -> size of the files in ``folder`` ({} if it does not exist): one directory scan
+    instead of a ``stat`` per frame when deciding which images are already extracted."""
+    try:
+        with os.scandir(folder) as entries:
+            return {e.name: e.stat().st_size for e in entries if e.is_file()}
+    except (FileNotFoundError, NotADirectoryError):
+        return {}
 
 
 def _png_params(png_level) -> List[int]:
@@ -839,6 +960,9 @@ def _png_params(png_level) -> List[int]:
 
 def write_png(rgb: np.ndarray, path: Path, png_level=FAST_PNG) -> Path:
     """Encode an RGB array as PNG (lossless) and write it atomically."""
+    if png_level == 0:
+        _write_atomic(path, *stored_png(rgb))
+        return path
     return _write_bgr_png(np.ascontiguousarray(rgb[..., ::-1]), path, png_level)
 
 
@@ -850,6 +974,74 @@ def _write_bgr_png(bgr: np.ndarray, path: Path, png_level) -> Path:
         raise ValueError(f'PNG encoding failed for a {bgr.shape} image')
     _write_atomic(path, buf)
     return path
+
+
+_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+_STORED_BLOCK = 65535  # the largest stored deflate block
+
+
+def _png_chunk(kind: bytes, pieces: Sequence) -> list:
+    crc, size = zlib.crc32(kind), 0
+    for piece in pieces:
+        crc = zlib.crc32(piece, crc)
+        size += len(piece)
+    return [struct.pack('>I', size) + kind, *pieces, struct.pack('>I', crc)]
+
+
+def stored_png(rgb: np.ndarray) -> list:
+    """An (H, W, 3) uint8 RGB image (any strides) as the buffers of a PNG file whose pixels
+    are not compressed (zlib level 0, filter none): what ``cv2.imencode`` writes at
+    compression 0, without its per-pixel work (colour swap, zlib copies), so one copy of the
+    pixels plus CRC-32 and Adler-32 over them (0.5 ms for 640x360 against 0.8 ms for OpenCV's
+    colour swap and encode). Concatenated, the buffers are the file; the IDAT stored blocks
+    are views of the one copy.
+
+    Layout (PNG 1.2, RFC 1950/1951): signature, IHDR (8-bit truecolour), one IDAT holding the
+    zlib stream (header 78 01; stored blocks of at most 65535 bytes, each ``BFINAL``, ``LEN``,
+    ``NLEN`` little endian, then the bytes; Adler-32 of the scanlines, big endian), IEND.
+    Scanlines are a filter byte 0 then the row's RGB bytes.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3 or 0 in rgb.shape:
+        raise ValueError(f'stored_png needs an (H, W, 3) uint8 image, got {rgb.shape} '
+                         f'{rgb.dtype}')
+    h, w = rgb.shape[:2]
+    lines = np.empty((h, 1 + 3 * w), np.uint8)
+    lines[:, 0] = 0
+    np.copyto(np.ndarray((h, w, 3), np.uint8, lines, 1, (lines.strides[0], 3, 1)), rgb)
+    flat = memoryview(lines).cast('B')
+    pieces: list = [b'\x78\x01']
+    for start in range(0, len(flat), _STORED_BLOCK):
+        size = min(_STORED_BLOCK, len(flat) - start)
+        pieces.append(struct.pack('<BHH', start + size == len(flat), size, size ^ 0xFFFF))
+        pieces.append(flat[start:start + size])
+    pieces.append(struct.pack('>I', zlib.adler32(flat)))
+    header = struct.pack('>IIBBBBB', w, h, 8, 2, 0, 0, 0)
+    return [_PNG_SIGNATURE, *_png_chunk(b'IHDR', [header]), *_png_chunk(b'IDAT', pieces),
+            *_png_chunk(b'IEND', [])]
+
+
+def _rgb_pixels(msg) -> np.ndarray:
+    """(H, W, 3) RGB pixels of an Image message: a view into its data for rgb8/bgr8 (no copy),
+    else ``image_to_rgb``."""
+    enc = str(msg.encoding).lower()
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if enc in ('rgb8', 'bgr8', '8uc3'):
+        data = msg.data
+        if not isinstance(data, np.ndarray):
+            data = np.frombuffer(data, np.uint8)
+        if h > 0 and w > 0 and step >= 3 * w and data.size >= h * step:
+            px = data[:h * step].reshape(h, step)[:, :3 * w].reshape(h, w, 3)
+            return px[..., ::-1] if enc == 'bgr8' else px
+    return image_to_rgb(msg)
+
+
+def _encode_to(msg, path: Path, png_level) -> Path:
+    """Convert, encode and write one raw Image message (runs in the worker threads)."""
+    if png_level == 0:
+        _write_atomic(path, *stored_png(_rgb_pixels(msg)))
+        return path
+    return _write_bgr_png(image_to_bgr(msg), path, png_level)
 
 
 def image_to_bgr(msg) -> np.ndarray:
@@ -885,10 +1077,15 @@ def extract_image(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG) -> Path
 
 
 def image_job(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG,
-              payload: Optional[bytes] = None):
+              payload=None, existing: Optional[Dict[str, int]] = None):
     """The file for an image message: a Path when nothing (more) is to be done, else a
     callable that converts, encodes and writes it and returns the Path (safe to run in a
     worker thread: OpenCV releases the GIL while encoding).
+
+    ``msg`` is a decoded message or a ``CdrImage``; ``payload`` the bytes of a CompressedImage
+    when already at hand (then ``msg`` may be None). ``existing`` (from ``existing_files`` of
+    the output folder) replaces the per-file check on disk. An extracted image is reused:
+    a PNG when it exists (it is written atomically), compressed bytes when the size matches.
 
     Raises:
         ValueError: for an unsupported compressed format (raw encodings fail in the job).
@@ -903,18 +1100,21 @@ def image_job(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG,
             raise ValueError(f'unsupported compressed image format {str(fmt)!r} '
                              '(neither JPEG nor PNG bytes)')
         path = out_stem.with_suffix(ext)
-        try:
-            same = path.stat().st_size == len(payload)
-        except OSError:
-            same = False
+        if existing is not None:
+            same = existing.get(path.name) == len(payload)
+        else:
+            try:
+                same = path.stat().st_size == len(payload)
+            except OSError:
+                same = False
         if not same:
             _write_atomic(path, payload)
         return path
     path = out_stem.with_suffix('.png')
-    if path.exists():
+    if (path.name in existing) if existing is not None else path.exists():
         return path
     _png_params(png_level)  # a bad level fails here, not in a worker
-    return lambda: _write_bgr_png(image_to_bgr(msg), path, png_level)
+    return lambda: _encode_to(msg, path, png_level)
 
 
 def default_camera_pose(camera_xyz: Sequence[float] = DEFAULT_CAMERA_XYZ,
@@ -1066,7 +1266,9 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
             corrupt; else log it and count it in ``report`` under ``bag read error``.
         progress: show a tqdm bar over messages.
         info: filled with what was read (topics, counts, error) for reports.
-        png_level: PNG settings for raw images: ``'fast'`` (default) or a zlib level 0..9.
+        png_level: PNG settings for raw images: ``'fast'`` (default) or a zlib level 0..9;
+            0 stores the pixels uncompressed (about 10x faster to write than ``'fast'``, files
+            the size of the raw pixels).
         workers: threads encoding PNGs while the bag is read (default: up to 4 by CPU
             count; 0 encodes in the calling thread). A frame is yielded once its file exists.
 
@@ -1091,6 +1293,15 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
                             (png_level, workers))
     finally:
         source.close()
+
+
+def default_workers() -> int:
+    """PNG encoding threads when not given: min(4, the CPUs this process may use)."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(4, cpus))
 
 
 def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_waypoints, dt,
@@ -1175,7 +1386,7 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
 
     png_level, workers = encoding
     if workers is None:
-        workers = min(4, os.cpu_count() or 1)
+        workers = default_workers()
     pool = None
     compressed = image_type.endswith('CompressedImage')
     if workers > 0 and not compressed:
@@ -1183,6 +1394,7 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
 
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix='png')
     inflight: collections.deque = collections.deque()  # (key, frame, future) in stamp order
+    existing = existing_files(out_dir)
 
     def decide(items: List[_Pending]) -> None:
         """Waypoints for a batch of images at once; kept ones go into ``inflight``."""
@@ -1198,9 +1410,15 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
                 continue
             stem = out_dir / item.timestamp
             try:
-                payload = compressed_payload(item.raw.data) if compressed else None
-                msg = source.decode(item.raw) if payload is None else None
-                job = image_job(msg, image_type, stem, png_level, payload)
+                # Only the kept frames' images are touched, straight from their CDR bytes
+                # (JPEG bytes sliced, raw pixels viewed); a full decode only if that fails.
+                if compressed:
+                    payload, msg = compressed_payload(item.raw.data), None
+                else:
+                    payload, msg = None, image_from_cdr(item.raw.data)
+                if payload is None and msg is None:
+                    msg = source.decode(item.raw)
+                job = image_job(msg, image_type, stem, png_level, payload, existing)
                 if callable(job) and pool is None:
                     job = job()
             except Exception as exc:  # one bad image never stops the conversion
@@ -1243,7 +1461,7 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         if decidable and (final or len(decidable) >= DECIDE_BATCH):
             decide(decidable)
             decidable.clear()
-        yield from drain(0 if final else 2 * workers)
+        yield from drain(0 if final else DECIDE_BATCH + 2 * workers)
 
     bar = None
     if progress:

@@ -152,12 +152,14 @@ class BagSource:
     """Frames of a rosbag2/MCAP log (``offroad_vla_training.bags.iter_bag_frames``).
 
     Images are extracted once into ``image_dir``; the frames (metadata only) are kept after
-    the first pass so a second pass does not read the bag again.
+    the first pass so a second pass does not read the bag again. ``png_level`` and ``workers``
+    (PNG settings and encoding threads for raw images) go to ``iter_bag_frames``.
     """
 
     def __init__(self, bag, image_dir, image_topic: Optional[str] = None,
                  pose_topic: Optional[str] = None, num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
-                 dt: float = DEFAULT_DT, split: str = 'bag'):
+                 dt: float = DEFAULT_DT, split: str = 'bag', png_level='fast',
+                 workers: Optional[int] = None):
         try:
             from offroad_vla_training import bags  # noqa: F401  (optional, heavy)
         except ImportError as exc:
@@ -166,6 +168,7 @@ class BagSource:
         self.bag, self.image_dir = Path(bag), Path(image_dir)
         self.image_topic, self.pose_topic = image_topic, pose_topic
         self.num_waypoints, self.dt, self.split = num_waypoints, dt, split
+        self.png_level, self.workers = png_level, workers
         self._frames: Optional[List[Frame]] = None
         self._report: Optional[SkipReport] = None
 
@@ -183,7 +186,8 @@ class BagSource:
             frames = list(iter_bag_frames(self.bag, self.image_dir, self.image_topic,
                                           self.pose_topic, num_waypoints=self.num_waypoints,
                                           dt=self.dt, report=first, split=self.split,
-                                          strict=False))
+                                          strict=False, png_level=self.png_level,
+                                          workers=self.workers))
             self._frames, self._report = frames, first
         # Replay the first pass's skips into this pass's report.
         for reason, count in self._report.counts.items():
