@@ -64,8 +64,11 @@ def peak_rss_mb(argv, only_import: bool = False) -> float:
     module = 'build_orpo' if 'orpo' in argv[0] else 'build_sft'
     # VmHWM (peak resident set of this process image; ru_maxrss would also count the
     # interpreter the venv's .pth bootstrapper re-executes from).
+    # The import-only child imports every module a run imports (the readers import scipy
+    # lazily), so the difference is what the run holds, not code.
     code = (
         f'from offroad_vla_training import {module} as m\n'
+        'import offroad_vla_training.orad3d, offroad_vla_training.refine_llm\n'
         + ('' if only_import else f'm.main({argv[1:]!r})\n')
         + "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0])\n")
     env = dict(os.environ, OMP_NUM_THREADS='1', PYTHONPATH=str(REPO))
@@ -113,13 +116,14 @@ def main() -> int:
         for name, t in times.items():
             print(f'{name:22s} {n / t:10.0f} {1e3 * t / n:9.3f} {t / t_read:14.2f}')
 
-        # Peak memory vs frame count: the same builders on a world with 4x the frames (more
+        # Peak memory vs frame count: the same builders on worlds of 4x and 16x the frames (more
         # sequences of the same length; small images, which records never decode anyway).
-        # build_orpo holds one sequence's metadata, so its peak follows the longest sequence.
+        # build_orpo holds one sequence's metadata, so its peak follows the longest sequence;
+        # the refiner's pool holds five numbers per frame.
         print('\npeak RSS above an import-only child (MB):')
-        print(f'{"":22s}' + ''.join(f'{f"{2 * k * 100} frames":>14s}' for k in (1, 4)))
+        print(f'{"":22s}' + ''.join(f'{f"{k * 100} frames":>14s}' for k in (2, 8, 32)))
         sizes = {}
-        for scenes in (2, 8):
+        for scenes in (2, 8, 32):
             world = tmp / f'mem{scenes}' / 'ORAD-3D'
             generate_world(world, scenes={'training': scenes}, frames=100, seed=1, width=160,
                            height=90, splits=('training',))

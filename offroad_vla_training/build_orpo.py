@@ -60,8 +60,8 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
     with atomic_output(out) as handle:
         for _, group in itertools.groupby(frames_iter, key=lambda f: (f.split, f.sequence)):
             frames, texts, metas = [], [], []
-            for frame in group:
-                text, meta = describer(frame)
+            group = list(group)
+            for frame, (text, meta) in zip(group, describer.many(group)):
                 if text is None:
                     drop(report, frame.key, meta['reason'])
                     continue

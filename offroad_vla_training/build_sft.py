@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Dict, Optional, Sequence
+from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 from offroad_vla_training.frames import Frame, SkipReport
 from offroad_vla_training.records import (add_source_arguments, atomic_output,
@@ -52,6 +52,26 @@ class Describer:
             return refinement.text, {'language': 'refined', 'refiner': self.refiner.name,
                                      'refine': refinement.summary()}
         return self.refiner.refine(frame), {'language': 'refined', 'refiner': self.refiner.name}
+
+    def many(self, frames: Sequence[Frame]) -> List[Tuple[Optional[str], Dict[str, object]]]:
+        """``self(frame)`` for several frames (the offline refiner does them at once)."""
+        describe_many = getattr(self.refiner, 'describe_many', None)
+        if self.needs_refiner() and describe_many is not None:
+            return [(r.text, {'language': 'refined', 'refiner': self.refiner.name,
+                              'refine': r.summary()}) for r in describe_many(frames)]
+        return [self(frame) for frame in frames]
+
+
+def chunks(frames: Iterable[Frame], size: int = 256) -> Iterator[List[Frame]]:
+    """Consecutive frames of one sequence, at most ``size`` at a time."""
+    chunk: List[Frame] = []
+    for frame in frames:
+        if chunk and (len(chunk) >= size or frame.sequence != chunk[0].sequence):
+            yield chunk
+            chunk = []
+        chunk.append(frame)
+    if chunk:
+        yield chunk
 
 
 def fit_pool(source, refiner, show_progress: bool = True) -> MotionPool:
@@ -87,14 +107,17 @@ def build_sft(source, out, describer: Describer, decimals: int = 2,
     written = 0
     start = time.perf_counter()
     with atomic_output(out) as handle:
-        for frame in progress(source.iter_frames(report=report), show_progress, 'sft records'):
-            text, meta = describer(frame)
-            if text is None:
-                drop(report, frame.key, meta['reason'])
-                continue
-            record = sft_record(frame, text, mode=describer.mode, decimals=decimals, **meta)
-            handle.write(dumps(record) + '\n')
-            written += 1
+        frames = progress(source.iter_frames(report=report), show_progress, 'sft records')
+        for chunk in chunks(frames):
+            for frame, (text, meta) in zip(chunk, describer.many(chunk)):
+                if text is None:
+                    drop(report, frame.key, meta['reason'])
+                    continue
+                record = sft_record(frame, text, mode=describer.mode, decimals=decimals, **meta)
+                handle.write(dumps(record) + '\n')
+                written += 1
+                if limit is not None and written >= limit:
+                    break
             if limit is not None and written >= limit:
                 break
     return {'records': written, 'seconds': time.perf_counter() - start, 'out': str(out),

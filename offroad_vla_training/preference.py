@@ -9,7 +9,7 @@ frame itself: a path that looks right from above but goes the wrong way vertical
 over the points valid in both trajectories. Ties go to the earliest candidate.
 
 Cost: per sequence, all pairs: O(n^2 * N) for n frames of N waypoints, evaluated in numpy
-chunks sized to ~8 MB of temporaries. ORAD-3D's training split (39,489 frames in 100
+chunks sized to ~2 MB of temporaries. ORAD-3D's training split (39,489 frames in 100
 sequences, ~400 frames each, the longest a few thousand) is ~1.6e7 pairs, well under a minute
 on one core (see ``benchmarks/bench_convert.py``); only a single sequence as long as the whole
 split (1.6e9 pairs) would take tens of minutes. Memory: the waypoints of one sequence.
@@ -21,7 +21,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 DEFAULT_LAMBDA_GEO = 1.0  # the paper gives no value; assumed, keep it configurable
-_CHUNK_BYTES = 8 * 2 ** 20
+_CHUNK_BYTES = 2 * 2 ** 20  # temporaries that stay in cache run fastest
 
 
 def score(tau, tau_plus, lambda_geo: float = DEFAULT_LAMBDA_GEO) -> float:
@@ -35,7 +35,7 @@ def score(tau, tau_plus, lambda_geo: float = DEFAULT_LAMBDA_GEO) -> float:
     if not both.any():
         return float('-inf')
     dz = np.abs(a[both, 2] - b[both, 2]).mean()
-    dxy = np.hypot(a[both, 0] - b[both, 0], a[both, 1] - b[both, 1]).mean()
+    dxy = np.sqrt((a[both, 0] - b[both, 0]) ** 2 + (a[both, 1] - b[both, 1]) ** 2).mean()
     return float(dz - lambda_geo * dxy)
 
 
@@ -75,20 +75,30 @@ def hard_negatives(waypoints, lambda_geo: float = DEFAULT_LAMBDA_GEO,
         return best, best_score
     cw = np.where(valid[cand, :, None], w[cand], 0.0)  # zeros where invalid, masked below
     cv = valid[cand].astype(np.float64)
+    complete = bool(valid.all())  # the usual case: no masking needed (same sums, exactly)
     rows = max(1, int(chunk_bytes // (8 * 6 * max(cand.size, 1) * points)))
+    czx, czy, czz = (np.ascontiguousarray(cw[None, :, :, a]) for a in range(3))
     for start in range(0, n, rows):
         stop = min(n, start + rows)
         q = np.where(valid[start:stop, :, None], w[start:stop], 0.0)
-        both = valid[start:stop, None, :] * cv[None, :, :]  # (c, m, N)
-        count = both.sum(axis=2)
-        dz = np.abs(q[:, None, :, 2] - cw[None, :, :, 2])
-        dxy = np.hypot(q[:, None, :, 0] - cw[None, :, :, 0], q[:, None, :, 1] - cw[None, :, :, 1])
-        with np.errstate(invalid='ignore', divide='ignore'):
-            s = ((dz * both).sum(axis=2) - lambda_geo * (dxy * both).sum(axis=2)) / count
-        s[count == 0] = -np.inf
+        dz = np.abs(q[:, None, :, 2] - czz)
+        # sqrt(dx^2 + dy^2) rather than np.hypot (3x slower; no overflow risk at metres).
+        dx = q[:, None, :, 0] - czx
+        dy = q[:, None, :, 1] - czy
+        dxy = np.sqrt(dx * dx + dy * dy)
+        if complete:
+            s = (dz.sum(axis=2) - lambda_geo * dxy.sum(axis=2)) / points
+        else:
+            both = valid[start:stop, None, :] * cv[None, :, :]  # (c, m, N)
+            count = both.sum(axis=2)
+            with np.errstate(invalid='ignore', divide='ignore'):
+                s = ((dz * both).sum(axis=2) - lambda_geo * (dxy * both).sum(axis=2)) / count
+            s[count == 0] = -np.inf
         # Never the frame itself.
-        self_rows, self_cols = np.nonzero(cand[None, :] == np.arange(start, stop)[:, None])
-        s[self_rows, self_cols] = -np.inf
+        frames = np.arange(start, stop)
+        pos = np.minimum(np.searchsorted(cand, frames), cand.size - 1)
+        is_cand = cand[pos] == frames
+        s[np.flatnonzero(is_cand), pos[is_cand]] = -np.inf
         arg = np.argmax(s, axis=1)  # first maximum: ties go to the earliest candidate
         val = s[np.arange(stop - start), arg]
         found = np.isfinite(val)

@@ -27,6 +27,7 @@ import hashlib
 import math
 import os
 import re
+from array import array
 from dataclasses import dataclass
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -295,118 +296,182 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig =
     the path (projecting past its last point by more than a cell) are ignored: the path does
     not reach them.
     """
-    path = _Polyline(waypoints)
-    box = path.corridor_box(occupancy.shape, config, origin, resolution)
-    if box is None:
-        return []
-    lo_ix, hi_ix, lo_iy, hi_iy = box
-    return _obstacles_in(path, occupancy[lo_ix:hi_ix, lo_iy:hi_iy], lo_ix, lo_iy, config, origin,
-                         resolution, labels)
+    finder = _ObstacleFinder(config, origin, resolution, labels)
+    finder.add_grid(0, waypoints, np.asarray(occupancy))
+    return finder.run(1)[0] or []
 
 
-class _Polyline:
-    """The path through the ego origin and the waypoints, in XY."""
+def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
+                         config: RefineConfig = RefineConfig(),
+                         origin: Sequence[float] = GRID_ORIGIN,
+                         resolution: float = GRID_RESOLUTION,
+                         labels: Sequence[int] = NON_TRAVERSABLE_LABELS
+                         ) -> List[Optional[List[Obstacle]]]:
+    """:func:`obstacles_near_path` of many frames, each from its occupancy file.
 
-    def __init__(self, waypoints):
-        self.p = _with_origin(waypoints)[:, :2]
-        self.seg = self.p[1:] - self.p[:-1]
-        self.seg_len = np.hypot(self.seg[:, 0], self.seg[:, 1])
-        self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+    A dense C-order uint8 ``.npy`` grid (how ORAD-3D and our world store it) is read with
+    positioned reads of just the x-rows the corridor reaches, a fraction of the file; any
+    other file goes through ``metrics.load_occupancy``. The geometry of all frames is then
+    done in one set of array operations (per-frame numpy calls on grids this small cost more
+    in overhead than in work). An entry is None where the file could not be read or is not an
+    occupancy grid.
+    """
+    finder = _ObstacleFinder(config, origin, resolution, labels)
+    failed = set()
+    layout_cache: Dict[Tuple[bytes, int], Optional[Tuple[int, Tuple[int, int, int]]]] = {}
+    for i, (w, path) in enumerate(zip(waypoints, paths)):
+        try:
+            if not finder.add_npy(i, w, path, layout_cache):
+                finder.add_grid(i, w, load_occupancy(path))
+        except (OSError, ValueError):
+            failed.add(i)
+    found = finder.run(len(paths))
+    return [None if i in failed else (found[i] or []) for i in range(len(paths))]
 
-    def corridor_box(self, shape, config: RefineConfig, origin, resolution
-                     ) -> Optional[Tuple[int, int, int, int]]:
-        """Grid index ranges ``(lo_ix, hi_ix, lo_iy, hi_iy)`` the corridor can reach (None:
-        no path, or the corridor misses the grid)."""
-        if self.s[-1] < 1e-6:
+
+class _ObstacleFinder:
+    """Collects the corridor columns of many frames, then finds their obstacles at once."""
+
+    def __init__(self, config: RefineConfig, origin, resolution: float, labels):
+        self.config, self.resolution, self.labels = config, float(resolution), labels
+        self.origin = np.asarray(origin, dtype=np.float64)[:2]
+        self.frames: List[int] = []
+        self.polylines: List[np.ndarray] = []
+        self.boxes: List[Tuple[int, int, int]] = []  # lo_ix, lo_iy, width
+        self.columns: List[np.ndarray] = []  # (cells, nz) voxel columns, row-major in the box
+
+    def _box(self, polyline: np.ndarray, shape) -> Optional[Tuple[int, int, int, int]]:
+        seg = np.diff(polyline, axis=0)
+        if not np.hypot(seg[:, 0], seg[:, 1]).sum() >= 1e-6:
             return None
-        lo = self.p.min(axis=0) - config.corridor
-        hi = self.p.max(axis=0) + config.corridor
-        lo_ix, lo_iy = np.floor((lo - origin[:2]) / resolution).astype(int) - 1
-        hi_ix, hi_iy = np.ceil((hi - origin[:2]) / resolution).astype(int) + 1
-        lo_ix, lo_iy = max(int(lo_ix), 0), max(int(lo_iy), 0)
-        hi_ix, hi_iy = min(int(hi_ix), shape[0]), min(int(hi_iy), shape[1])
+        corridor, res = self.config.corridor, self.resolution
+        lo = (polyline.min(axis=0) - corridor - self.origin) / res
+        hi = (polyline.max(axis=0) + corridor - self.origin) / res
+        lo_ix, lo_iy = max(math.floor(lo[0]) - 1, 0), max(math.floor(lo[1]) - 1, 0)
+        hi_ix, hi_iy = min(math.ceil(hi[0]) + 1, shape[0]), min(math.ceil(hi[1]) + 1, shape[1])
         if lo_ix >= hi_ix or lo_iy >= hi_iy:
             return None
         return lo_ix, hi_ix, lo_iy, hi_iy
 
+    def _add(self, frame: int, polyline: np.ndarray, lo_ix: int, lo_iy: int,
+             crop: np.ndarray) -> None:
+        self.frames.append(frame)
+        self.polylines.append(polyline)
+        self.boxes.append((lo_ix, lo_iy, crop.shape[1]))
+        self.columns.append(crop.reshape(-1, crop.shape[2]))
 
-def _obstacles_in(path: _Polyline, crop: np.ndarray, lo_ix: int, lo_iy: int,
-                  config: RefineConfig, origin, resolution, labels) -> List[Obstacle]:
-    """Obstacles of :func:`obstacles_near_path` in a crop whose first cell is (lo_ix, lo_iy)."""
-    crop = np.ascontiguousarray(crop)
-    bad = bev_nontraversable(crop, non_traversable_labels=labels)
-    if not bad.any():
-        return []
-    p, seg, seg_len, s = path.p, path.seg, path.seg_len, path.s
-    ix, iy = np.nonzero(bad)
-    cells = np.stack([origin[0] + (ix + lo_ix + 0.5) * resolution,
-                      origin[1] + (iy + lo_iy + 0.5) * resolution], axis=1)
-    # Point-to-segment distances, every cell against every segment (a handful of each).
-    v = cells[:, None, :] - p[None, :-1, :]  # (cells, segments, 2)
-    with np.errstate(divide='ignore', invalid='ignore'):
-        t_raw = np.where(seg_len > 0, (v * seg[None]).sum(axis=2) / seg_len ** 2, 0.0)
-    t = np.clip(t_raw, 0.0, 1.0)
-    gap = v - t[:, :, None] * seg[None]
-    dist2 = (gap ** 2).sum(axis=2)
-    nearest = np.argmin(dist2, axis=1)
-    rows = np.arange(len(cells))
-    dist = np.sqrt(dist2[rows, nearest])
-    along = (s[nearest] + t[rows, nearest] * seg_len[nearest]) / s[-1]
-    last = int(np.flatnonzero(seg_len > 0)[-1])
-    past_end = (nearest == last) & ((t_raw[rows, nearest] - 1.0) * seg_len[last] > resolution)
-    near = np.flatnonzero((dist <= config.corridor) & ~past_end)
-    if not near.size:
-        return []
-    d, vv = seg[nearest[near]], v[near, nearest[near]]
-    cross = d[:, 0] * vv[:, 1] - d[:, 1] * vv[:, 0]  # > 0: left of the direction of travel
-    side = np.where(dist[near] < config.on_path, 0, np.where(cross > 0, 1, 2))
-    columns = crop[ix[near], iy[near], :]
-    cell_labels = columns[np.arange(len(near)), (columns != EMPTY_LABEL).argmax(axis=1)]
-    # The closest cell of each (label, side); equal distances: the first cell in grid order.
-    order = np.lexsort((near, dist[near]))
-    _, first = np.unique((cell_labels.astype(np.int64) * 3 + side)[order], return_index=True)
-    names = ('on', 'left', 'right')
-    found = [Obstacle(int(cell_labels[i]), names[side[i]], float(dist[near[i]]),
-                      float(along[near[i]])) for i in order[first]]
-    return sorted(found, key=lambda o: (o.distance, o.label, o.side))
+    def add_grid(self, frame: int, waypoints, grid: np.ndarray) -> None:
+        if grid.ndim != 3:
+            raise ValueError(f'occupancy must be a dense [x, y, z] grid, got shape {grid.shape}')
+        polyline = _with_origin(waypoints)[:, :2]
+        box = self._box(polyline, grid.shape)
+        if box is not None:
+            lo_ix, hi_ix, lo_iy, hi_iy = box
+            self._add(frame, polyline, lo_ix, lo_iy, grid[lo_ix:hi_ix, lo_iy:hi_iy])
 
-
-def obstacles_near_path_file(waypoints, path, config: RefineConfig = RefineConfig(),
-                             origin: Sequence[float] = GRID_ORIGIN,
-                             resolution: float = GRID_RESOLUTION,
-                             labels: Sequence[int] = NON_TRAVERSABLE_LABELS) -> List[Obstacle]:
-    """:func:`obstacles_near_path` for an occupancy file, reading only what the corridor needs.
-
-    A dense C-order uint8 ``.npy`` grid (how ORAD-3D and our world store it) is read with
-    positioned reads of just the x-rows the corridor reaches (a fraction of the file: np.load
-    or a memory map would cost more in header parsing and page mapping than the 50 kB read
-    takes); any other file goes through ``metrics.load_occupancy``.
-
-    Raises:
-        OSError, ValueError: the file cannot be read or is not an occupancy grid.
-    """
-    polyline = _Polyline(waypoints)
-    if str(path).endswith('.npy'):
+    def add_npy(self, frame: int, waypoints, path, layout_cache: dict) -> bool:
+        """Read the corridor rows of a dense uint8 ``.npy``; False: not such a file."""
+        if not str(path).endswith('.npy'):
+            return False
         fd = os.open(path, os.O_RDONLY)
         try:
-            layout = _npy_layout(os.pread(fd, 256, 0), os.fstat(fd).st_size)
-            if layout is not None:
-                offset, shape = layout
-                box = polyline.corridor_box(shape, config, origin, resolution)
-                if box is None:
-                    return []
-                lo_ix, hi_ix, lo_iy, hi_iy = box
-                row = shape[1] * shape[2]
-                data = os.pread(fd, (hi_ix - lo_ix) * row, offset + lo_ix * row)
-                if len(data) != (hi_ix - lo_ix) * row:
-                    raise ValueError(f'{path}: occupancy file is shorter than its header says')
-                slab = np.frombuffer(data, dtype=np.uint8).reshape(hi_ix - lo_ix, *shape[1:])
-                return _obstacles_in(polyline, slab[:, lo_iy:hi_iy], lo_ix, lo_iy, config,
-                                     origin, resolution, labels)
+            head, size = os.pread(fd, 256, 0), os.fstat(fd).st_size
+            key = (head, size)
+            if key not in layout_cache:
+                layout_cache.clear()  # one entry: a sequence's files share one header
+                layout_cache[key] = _npy_layout(head, size)
+            layout = layout_cache[key]
+            if layout is None:
+                return False
+            offset, shape = layout
+            polyline = _with_origin(waypoints)[:, :2]
+            box = self._box(polyline, shape)
+            if box is None:
+                return True
+            lo_ix, hi_ix, lo_iy, hi_iy = box
+            row = shape[1] * shape[2]
+            data = os.pread(fd, (hi_ix - lo_ix) * row, offset + lo_ix * row)
         finally:
             os.close(fd)
-    return obstacles_near_path(waypoints, load_occupancy(path), config, origin, resolution,
-                               labels)
+        if len(data) != (hi_ix - lo_ix) * row:
+            raise ValueError(f'{path}: occupancy file is shorter than its header says')
+        slab = np.frombuffer(data, dtype=np.uint8).reshape(hi_ix - lo_ix, *shape[1:])
+        self._add(frame, polyline, lo_ix, lo_iy, slab[:, lo_iy:hi_iy])
+        return True
+
+    def run(self, count: int) -> List[Optional[List[Obstacle]]]:
+        """Obstacles per frame index (None: nothing near, including frames never added)."""
+        out: List[Optional[List[Obstacle]]] = [None] * count
+        if not self.columns:
+            return out
+        by_depth: Dict[int, List[int]] = {}
+        for j, columns in enumerate(self.columns):
+            by_depth.setdefault(columns.shape[1], []).append(j)
+        for group in by_depth.values():
+            self._run(group, out)
+        return out
+
+    def _run(self, group: List[int], out: List[Optional[List[Obstacle]]]) -> None:
+        columns = np.concatenate([self.columns[j] for j in group])
+        counts = np.array([len(self.columns[j]) for j in group])
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        bad = bev_nontraversable(columns[:, None, :], non_traversable_labels=self.labels)[:, 0]
+        cell = np.flatnonzero(bad)
+        if not cell.size:
+            return
+        block = np.searchsorted(starts, cell, side='right') - 1  # index into group
+        boxes = np.array([self.boxes[j] for j in group])
+        local = cell - starts[block]
+        width = boxes[block, 2]
+        ix = boxes[block, 0] + local // width
+        iy = boxes[block, 1] + local % width
+        xy = self.origin + (np.stack([ix, iy], axis=1) + 0.5) * self.resolution
+        # Polylines padded to one length by repeating their last point (zero-length steps).
+        n = max(len(self.polylines[j]) for j in group)
+        poly = np.stack([np.vstack([self.polylines[j]]
+                                   + [self.polylines[j][-1:]] * (n - len(self.polylines[j])))
+                         for j in group])
+        seg = poly[:, 1:] - poly[:, :-1]
+        seg_len = np.hypot(seg[..., 0], seg[..., 1])
+        s = np.concatenate([np.zeros((len(group), 1)), np.cumsum(seg_len, axis=1)], axis=1)
+        last = seg_len.shape[1] - 1 - np.argmax((seg_len > 0)[:, ::-1], axis=1)
+        # Point-to-segment distances, every cell against every segment of its own path.
+        P, D, L = poly[block, :-1], seg[block], seg_len[block]
+        v = xy[:, None, :] - P
+        with np.errstate(divide='ignore', invalid='ignore'):
+            t_raw = np.where(L > 0, (v * D).sum(axis=2) / L ** 2, 0.0)
+        t = np.clip(t_raw, 0.0, 1.0)
+        # Zero-length steps (and the padding) are covered by their neighbours' end points.
+        dist2 = np.where(L > 0, ((v - t[..., None] * D) ** 2).sum(axis=2), np.inf)
+        nearest = np.argmin(dist2, axis=1)
+        rows = np.arange(len(cell))
+        dist = np.sqrt(dist2[rows, nearest])
+        lastb = last[block]
+        past_end = (nearest == lastb) & (
+            (t_raw[rows, nearest] - 1.0) * L[rows, lastb] > self.resolution)
+        near = np.flatnonzero((dist <= self.config.corridor) & ~past_end)
+        if not near.size:
+            return
+        b, k = block[near], nearest[near]
+        along = (s[b, k] + t[near, k] * L[near, k]) / s[b, -1]
+        d, vv = D[near, k], v[near, k]
+        cross = d[:, 0] * vv[:, 1] - d[:, 1] * vv[:, 0]  # > 0: left of the direction of travel
+        side = np.where(dist[near] < self.config.on_path, 0, np.where(cross > 0, 1, 2))
+        col = columns[cell[near]]
+        label = col[np.arange(len(near)), (col != EMPTY_LABEL).argmax(axis=1)].astype(np.int64)
+        # The closest cell of each (frame, label, side); equal distances: the first cell in
+        # grid order.
+        group_key = (b * 256 + label) * 3 + side
+        order = np.lexsort((near, dist[near], group_key))
+        _, first = np.unique(group_key[order], return_index=True)
+        names = ('on', 'left', 'right')
+        found: Dict[int, List[Obstacle]] = {}
+        for i in order[first]:
+            found.setdefault(int(b[i]), []).append(
+                Obstacle(int(label[i]), names[side[i]], float(dist[near[i]]), float(along[i])))
+        for j, obstacles in found.items():
+            out[self.frames[group[j]]] = sorted(obstacles,
+                                                key=lambda o: (o.distance, o.label, o.side))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -417,97 +482,64 @@ class MotionPool:
     """Motion of every frame of a dataset, for scene-relative strength words.
 
     ``add`` frames (sequence + waypoints; :meth:`add_many` for a sequence at once), then query
-    :meth:`percentiles` (or :meth:`turn_percentile` / :meth:`slope_percentile`). Neighbours
+    :meth:`percentiles` (:meth:`percentiles_many` for many frames of one sequence). Neighbours
     come from other sequences only (falling back to all sequences when other ones are too
-    few, e.g. a single bag). The percentiles of a pooled frame are computed for its whole
-    sequence at once, as array operations, the first time one of them is asked for.
+    few, e.g. a single bag). Per frame the pool holds five numbers, so a 40,000-frame split
+    costs about 2 MB.
     """
 
     def __init__(self, config: RefineConfig = RefineConfig()):
         self.config = config
-        self._rows: List[Tuple[str, float, float, float, str, str]] = []
+        self._sequence_ids: Dict[str, int] = {}
+        self._sequence = array('l')
+        self._length, self._turn_deg, self._grade = array('d'), array('d'), array('d')
+        self._turning, self._sloped = array('b'), array('b')
         self._frozen: Optional[dict] = None
-        # key -> (waypoint bytes, Motion): the second pass reuses the first pass's features.
-        self._motions: Dict[str, Tuple[bytes, Motion]] = {}
-        self._keys_of: Dict[str, List[str]] = {}  # sequence -> keys added with it
-        self._cached: Dict[str, Tuple[Optional[float], Optional[float]]] = {}  # key -> pct
-        self._cached_sequences: set = set()
 
     def __len__(self) -> int:
-        return len(self._rows)
+        return len(self._sequence)
 
     def add(self, sequence: str, waypoints, key: Optional[str] = None) -> Motion:
+        """Add one frame; ``key`` is accepted for symmetry with :meth:`add_many`."""
         motion = motion_features(waypoints, self.config)
-        self._remember(sequence, waypoints, key, motion)
+        self.add_motion(sequence, motion)
         return motion
 
     def add_many(self, sequence: str, waypoints, keys: Optional[Sequence[str]] = None
                  ) -> List[Motion]:
         """Add F frames of one sequence ((F, N, 3) waypoints) with one vectorised pass."""
-        w = np.asarray(waypoints, dtype=np.float64)
-        motions = motion_features_batch(w, self.config)
-        for i, motion in enumerate(motions):
-            self._remember(sequence, w[i], None if keys is None else keys[i], motion)
+        motions = motion_features_batch(np.asarray(waypoints, dtype=np.float64), self.config)
+        for motion in motions:
+            self.add_motion(sequence, motion)
         return motions
 
-    def _remember(self, sequence: str, waypoints, key: Optional[str], motion: Motion) -> None:
-        self.add_motion(sequence, motion)
-        if key is not None:
-            self._motions[key] = (np.asarray(waypoints, dtype=np.float64).tobytes(), motion)
-            self._keys_of.setdefault(sequence, []).append(key)
-
-    def motion(self, key: str, waypoints) -> Motion:
-        """The features of ``waypoints``, from the cache when ``key`` was added with them."""
-        cached = self._cached_motion(key, waypoints)
-        return cached if cached is not None else motion_features(waypoints, self.config)
-
-    def _cached_motion(self, key: Optional[str], waypoints) -> Optional[Motion]:
-        cached = self._motions.get(key) if key is not None else None
-        if cached is not None and cached[0] == np.asarray(waypoints, dtype=np.float64).tobytes():
-            return cached[1]
-        return None
-
     def add_motion(self, sequence: str, motion: Motion) -> None:
-        self._rows.append((sequence, motion.length, motion.turn_deg, abs(motion.grade),
-                           motion.turn, motion.slope))
+        self._sequence.append(self._sequence_ids.setdefault(sequence, len(self._sequence_ids)))
+        self._length.append(motion.length)
+        self._turn_deg.append(motion.turn_deg)
+        self._grade.append(abs(motion.grade))
+        self._turning.append(motion.turn in ('left', 'right'))
+        self._sloped.append(motion.slope != 'flat')
         self._frozen = None
-        self._cached.clear()
-        self._cached_sequences.clear()
 
     @classmethod
     def from_frames(cls, frames: Iterable[Frame], config: RefineConfig = RefineConfig()
                     ) -> 'MotionPool':
-        """A pool of frames, added a sequence (run of consecutive same-sequence frames) at
-        a time."""
+        """A pool of frames, added a run of consecutive same-sequence frames at a time."""
+        from offroad_vla_training.records import targets_of_frames
+
         pool = cls(config)
-        batch: List[Frame] = []
-
-        def flush():
-            if batch:
-                shapes = {np.shape(f.waypoints) for f in batch}
-                if len(shapes) == 1:
-                    pool.add_many(batch[0].sequence, np.stack([f.waypoints for f in batch]),
-                                  [f.key for f in batch])
-                else:
-                    for f in batch:
-                        pool.add(f.sequence, f.waypoints, f.key)
-                batch.clear()
-
-        for frame in frames:
-            if batch and (frame.sequence != batch[0].sequence or len(batch) >= 4096):
-                flush()
-            batch.append(frame)
-        flush()
+        for sequence, _, waypoints in targets_of_frames(frames):
+            pool.add_many(sequence, waypoints)
         return pool
 
     def _arrays(self) -> dict:
         if self._frozen is None:
-            seq = np.array([r[0] for r in self._rows], dtype=object)
-            length = np.array([r[1] for r in self._rows], dtype=np.float64)
-            turn_deg = np.array([r[2] for r in self._rows], dtype=np.float64)
-            grade = np.array([r[3] for r in self._rows], dtype=np.float64)
-            turning = np.array([r[4] in ('left', 'right') for r in self._rows], dtype=bool)
-            sloped = np.array([r[5] != 'flat' for r in self._rows], dtype=bool)
+            seq = np.array(self._sequence, dtype=np.int64)
+            length, turn_deg, grade = (np.array(a, dtype=np.float64) for a in
+                                       (self._length, self._turn_deg, self._grade))
+            turning = np.array(self._turning, dtype=bool)
+            sloped = np.array(self._sloped, dtype=bool)
             log_len = np.log(np.maximum(length, 0.5))
             self._frozen = {
                 # Retrieval spaces: similar speed and similar motion in the other axis.
@@ -533,7 +565,7 @@ class MotionPool:
         distance in the retrieval space; ties by pool order) of other sequences."""
         seqs, ref_values, space = self._arrays()[kind]
         k = self.config.neighbours
-        other = seqs != sequence
+        other = seqs != self._sequence_ids.get(sequence, -1)
         if other.sum() >= max(4, k // 2):
             ok = other
         elif len(ref_values) >= 4:
@@ -543,7 +575,7 @@ class MotionPool:
         space, ref_values = space[ok], ref_values[ok]
         n = len(ref_values)
         out = np.empty(len(values))
-        rows = max(1, 1_000_000 // max(n, 1))  # bounded (rows x candidates) work arrays
+        rows = max(1, 65_536 // max(n, 1))  # (rows x candidates) work arrays of ~1 MB
         for a in range(0, len(values), rows):
             d = space[None, :, :] - queries[a:a + rows, None, :]
             dist = np.einsum('fnk,fnk->fn', d, d)
@@ -562,28 +594,18 @@ class MotionPool:
             out[a:a + rows] = (below + 0.5 * equal) / np.sum(chosen, axis=1)
         return out
 
-    def percentiles(self, motion: Motion, sequence: str, key: Optional[str] = None
+    def percentiles(self, motion: Motion, sequence: str
                     ) -> Tuple[Optional[float], Optional[float]]:
         """``(turn percentile, slope percentile)`` of a frame's motion (None where there is
-        nothing to compare with; the turn one only for left/right turns).
+        nothing to compare with; the turn one only for left/right turns)."""
+        return self.percentiles_many([motion], sequence)[0]
 
-        A frame pooled under ``key`` with this very motion is answered from its sequence's
-        batch, computed once.
-        """
-        if not self._rows:
-            return None, None
-        cached = self._motions.get(key) if key is not None else None
-        if cached is not None and cached[1] is motion and key in self._keys_of.get(sequence, ()):
-            if sequence not in self._cached_sequences:
-                keys = self._keys_of[sequence]
-                self._cached.update(zip(keys, self._batch([self._motions[k][1] for k in keys],
-                                                          sequence)))
-                self._cached_sequences.add(sequence)
-            return self._cached[key]
-        return self._batch([motion], sequence)[0]
-
-    def _batch(self, motions: Sequence[Motion], sequence: str
-               ) -> List[Tuple[Optional[float], Optional[float]]]:
+    def percentiles_many(self, motions: Sequence[Motion], sequence: str
+                         ) -> List[Tuple[Optional[float], Optional[float]]]:
+        """:meth:`percentiles` of many frames of one sequence, in one set of array
+        operations."""
+        if not len(self) or not motions:
+            return [(None, None)] * len(motions)
         queries = self._queries(motions)
         turning = np.array([m.turn in ('left', 'right') for m in motions], dtype=bool)
         turn = np.full(len(motions), np.nan)
@@ -876,15 +898,18 @@ class OfflineRefiner:
                            obstacles: Optional[List[Obstacle]] = None) -> Refinement:
         """Refine from raw ingredients (what :meth:`describe` does for a frame): an
         ``occupancy`` grid, or the ``obstacles`` already found in it."""
-        motion = (self.pool.motion(key, waypoints) if self.pool is not None
-                  else motion_features(waypoints, self.config))
-        tp, sp = (self.pool.percentiles(motion, sequence, key) if self.pool is not None
-                  else (None, None))
+        motion = motion_features(waypoints, self.config)
+        tp, sp = self.pool.percentiles(motion, sequence) if self.pool is not None else (None,
+                                                                                        None)
+        if obstacles is None and occupancy is not None:
+            obstacles = obstacles_near_path(waypoints, occupancy, self.config)
+        return self._compose(key, caption, motion, tp, sp, obstacles)
+
+    def _compose(self, key: str, caption: str, motion: Motion, tp: Optional[float],
+                 sp: Optional[float], obstacles: Optional[List[Obstacle]]) -> Refinement:
         t_strength = (turn_strength(motion, tp, self.config)
                       if motion.turn in ('left', 'right') else None)
         s_strength = slope_strength(motion, sp, self.config)
-        if obstacles is None and occupancy is not None:
-            obstacles = obstacles_near_path(waypoints, occupancy, self.config)
         sentences = []
         scene = _scene_sentence(caption, key) if self.use_caption and caption else None
         if scene:
@@ -900,15 +925,40 @@ class OfflineRefiner:
         return Refinement(text, motion, t_strength, s_strength, tp, sp, obstacles)
 
     def describe(self, frame: Frame) -> Refinement:
-        obstacles = None
-        if self.use_occupancy and frame.occupancy_path is not None:
-            try:
-                obstacles = obstacles_near_path_file(frame.waypoints, frame.occupancy_path,
-                                                     self.config)
-            except (OSError, ValueError):
-                self.occupancy_errors += 1  # no obstacle sentence rather than a lost frame
-        return self.describe_waypoints(frame.waypoints, frame.key, frame.sequence,
-                                       frame.caption, obstacles=obstacles)
+        return self.describe_many([frame])[0]
+
+    def describe_many(self, frames: Sequence[Frame]) -> List[Refinement]:
+        """:meth:`describe` of several frames: motion, Stage 2 percentiles and obstacles are
+        computed for all of them at once (array operations instead of per-frame calls)."""
+        n = len(frames)
+        motions: List[Optional[Motion]] = [None] * n
+        groups: Dict[Tuple[str, Tuple[int, ...]], List[int]] = {}
+        for i, f in enumerate(frames):
+            groups.setdefault((f.sequence, np.shape(f.waypoints)), []).append(i)
+        pct: List[Tuple[Optional[float], Optional[float]]] = [(None, None)] * n
+        for (sequence, shape), index in groups.items():
+            if len(shape) == 2 and shape[1] == 3:
+                found = motion_features_batch(np.stack([frames[i].waypoints for i in index]),
+                                              self.config)
+            else:
+                found = [motion_features(frames[i].waypoints, self.config) for i in index]
+            if self.pool is not None:
+                for i, p in zip(index, self.pool.percentiles_many(found, sequence)):
+                    pct[i] = p
+            for i, motion in zip(index, found):
+                motions[i] = motion
+        obstacles: List[Optional[List[Obstacle]]] = [None] * n
+        if self.use_occupancy:
+            with_grid = [i for i, f in enumerate(frames) if f.occupancy_path is not None]
+            found_obstacles = obstacles_near_paths(
+                [frames[i].waypoints for i in with_grid],
+                [frames[i].occupancy_path for i in with_grid], self.config)
+            for i, result in zip(with_grid, found_obstacles):
+                obstacles[i] = result
+                # An unreadable grid: no obstacle sentence rather than a lost frame.
+                self.occupancy_errors += result is None
+        return [self._compose(f.key, f.caption, motions[i], pct[i][0], pct[i][1], obstacles[i])
+                for i, f in enumerate(frames)]
 
     def refine(self, frame: Frame) -> str:
         return self.describe(frame).text

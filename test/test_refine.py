@@ -5,6 +5,7 @@ phrases ("left turn", "curves ... to the right"), "straight", and slope words th
 skimming the text would, and it is checked on the real LLM-refined texts too.
 """
 import json
+import math
 import re
 from pathlib import Path
 
@@ -396,8 +397,16 @@ def test_batched_stage2_percentiles_equal_the_plain_rule(synthetic_frames):
     for sequence, motion, key in rows[::7] + rows[-5:]:
         expected = (_reference_percentile(rows, 'turn', motion, sequence),
                     _reference_percentile(rows, 'slope', motion, sequence))
-        for got in (pool.percentiles(motion, sequence, key), pool.percentiles(motion, sequence)):
-            assert got == pytest.approx(expected, abs=1e-12)
+        assert pool.percentiles(motion, sequence) == pytest.approx(expected, abs=1e-12)
+    # A whole sequence at once (as describe_many does), also one the pool has never seen.
+    for sequence in ('s2', 's9', 'unseen'):
+        mine = [r for r in rows if r[0] == sequence] or rows[:30]
+        got = pool.percentiles_many([r[1] for r in mine], sequence)
+        assert len(got) == len(mine)
+        for (_, motion, _), pair in zip(mine, got):
+            assert pair == pytest.approx((_reference_percentile(rows, 'turn', motion, sequence),
+                                          _reference_percentile(rows, 'slope', motion,
+                                                                sequence)), abs=1e-12)
 
 
 def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_frames,
@@ -409,13 +418,74 @@ def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_fr
     for f in frames:
         grid = load_occupancy(f.occupancy_path)
         whole = obstacles_near_path(f.waypoints, grid)
-        assert refine.obstacles_near_path_file(f.waypoints, f.occupancy_path) == whole
+        assert refine.obstacles_near_paths([f.waypoints], [f.occupancy_path]) == [whole]
         found += bool(whole)
         if found == 1 and whole:
             np.savez(tmp_path / 'grid.npz', occupancy=grid)  # the fallback reader
-            assert refine.obstacles_near_path_file(f.waypoints, tmp_path / 'grid.npz') == whole
+            assert refine.obstacles_near_paths([f.waypoints], [tmp_path / 'grid.npz']) == [whole]
             data = f.occupancy_path.read_bytes()
             (tmp_path / 'cut.npy').write_bytes(data[:len(data) // 2])
-            with pytest.raises(ValueError):
-                refine.obstacles_near_path_file(f.waypoints, tmp_path / 'cut.npy')
+            assert refine.obstacles_near_paths([f.waypoints], [tmp_path / 'cut.npy']) == [None]
     assert found >= 5, found
+    # All at once (as the builders do): the same answers, also with paths of different
+    # lengths and an unreadable file among them.
+    paths = [f.waypoints if i % 3 else f.waypoints[:5] for i, f in enumerate(frames)]
+    files = [f.occupancy_path for f in frames]
+    files[4] = tmp_path / 'cut.npy'
+    expected = [obstacles_near_path(w, load_occupancy(path)) for w, path in zip(paths, files)
+                if path != files[4]]
+    got = refine.obstacles_near_paths(paths, files)
+    assert got[4] is None and got[:4] + got[5:] == expected
+
+
+def _reference_obstacles(waypoints, grid, corridor=3.0, on_path=0.75, res=0.5,
+                         origin=(-25.0, 5.7)):
+    """Stage 1 obstacles written out cell by cell in plain Python (no vectorisation)."""
+    from offroad_vla_training.metrics import bev_nontraversable
+
+    pts = [(0.0, 0.0)] + [(float(x), float(y)) for x, y, _ in waypoints]
+    segs = [(a, b) for a, b in zip(pts[:-1], pts[1:]) if math.dist(a, b) > 0]
+    total = sum(math.dist(a, b) for a, b in segs)
+    best = {}
+    bad = bev_nontraversable(grid)
+    for ix, iy in zip(*np.nonzero(bad)):
+        c = (origin[0] + (ix + 0.5) * res, origin[1] + (iy + 0.5) * res)
+        options = []
+        done = 0.0
+        for k, (a, b) in enumerate(segs):
+            d = (b[0] - a[0], b[1] - a[1])
+            length = math.hypot(*d)
+            t_raw = ((c[0] - a[0]) * d[0] + (c[1] - a[1]) * d[1]) / length ** 2
+            t = min(max(t_raw, 0.0), 1.0)
+            q = (a[0] + t * d[0], a[1] + t * d[1])
+            cross = d[0] * (c[1] - a[1]) - d[1] * (c[0] - a[0])
+            options.append((math.dist(c, q), k, t_raw, cross, (done + t * length) / total))
+            done += length
+        dist, k, t_raw, cross, along = min(options, key=lambda o: (o[0], o[1]))
+        if k == len(segs) - 1 and (t_raw - 1.0) * math.dist(*segs[-1]) > res:
+            continue  # beyond the end of the path
+        if dist > corridor:
+            continue
+        column = grid[ix, iy]
+        label = int(column[np.flatnonzero(column != 255)[0]])
+        side = 'on' if dist < on_path else ('left' if cross > 0 else 'right')
+        if (label, side) not in best or dist < best[(label, side)][0]:
+            best[(label, side)] = (dist, along)
+    return sorted(((d, label, side, a) for (label, side), (d, a) in best.items()))
+
+
+def test_obstacles_equal_a_cell_by_cell_reference(synthetic_frames):
+    from offroad_vla_training.metrics import load_occupancy
+
+    frames = [f for f in synthetic_frames if f.occupancy_path is not None][::2]
+    got = refine.obstacles_near_paths([f.waypoints for f in frames],
+                                      [f.occupancy_path for f in frames])
+    nonempty = 0
+    for f, obstacles in zip(frames, got):
+        expected = _reference_obstacles(f.waypoints, load_occupancy(f.occupancy_path))
+        assert [(o.label, o.side) for o in obstacles] == [(e[1], e[2]) for e in expected]
+        for o, e in zip(obstacles, expected):
+            assert o.distance == pytest.approx(e[0], abs=1e-9)
+            assert o.along == pytest.approx(e[3], abs=1e-9)
+        nonempty += bool(obstacles)
+    assert nonempty >= 3
