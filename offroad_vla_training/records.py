@@ -35,6 +35,11 @@ from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_DT, DEFAUL
                                             format_completion)
 from offroad_vla_training.frames import Frame, SkipReport
 
+try:
+    import orjson as _orjson
+except ImportError:  # optional: the stdlib encoder gives the same lines, slower
+    _orjson = None
+
 LANGUAGES = ('raw', 'refined')
 
 
@@ -289,7 +294,26 @@ def atomic_output(path):
 
 
 def dumps(record: dict) -> str:
-    return json.dumps(record, ensure_ascii=False)
+    """One compact JSON line. orjson when installed (the ``data`` extra): the stdlib encoder
+    was the largest single cost of writing records. Both write UTF-8 without spaces and
+    shortest round-trip floats, so a line parses to the same values either way (only the
+    exponent spelling of tiny or huge floats differs: ``1e-7`` against ``1e-07``)."""
+    if _orjson is not None:
+        try:
+            return _orjson.dumps(record).decode()
+        except TypeError:
+            pass  # e.g. a numpy scalar a caller left in: the stdlib path converts it below
+    return json.dumps(record, ensure_ascii=False, separators=(',', ':'), default=_plain)
+
+
+def _plain(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f'{type(value).__name__} is not JSON serialisable')
 
 
 def progress(iterable: Iterable, enabled: bool, desc: str, unit: str = 'frame') -> Iterable:

@@ -231,3 +231,21 @@ def test_calib_fixture_text_is_the_design_format():
     # The reader tests' hand-written calibration follows the same key order as the layout.
     assert [line.split(':')[0] for line in CALIB_TEXT.splitlines()] == \
         ['cam_K', 'cam_RT', 'lidar_R', 'lidar_T']
+
+
+def test_record_lines_parse_the_same_with_either_encoder(refined_records, monkeypatch):
+    from offroad_vla_training import records
+
+    assert records._orjson is not None  # the data extra installs it
+    rows = refined_records[0][:20]
+    fast = [records.dumps(r) for r in rows]
+    monkeypatch.setattr(records, '_orjson', None)
+    slow = [records.dumps(r) for r in rows]
+    assert [json.loads(line) for line in fast] == [json.loads(line) for line in slow] == rows
+    assert all('\n' not in line for line in fast + slow)
+    # Values a caller might leave in numpy form are written as plain numbers either way.
+    odd = {'x': np.float64(0.25), 'n': np.int64(3), 'a': np.arange(3), 'p': Path('/a/b')}
+    expected = {'x': 0.25, 'n': 3, 'a': [0, 1, 2], 'p': '/a/b'}
+    assert json.loads(records.dumps(odd)) == expected
+    monkeypatch.undo()
+    assert json.loads(records.dumps(odd)) == expected
