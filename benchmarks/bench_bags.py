@@ -12,8 +12,10 @@ Writes two drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo): one with
   8 waypoints per frame, every kept image written (JPEG bytes as they are, raw images as one
   PNG encode each).
 
-Prints frames/s and the ratio ours/floor in wall time and in CPU time, for raw images with
-the default fast PNG settings and with stored (level 0) PNG. The targets (< 2 for
+Then the whole ``build_sft --bag`` (frames, refined text from geometry, JSON records written)
+is timed the same way. Prints frames/s and the ratio ours/floor in wall time and in CPU time,
+for raw images with the default stored (level 0) PNG and with ``--png-level fast``. The
+targets (< 2 for
 CompressedImage, < 4 for raw) are wall-clock ratios. Floor and ours alternate, best of
 ``--repeat`` each. PNG encoding runs in worker threads, so the CPU ratio (all threads of the
 process) is above the wall ratio where cores are free; on a loaded machine wall times are noisy
@@ -118,6 +120,28 @@ def ours(path: Path, work: Path, png_level, workers) -> tuple:
     return wall, cpu, frames
 
 
+def records(path: Path, work: Path, png_level, workers) -> tuple:
+    """(wall s, CPU s) of the whole ``build_sft --bag`` into a fresh folder."""
+    from offroad_vla_training import build_sft
+
+    out = Path(tempfile.mkdtemp(dir=work))
+    argv = ['--bag', str(path), '--out', str(out / 'sft.jsonl'), '--no-progress',
+            '--png-level', 'stored' if png_level == 0 else str(png_level)]
+    if workers is not None:
+        argv += ['--workers', str(workers)]
+    devnull = open(os.devnull, 'w')
+    stderr, sys.stderr = sys.stderr, devnull
+    try:
+        wall, cpu, code = _timed(lambda: build_sft.main(argv))
+    finally:
+        sys.stderr = stderr
+        devnull.close()
+    shutil.rmtree(out)
+    if code != 0:
+        raise RuntimeError(f'build_sft --bag {path} failed ({code})')
+    return wall, cpu
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--seconds', type=float, default=20.0)
@@ -129,8 +153,8 @@ def main() -> int:
     args = parser.parse_args()
     workers = default_workers() if args.workers is None else args.workers
     work = Path(tempfile.mkdtemp(prefix='bench_bags_'))
-    cases = (('CompressedImage', True, 'fast', 2.0), ('Image rgb8, fast PNG', False, 'fast', 4.0),
-             ('Image rgb8, stored PNG', False, 0, 4.0))
+    cases = (('CompressedImage', True, 0, 2.0), ('Image rgb8, stored PNG', False, 0, 4.0),
+             ('Image rgb8, fast PNG', False, 'fast', 4.0))
     try:
         print(f'{args.seconds:g} s drives, {args.width}x{args.height}, camera 10 Hz, odometry '
               f'50 Hz; {os.cpu_count()} CPUs, {workers} PNG worker threads; best of '
@@ -147,16 +171,22 @@ def main() -> int:
                     images = pool.apply(write_drive, (bag, args.seconds, args.width,
                                                       args.height, compressed))
             size = sum(f.stat().st_size for f in bag.iterdir()) / 2**20
-            base, runs = [], []
+            base, runs, full = [], [], []
             for _ in range(args.repeat):
                 base.append(floor(bag))
                 runs.append(ours(bag, work, png_level, workers))
+                full.append(records(bag, work, png_level, workers))
             base_wall, base_cpu = min(b[0] for b in base), min(b[1] for b in base)
             wall, cpu, frames = min(r[0] for r in runs), min(r[1] for r in runs), runs[0][2]
+            r_wall, r_cpu = min(r[0] for r in full), min(r[1] for r in full)
             print(f'{label:23s} {images} images, {size:.0f} MiB: floor {base_wall:.3f} s wall '
-                  f'/ {base_cpu:.3f} s CPU; bag -> frames {wall:.3f} s wall / {cpu:.3f} s CPU '
+                  f'/ {base_cpu:.3f} s CPU')
+            print(f'  bag -> frames           {wall:.3f} s wall / {cpu:.3f} s CPU '
                   f'({frames} frames, {frames / wall:.0f} frames/s); ratio wall '
                   f'{wall / base_wall:.2f} (target < {target:g}), CPU {cpu / base_cpu:.2f}')
+            print(f'  build_sft --bag records {r_wall:.3f} s wall / {r_cpu:.3f} s CPU '
+                  f'({frames / r_wall:.0f} frames/s); ratio wall {r_wall / base_wall:.2f}, '
+                  f'CPU {r_cpu / base_cpu:.2f}')
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

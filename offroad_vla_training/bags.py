@@ -69,6 +69,26 @@ DEFAULT_CAMERA_XYZ = (0.0, 0.0, 1.5)
 # level 1 for a few % more bytes (measured on 640x360 camera-like frames: 5.7 against 17 ms).
 # Level 0 (stored, our own writer) takes 0.5 ms but keeps every pixel byte.
 FAST_PNG = 'fast'
+STORED_PNG = 0
+# Raw images are extracted as stored PNGs by default: a lossless, valid PNG written at memory
+# speed (the conversion stays within a few times the cost of reading the bag), at the size of
+# the raw pixels; 'fast' or a zlib level trades CPU (one zlib pass per frame) for ~25-35 %
+# smaller files.
+DEFAULT_PNG = STORED_PNG
+PNG_LEVELS = ('stored', 'fast', '1', '2', '3', '4', '5', '6', '7', '8', '9')
+
+
+def parse_png_level(text):
+    """The PNG setting from a command line word: ``stored`` (= 0), ``fast`` or 0..9."""
+    value = str(text).strip().lower()
+    if value in ('stored', '0'):
+        return STORED_PNG
+    if value == FAST_PNG:
+        return FAST_PNG
+    if value.isdigit() and 1 <= int(value) <= 9:
+        return int(value)
+    raise ValueError(f"PNG level must be 'stored', 'fast' or 0..9, got {text!r}")
+
 
 _MODEL_TO_ROS = np.array([[0.0, 1.0, 0.0, 0.0],
                           [-1.0, 0.0, 0.0, 0.0],
@@ -1063,7 +1083,7 @@ def image_to_bgr(msg) -> np.ndarray:
     return np.ascontiguousarray(image_to_rgb(msg)[..., ::-1])
 
 
-def extract_image(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG) -> Path:
+def extract_image(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG) -> Path:
     """Write an image message to ``out_stem`` + ``.png``/``.jpg`` once; return the file.
 
     CompressedImage bytes (JPEG or PNG) are written as they are (no decode, no re-encode); raw
@@ -1076,11 +1096,12 @@ def extract_image(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG) -> Path
     return job() if callable(job) else job
 
 
-def image_job(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG,
+def image_job(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG,
               payload=None, existing: Optional[Dict[str, int]] = None):
     """The file for an image message: a Path when nothing (more) is to be done, else a
-    callable that converts, encodes and writes it and returns the Path (safe to run in a
-    worker thread: OpenCV releases the GIL while encoding).
+    callable that converts, encodes and writes it (or writes the compressed bytes as they
+    are) and returns the Path (safe to run in a worker thread: OpenCV and the file calls
+    release the GIL).
 
     ``msg`` is a decoded message or a ``CdrImage``; ``payload`` the bytes of a CompressedImage
     when already at hand (then ``msg`` may be None). ``existing`` (from ``existing_files`` of
@@ -1107,9 +1128,14 @@ def image_job(msg, msgtype: str, out_stem: Path, png_level=FAST_PNG,
                 same = path.stat().st_size == len(payload)
             except OSError:
                 same = False
-        if not same:
+        if same:
+            return path
+
+        def write():  # in a worker thread: the file calls release the GIL
             _write_atomic(path, payload)
-        return path
+            return path
+
+        return write
     path = out_stem.with_suffix('.png')
     if (path.name in existing) if existing is not None else path.exists():
         return path
@@ -1244,7 +1270,7 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
                     camera_xyz: Sequence[float] = DEFAULT_CAMERA_XYZ,
                     camera_rpy: Sequence[float] = (0.0, 0.0, 0.0), strict: bool = True,
                     progress: bool = False, info: Optional[dict] = None,
-                    png_level=FAST_PNG, workers: Optional[int] = None) -> Iterator[Frame]:
+                    png_level=DEFAULT_PNG, workers: Optional[int] = None) -> Iterator[Frame]:
     """Yield one ``Frame`` per usable camera image of a bag, in stamp order.
 
     Args:
@@ -1266,9 +1292,10 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
             corrupt; else log it and count it in ``report`` under ``bag read error``.
         progress: show a tqdm bar over messages.
         info: filled with what was read (topics, counts, error) for reports.
-        png_level: PNG settings for raw images: ``'fast'`` (default) or a zlib level 0..9;
-            0 stores the pixels uncompressed (about 10x faster to write than ``'fast'``, files
-            the size of the raw pixels).
+        png_level: PNG settings for raw images: 0 (default, ``DEFAULT_PNG``) stores the
+            pixels uncompressed (about 10x faster to write than ``'fast'``, files the size of
+            the raw pixels); ``'fast'`` (zlib level 1, Huffman only) or a zlib level 1..9
+            compress.
         workers: threads encoding PNGs while the bag is read (default: up to 4 by CPU
             count; 0 encodes in the calling thread). A frame is yielded once its file exists.
 

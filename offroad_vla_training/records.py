@@ -163,7 +163,7 @@ class BagSource:
 
     def __init__(self, bag, image_dir, image_topic: Optional[str] = None,
                  pose_topic: Optional[str] = None, num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
-                 dt: float = DEFAULT_DT, split: str = 'bag', png_level='fast',
+                 dt: float = DEFAULT_DT, split: str = 'bag', png_level=0,
                  workers: Optional[int] = None):
         try:
             from offroad_vla_training import bags  # noqa: F401  (optional, heavy)
@@ -218,6 +218,12 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--pose-topic', help='--bag: odometry/pose topic or /tf')
     parser.add_argument('--image-dir', help='--bag: where extracted images go '
                         '(default: OUT.images/ beside the output)')
+    parser.add_argument('--png-level', default='stored', metavar='{stored,fast,1..9}',
+                        help='--bag with raw Image: PNG compression of the extracted frames '
+                        '(default stored: lossless and fastest, the size of the pixels; fast '
+                        'or 1..9 give smaller files for one zlib pass per frame)')
+    parser.add_argument('--workers', type=int, metavar='N',
+                        help='--bag: PNG encoding threads (default: min(4, CPUs); 0: none)')
     parser.add_argument('--out', required=True, metavar='FILE.jsonl')
     parser.add_argument('--language', choices=LANGUAGES, default='refined',
                         help='raw scene_data captions or refined action-aligned text')
@@ -254,6 +260,13 @@ def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -
         parser.error(f'--dt must be > 0, got {args.dt}')
     if args.limit is not None and args.limit < 1:
         parser.error(f'--limit must be >= 1, got {args.limit}')
+    if args.workers is not None and args.workers < 0:
+        parser.error(f'--workers must be >= 0, got {args.workers}')
+    from offroad_vla_training.bags import parse_png_level  # numpy and scipy only
+    try:
+        args.png_level = parse_png_level(args.png_level)
+    except ValueError as exc:
+        parser.error(str(exc))
 
 
 def source_from_args(args: argparse.Namespace):
@@ -264,7 +277,7 @@ def source_from_args(args: argparse.Namespace):
     image_dir = args.image_dir or (str(Path(args.out)) + '.images')
     return BagSource(args.bag, image_dir, image_topic=args.image_topic,
                      pose_topic=args.pose_topic, num_waypoints=args.num_waypoints, dt=args.dt,
-                     split=args.split or 'bag')
+                     split=args.split or 'bag', png_level=args.png_level, workers=args.workers)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -262,15 +262,46 @@ def test_bag_source_passes_png_settings(tmp_path):
     bag = tmp_path / 'drive'
     write_arc_bag(bag, duration=5.0)
     stored = BagSource(bag, tmp_path / 'stored', png_level=0, workers=0)
-    fast = BagSource(bag, tmp_path / 'fast')
-    a, b = list(stored.iter_frames()), list(fast.iter_frames())
+    fast = BagSource(bag, tmp_path / 'fast', png_level='fast')
+    default = BagSource(bag, tmp_path / 'default')  # stored, in worker threads
+    a, b, c = (list(s.iter_frames()) for s in (stored, fast, default))
     assert [f.timestamp for f in a] == [f.timestamp for f in b] and len(a) == 10
-    for x, y in zip(a, b):
+    for x, y, z in zip(a, b, c):
         np.testing.assert_array_equal(_pixels(x.image_path), _pixels(y.image_path))
         # Stored: signature, IHDR, IDAT (zlib header, one 5-byte block header, 48 scanlines
         # of 1 + 64 * 3 bytes, Adler-32), IEND.
         stored_size = 8 + 25 + (12 + 2 + 5 + 48 * (1 + 64 * 3) + 4) + 12
         assert x.image_path.stat().st_size == stored_size != y.image_path.stat().st_size
+        assert z.image_path.read_bytes() == x.image_path.read_bytes()
+
+
+def test_png_level_words_and_the_builder_flags(tmp_path, capsys):
+    from offroad_vla_training import bags, build_sft
+
+    assert [bags.parse_png_level(w) for w in ('stored', '0', 'fast', 'FAST', '6')] == [
+        0, 0, 'fast', 'fast', 6]
+    for bad in ('10', 'best', '-1', ''):
+        with pytest.raises(ValueError, match="'stored', 'fast' or 0..9"):
+            bags.parse_png_level(bad)
+    bag = tmp_path / 'drive'
+    write_arc_bag(bag, duration=5.0)
+    images = {}
+    for level in ('stored', 'fast'):
+        out = tmp_path / level / 'sft.jsonl'
+        assert build_sft.main(['--bag', str(bag), '--out', str(out), '--no-progress',
+                               '--png-level', level, '--workers', '1']) == 0
+        images[level] = sorted((tmp_path / level / 'sft.jsonl.images').rglob('*.png'))
+        assert len(images[level]) == 10
+    stored_size = 8 + 25 + (12 + 2 + 5 + 48 * (1 + 64 * 3) + 4) + 12  # as above
+    for x, y in zip(images['stored'], images['fast']):
+        np.testing.assert_array_equal(_pixels(x), _pixels(y))
+        assert x.stat().st_size == stored_size and x.read_bytes() != y.read_bytes()
+    capsys.readouterr()
+    for argv, message in ((['--png-level', 'best'], 'PNG level must be'),
+                          (['--workers', '-1'], '--workers must be >= 0')):
+        with pytest.raises(SystemExit):
+            build_sft.main(['--bag', str(bag), '--out', str(tmp_path / 'x.jsonl')] + argv)
+        assert message in capsys.readouterr().err
 
 
 @pytest.mark.parametrize('workers', [0, 2])
