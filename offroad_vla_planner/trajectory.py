@@ -12,6 +12,7 @@ only; it is never evaluated as Python.
 """
 from __future__ import annotations
 
+import functools
 import re
 from typing import Optional, Tuple
 
@@ -37,9 +38,6 @@ _MINUS_LOOKALIKES = str.maketrans({'\u2212': '-', '\u2013': '-', '\u2014': '-', 
                                    '\uff0d': '-'})
 
 
-_NEGATIVE_ZERO = re.compile(r'(?<=[\[,])-(?=0(?:\.0*)?[,\]])')
-
-
 def format_trajectory(waypoints, decimals: int = 2) -> str:
     """Format (N, 3) waypoints as ``[x,y,z],[x,y,z],...`` with fixed decimals and no spaces.
 
@@ -50,11 +48,19 @@ def format_trajectory(waypoints, decimals: int = 2) -> str:
     points = as_waypoints(waypoints, name='waypoints')
     if decimals < 0:
         raise ValueError(f'decimals must be >= 0, got {decimals}')
+    body = _trajectory_template(len(points), decimals).format(*points.ravel().tolist())
+    if '-' not in body:
+        return body
+    # '-0.00' carries no information and costs a token. Every number has exactly `decimals`
+    # decimals, so a '-' followed by the zero and a ',' or ']' is exactly a negative zero.
+    zero = f'{0.0:.{decimals}f}'
+    return body.replace(f'-{zero},', f'{zero},').replace(f'-{zero}]', f'{zero}]')
+
+
+@functools.lru_cache(maxsize=64)
+def _trajectory_template(num_points: int, decimals: int) -> str:
     fmt = f'{{:.{decimals}f}}'
-    point = f'[{fmt},{fmt},{fmt}]'
-    body = ','.join([point.format(*p) for p in points.tolist()])
-    # '-0.00' carries no information and costs a token.
-    return _NEGATIVE_ZERO.sub('', body) if '-' in body else body
+    return ','.join([f'[{fmt},{fmt},{fmt}]'] * num_points)
 
 
 def format_completion(description: str, waypoints, decimals: int = 2) -> str:

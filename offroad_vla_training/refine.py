@@ -23,6 +23,7 @@ an OpenAI-compatible chat endpoint lives in :mod:`offroad_vla_training.refine_ll
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -235,30 +236,47 @@ def motion_features_batch(waypoints, config: RefineConfig = RefineConfig()) -> L
     trend = (dz / safe_len)[:, None] * s
     trend[:, -1] = dz
     roughness = np.std(z - trend, axis=1)
+    slope = _slope_codes(dz, length, config.flat_grade, config.flat_dz)
+    phase = _slope_codes(np.diff(thirds, axis=1), (length / 3.0)[:, None], config.segment_grade,
+                         config.segment_dz)
+    turn_code = np.where(np.abs(ratio) >= config.straight_ratio, np.where(ratio > 0, 1, 0), 2)
+    onset = np.where(turning, np.maximum(onset, 0.0), 0.0)
+    counter = counter & turning
+    # Python scalars once for all rows (cheaper than float(array[i]) field by field).
+    rows_out = zip(scalar.tolist(), still.tolist(), length.tolist(), lateral.tolist(),
+                   ratio.tolist(), turn_code.tolist(), turn_deg.tolist(), onset.tolist(),
+                   counter.tolist(), dz.tolist(), grade.tolist(), slope.tolist(),
+                   phase.tolist(), roughness.tolist())
     out = []
-    for i in range(F):
-        if scalar[i]:
+    for i, (use_scalar, is_still, n, lat, rat, tc, deg, ons, ctr, z_end, gr, sl, ph,
+            rough) in enumerate(rows_out):
+        if use_scalar:
             out.append(motion_features(w[i], config))
-            continue
-        if still[i]:
-            out.append(Motion(float(length[i]), 0.0, 0.0, 'still', 0.0, 0.0, False,
-                              float(dz[i]), 0.0, 'flat', ('flat',), 0.0))
-            continue
-        turn = 'straight'
-        if abs(ratio[i]) >= config.straight_ratio:
-            turn = 'right' if ratio[i] > 0 else 'left'
-        third = float(length[i]) / 3.0
-        phases = [_slope_class(float(thirds[i, k + 1] - thirds[i, k]), third,
-                               config.segment_grade, config.segment_dz) for k in range(3)]
-        merged = tuple(c for k, c in enumerate(phases) if k == 0 or c != phases[k - 1])
-        out.append(Motion(float(length[i]), float(lateral[i]), float(ratio[i]), turn,
-                          float(turn_deg[i]), max(float(onset[i]), 0.0) if turning[i] else 0.0,
-                          bool(counter[i]) if turning[i] else False, float(dz[i]),
-                          float(grade[i]),
-                          _slope_class(float(dz[i]), float(length[i]), config.flat_grade,
-                                       config.flat_dz),
-                          merged, float(roughness[i])))
+        elif is_still:
+            out.append(Motion(n, 0.0, 0.0, 'still', 0.0, 0.0, False, z_end, 0.0, 'flat',
+                              ('flat',), 0.0))
+        else:
+            out.append(Motion(n, lat, rat, _TURN_OF_CODE[tc], deg, ons, ctr, z_end, gr,
+                              SLOPES[sl], _merged_phases(tuple(ph)), rough))
     return out
+
+
+_TURN_OF_CODE = ('left', 'right', 'straight')
+
+
+@functools.lru_cache(maxsize=None)
+def _merged_phases(codes: Tuple[int, ...]) -> Tuple[str, ...]:
+    """Slope classes of the thirds (codes into SLOPES) with repeats merged."""
+    return tuple(SLOPES[c] for k, c in enumerate(codes) if k == 0 or c != codes[k - 1])
+
+
+def _slope_codes(dz: np.ndarray, length: np.ndarray, grade: float, min_dz: float) -> np.ndarray:
+    """:func:`_slope_class` as indices into SLOPES, element-wise."""
+    with np.errstate(divide='ignore', invalid='ignore'):
+        rel = dz / length
+    up = (dz > min_dz) & (rel > grade)
+    down = (dz < -min_dz) & (rel < -grade)
+    return np.where(length <= 0, 2, np.where(up, 0, np.where(down, 1, 2)))
 
 
 def _slope_class(dz: float, length: float, grade: float, min_dz: float) -> str:
