@@ -26,7 +26,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import math
-import os
 import re
 from array import array
 from dataclasses import dataclass
@@ -34,10 +33,10 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from offroad_vla_training import refine_obstacles
 from offroad_vla_training.frames import Frame
-from offroad_vla_training.metrics import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
-                                          NON_TRAVERSABLE_LABELS, bev_nontraversable,
-                                          load_occupancy)
+from offroad_vla_training.metrics import GRID_ORIGIN, GRID_RESOLUTION, NON_TRAVERSABLE_LABELS
+from offroad_vla_training.refine_obstacles import Obstacle
 
 TURNS = ('left', 'right', 'straight', 'still')
 SLOPES = ('up', 'down', 'flat')
@@ -289,34 +288,14 @@ def _slope_class(dz: float, length: float, grade: float, min_dz: float) -> str:
     return 'flat'
 
 
-@dataclass(frozen=True)
-class Obstacle:
-    """A group of non-traversable occupancy cells near the path.
-
-    ``side`` is ``left``, ``right`` or ``on`` (the path runs through it); ``distance`` (m) from
-    the path; ``along`` the fraction of the path where it is closest.
-    """
-
-    label: int
-    side: str
-    distance: float
-    along: float
-
-
 def obstacles_near_path(waypoints, occupancy: np.ndarray, config: RefineConfig = RefineConfig(),
                         origin: Sequence[float] = GRID_ORIGIN,
                         resolution: float = GRID_RESOLUTION,
                         labels: Sequence[int] = NON_TRAVERSABLE_LABELS) -> List[Obstacle]:
-    """Stage 1 obstacles: non-traversable BEV cells within ``config.corridor`` of the path.
-
-    Distances are exact, from each cell centre to the polyline through the ego origin and
-    the waypoints. One entry per (label, side), the closest first. Cells beyond the end of
-    the path (projecting past its last point by more than a cell) are ignored: the path does
-    not reach them.
-    """
-    finder = _ObstacleFinder(config, origin, resolution, labels)
-    finder.add_grid(0, waypoints, np.asarray(occupancy))
-    return finder.run(1)[0] or []
+    """Stage 1 obstacles within ``config.corridor`` of the path (see
+    :func:`offroad_vla_training.refine_obstacles.obstacles_near_path`)."""
+    return refine_obstacles.obstacles_near_path(waypoints, occupancy, config.corridor,
+                                                config.on_path, origin, resolution, labels)
 
 
 def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
@@ -325,171 +304,10 @@ def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
                          resolution: float = GRID_RESOLUTION,
                          labels: Sequence[int] = NON_TRAVERSABLE_LABELS
                          ) -> List[Optional[List[Obstacle]]]:
-    """:func:`obstacles_near_path` of many frames, each from its occupancy file.
-
-    A dense C-order uint8 ``.npy`` grid (how ORAD-3D and our world store it) is read with
-    positioned reads of just the x-rows the corridor reaches, a fraction of the file; any
-    other file goes through ``metrics.load_occupancy``. The geometry of all frames is then
-    done in one set of array operations (per-frame numpy calls on grids this small cost more
-    in overhead than in work). An entry is None where the file could not be read or is not an
-    occupancy grid.
-    """
-    finder = _ObstacleFinder(config, origin, resolution, labels)
-    failed = set()
-    layout_cache: Dict[Tuple[bytes, int], Optional[Tuple[int, Tuple[int, int, int]]]] = {}
-    for i, (w, path) in enumerate(zip(waypoints, paths)):
-        try:
-            if not finder.add_npy(i, w, path, layout_cache):
-                finder.add_grid(i, w, load_occupancy(path))
-        except (OSError, ValueError):
-            failed.add(i)
-    found = finder.run(len(paths))
-    return [None if i in failed else (found[i] or []) for i in range(len(paths))]
-
-
-class _ObstacleFinder:
-    """Collects the corridor columns of many frames, then finds their obstacles at once."""
-
-    def __init__(self, config: RefineConfig, origin, resolution: float, labels):
-        self.config, self.resolution, self.labels = config, float(resolution), labels
-        self.origin = np.asarray(origin, dtype=np.float64)[:2]
-        self.frames: List[int] = []
-        self.polylines: List[np.ndarray] = []
-        self.boxes: List[Tuple[int, int, int]] = []  # lo_ix, lo_iy, width
-        self.columns: List[np.ndarray] = []  # (cells, nz) voxel columns, row-major in the box
-
-    def _box(self, polyline: np.ndarray, shape) -> Optional[Tuple[int, int, int, int]]:
-        seg = np.diff(polyline, axis=0)
-        if not np.hypot(seg[:, 0], seg[:, 1]).sum() >= 1e-6:
-            return None
-        corridor, res = self.config.corridor, self.resolution
-        lo = (polyline.min(axis=0) - corridor - self.origin) / res
-        hi = (polyline.max(axis=0) + corridor - self.origin) / res
-        lo_ix, lo_iy = max(math.floor(lo[0]) - 1, 0), max(math.floor(lo[1]) - 1, 0)
-        hi_ix, hi_iy = min(math.ceil(hi[0]) + 1, shape[0]), min(math.ceil(hi[1]) + 1, shape[1])
-        if lo_ix >= hi_ix or lo_iy >= hi_iy:
-            return None
-        return lo_ix, hi_ix, lo_iy, hi_iy
-
-    def _add(self, frame: int, polyline: np.ndarray, lo_ix: int, lo_iy: int,
-             crop: np.ndarray) -> None:
-        self.frames.append(frame)
-        self.polylines.append(polyline)
-        self.boxes.append((lo_ix, lo_iy, crop.shape[1]))
-        self.columns.append(crop.reshape(-1, crop.shape[2]))
-
-    def add_grid(self, frame: int, waypoints, grid: np.ndarray) -> None:
-        if grid.ndim != 3:
-            raise ValueError(f'occupancy must be a dense [x, y, z] grid, got shape {grid.shape}')
-        polyline = _with_origin(waypoints)[:, :2]
-        box = self._box(polyline, grid.shape)
-        if box is not None:
-            lo_ix, hi_ix, lo_iy, hi_iy = box
-            self._add(frame, polyline, lo_ix, lo_iy, grid[lo_ix:hi_ix, lo_iy:hi_iy])
-
-    def add_npy(self, frame: int, waypoints, path, layout_cache: dict) -> bool:
-        """Read the corridor rows of a dense uint8 ``.npy``; False: not such a file."""
-        if not str(path).endswith('.npy'):
-            return False
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            head, size = os.pread(fd, 256, 0), os.fstat(fd).st_size
-            key = (head, size)
-            if key not in layout_cache:
-                layout_cache.clear()  # one entry: a sequence's files share one header
-                layout_cache[key] = _npy_layout(head, size)
-            layout = layout_cache[key]
-            if layout is None:
-                return False
-            offset, shape = layout
-            polyline = _with_origin(waypoints)[:, :2]
-            box = self._box(polyline, shape)
-            if box is None:
-                return True
-            lo_ix, hi_ix, lo_iy, hi_iy = box
-            row = shape[1] * shape[2]
-            data = os.pread(fd, (hi_ix - lo_ix) * row, offset + lo_ix * row)
-        finally:
-            os.close(fd)
-        if len(data) != (hi_ix - lo_ix) * row:
-            raise ValueError(f'{path}: occupancy file is shorter than its header says')
-        slab = np.frombuffer(data, dtype=np.uint8).reshape(hi_ix - lo_ix, *shape[1:])
-        self._add(frame, polyline, lo_ix, lo_iy, slab[:, lo_iy:hi_iy])
-        return True
-
-    def run(self, count: int) -> List[Optional[List[Obstacle]]]:
-        """Obstacles per frame index (None: nothing near, including frames never added)."""
-        out: List[Optional[List[Obstacle]]] = [None] * count
-        if not self.columns:
-            return out
-        by_depth: Dict[int, List[int]] = {}
-        for j, columns in enumerate(self.columns):
-            by_depth.setdefault(columns.shape[1], []).append(j)
-        for group in by_depth.values():
-            self._run(group, out)
-        return out
-
-    def _run(self, group: List[int], out: List[Optional[List[Obstacle]]]) -> None:
-        columns = np.concatenate([self.columns[j] for j in group])
-        counts = np.array([len(self.columns[j]) for j in group])
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        bad = bev_nontraversable(columns[:, None, :], non_traversable_labels=self.labels)[:, 0]
-        cell = np.flatnonzero(bad)
-        if not cell.size:
-            return
-        block = np.searchsorted(starts, cell, side='right') - 1  # index into group
-        boxes = np.array([self.boxes[j] for j in group])
-        local = cell - starts[block]
-        width = boxes[block, 2]
-        ix = boxes[block, 0] + local // width
-        iy = boxes[block, 1] + local % width
-        xy = self.origin + (np.stack([ix, iy], axis=1) + 0.5) * self.resolution
-        # Polylines padded to one length by repeating their last point (zero-length steps).
-        n = max(len(self.polylines[j]) for j in group)
-        poly = np.stack([np.vstack([self.polylines[j]]
-                                   + [self.polylines[j][-1:]] * (n - len(self.polylines[j])))
-                         for j in group])
-        seg = poly[:, 1:] - poly[:, :-1]
-        seg_len = np.hypot(seg[..., 0], seg[..., 1])
-        s = np.concatenate([np.zeros((len(group), 1)), np.cumsum(seg_len, axis=1)], axis=1)
-        last = seg_len.shape[1] - 1 - np.argmax((seg_len > 0)[:, ::-1], axis=1)
-        # Point-to-segment distances, every cell against every segment of its own path.
-        P, D, L = poly[block, :-1], seg[block], seg_len[block]
-        v = xy[:, None, :] - P
-        with np.errstate(divide='ignore', invalid='ignore'):
-            t_raw = np.where(L > 0, (v * D).sum(axis=2) / L ** 2, 0.0)
-        t = np.clip(t_raw, 0.0, 1.0)
-        # Zero-length steps (and the padding) are covered by their neighbours' end points.
-        dist2 = np.where(L > 0, ((v - t[..., None] * D) ** 2).sum(axis=2), np.inf)
-        nearest = np.argmin(dist2, axis=1)
-        rows = np.arange(len(cell))
-        dist = np.sqrt(dist2[rows, nearest])
-        lastb = last[block]
-        past_end = (nearest == lastb) & (
-            (t_raw[rows, nearest] - 1.0) * L[rows, lastb] > self.resolution)
-        near = np.flatnonzero((dist <= self.config.corridor) & ~past_end)
-        if not near.size:
-            return
-        b, k = block[near], nearest[near]
-        along = (s[b, k] + t[near, k] * L[near, k]) / s[b, -1]
-        d, vv = D[near, k], v[near, k]
-        cross = d[:, 0] * vv[:, 1] - d[:, 1] * vv[:, 0]  # > 0: left of the direction of travel
-        side = np.where(dist[near] < self.config.on_path, 0, np.where(cross > 0, 1, 2))
-        col = columns[cell[near]]
-        label = col[np.arange(len(near)), (col != EMPTY_LABEL).argmax(axis=1)].astype(np.int64)
-        # The closest cell of each (frame, label, side); equal distances: the first cell in
-        # grid order.
-        group_key = (b * 256 + label) * 3 + side
-        order = np.lexsort((near, dist[near], group_key))
-        _, first = np.unique(group_key[order], return_index=True)
-        names = ('on', 'left', 'right')
-        found: Dict[int, List[Obstacle]] = {}
-        for i in order[first]:
-            found.setdefault(int(b[i]), []).append(
-                Obstacle(int(label[i]), names[side[i]], float(dist[near[i]]), float(along[i])))
-        for j, obstacles in found.items():
-            out[self.frames[group[j]]] = sorted(obstacles,
-                                                key=lambda o: (o.distance, o.label, o.side))
+    """:func:`obstacles_near_path` of many frames, each from its occupancy file (None where
+    the file is unreadable; see ``refine_obstacles.obstacles_near_paths``)."""
+    return refine_obstacles.obstacles_near_paths(waypoints, paths, config.corridor,
+                                                 config.on_path, origin, resolution, labels)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -865,26 +683,6 @@ class Refinement:
         if self.obstacles is not None:
             out['obstacles'] = [{'label': o.label, 'side': o.side} for o in self.obstacles[:2]]
         return out
-
-
-_NPY_HEADER = re.compile(r"\{'descr': '\|u1', 'fortran_order': False, "
-                         r"'shape': \((\d+), (\d+), (\d+)\), \}")
-
-
-def _npy_layout(head: bytes, size: int) -> Optional[Tuple[int, Tuple[int, int, int]]]:
-    """``(data offset, shape)`` of a version-1 ``.npy`` holding a C-order uint8 3-D array of
-    exactly ``size`` bytes, from the file's first bytes; None for anything else (which then
-    goes through numpy's own reader)."""
-    if head[:6] != b'\x93NUMPY' or len(head) < 10 or head[6] != 1:
-        return None
-    length = int.from_bytes(head[8:10], 'little')
-    match = _NPY_HEADER.match(head[10:10 + length].decode('latin1'))
-    if match is None or len(head) < 10 + length:
-        return None
-    shape = tuple(int(v) for v in match.groups())
-    if 10 + length + shape[0] * shape[1] * shape[2] != size:
-        return None
-    return 10 + length, shape
 
 
 class OfflineRefiner:
