@@ -31,6 +31,7 @@ sys.path.insert(0, str(REPO))
 
 from offroad_vla_training import build_orpo, build_sft  # noqa: E402
 from offroad_vla_training.preference import hard_negatives  # noqa: E402
+from offroad_vla_training.refine import MotionPool  # noqa: E402
 from offroad_vla_training.synthetic import generate_world  # noqa: E402
 
 
@@ -148,6 +149,22 @@ def main() -> int:
     print(f'  40,000-frame split as 100 x 400 frames: ~{100 * t_400:.1f} s; '
           f'as one 40,000-frame sequence: ~{t_4000 * 100 / 60:.0f} min (never the case in '
           f'ORAD-3D)')
+
+    # Stage 2 at the same scale: percentiles among 40,000 pooled drives in 100 sequences,
+    # through the k-d tree (what the refiner uses above MotionPool.brute_force_max) and by
+    # brute force, for one 400-frame sequence.
+    pool = MotionPool()
+    paths = np.cumsum(rng.normal(size=(40_000, 8, 3)) * [0.5, 2.0, 0.2], axis=1)
+    for i, chunk in enumerate(np.array_split(paths, 100)):
+        pool.add_many(f's{i}', chunk)
+    motions = pool.add_many('probe', paths[:400])
+    pool.percentiles_many(motions[:10], 'probe')  # builds the trees
+    t_tree = timed(lambda: pool.percentiles_many(motions, 'probe'), repeat=3)
+    pool.brute_force_max = len(pool)
+    t_brute = timed(lambda: pool.percentiles_many(motions, 'probe'), repeat=1)
+    print(f'\nStage 2 percentiles, 40,400 pooled drives: k-d tree {1e6 * t_tree / 400:.0f} us per '
+          f'frame, brute force {1e6 * t_brute / 400:.0f} us (ratio {t_brute / t_tree:.1f}); '
+          f'a 40,000-frame split: ~{100 * t_tree:.1f} s')
     return 0
 
 

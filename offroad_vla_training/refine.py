@@ -314,6 +314,17 @@ def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
 # Stage 2: strength relative to similar drives elsewhere
 
 
+def _k_nearest(dist: np.ndarray, k: int) -> np.ndarray:
+    """Column indices (rows, k) of the k smallest entries of each row of ``dist``, equal
+    distances taken in column order (the pool order): what a stable sort would pick.
+    Everything below the k-th distance, then the first entries tied with it."""
+    kth = np.partition(dist, k - 1, axis=1)[:, k - 1:k]
+    tied = dist == kth
+    need = k - np.sum(dist < kth, axis=1, keepdims=True)
+    chosen = (dist < kth) | (tied & (np.cumsum(tied, axis=1) <= need))
+    return np.nonzero(chosen)[1].reshape(len(dist), k)
+
+
 class MotionPool:
     """Motion of every frame of a dataset, for scene-relative strength words.
 
@@ -395,39 +406,84 @@ class MotionPool:
         return {'turn': (turn_deg, np.stack([log_len, grade / 0.03], axis=1)),
                 'slope': (grade, np.stack([log_len, turn_deg / 30.0], axis=1))}
 
+    # Above this many pooled drives of a kind, neighbours come from a k-d tree (brute force
+    # costs O(pool) per frame: ~0.5 ms at 20,000 drives, i.e. minutes for a full split).
+    brute_force_max = 2048
+
     def _percentiles(self, kind: str, values: np.ndarray, queries: np.ndarray, sequence: str
                      ) -> Optional[np.ndarray]:
         """Percentile of each value among the ``k`` nearest pooled drives (by the query's
-        distance in the retrieval space; ties by pool order) of other sequences."""
+        squared distance in the retrieval space; ties by pool order) of other sequences."""
         seqs, ref_values, space = self._arrays()[kind]
         k = self.config.neighbours
-        other = seqs != self._sequence_ids.get(sequence, -1)
-        if other.sum() >= max(4, k // 2):
-            ok = other
+        own = seqs == self._sequence_ids.get(sequence, -1)
+        if len(ref_values) - own.sum() >= max(4, k // 2):
+            exclude = own
         elif len(ref_values) >= 4:
-            ok = np.ones(len(ref_values), dtype=bool)
+            exclude = np.zeros(len(ref_values), dtype=bool)
         else:
             return None
-        space, ref_values = space[ok], ref_values[ok]
-        n = len(ref_values)
-        out = np.empty(len(values))
-        rows = max(1, 65_536 // max(n, 1))  # (rows x candidates) work arrays of ~1 MB
-        for a in range(0, len(values), rows):
+        n = len(ref_values) - int(exclude.sum())
+        if n <= k:
+            ref = np.broadcast_to(ref_values[~exclude], (len(values), n))
+        elif len(ref_values) > self.brute_force_max:
+            ref = ref_values[self._tree_nearest(kind, queries, exclude, k)]
+        else:
+            ref = ref_values[self._brute_nearest(space, queries, exclude, k)]
+        v = values[:, None]
+        return (np.sum(ref < v, axis=1) + 0.5 * np.sum(ref == v, axis=1)) / ref.shape[1]
+
+    @staticmethod
+    def _brute_nearest(space: np.ndarray, queries: np.ndarray, exclude: np.ndarray, k: int
+                       ) -> np.ndarray:
+        """(F, k) pool indices of the exact k nearest non-excluded drives of each query."""
+        candidates = np.flatnonzero(~exclude)
+        space = space[candidates]
+        out = np.empty((len(queries), k), dtype=np.int64)
+        rows = max(1, 65_536 // len(candidates))  # (rows x candidates) work arrays of ~1 MB
+        for a in range(0, len(queries), rows):
             d = space[None, :, :] - queries[a:a + rows, None, :]
-            dist = np.einsum('fnk,fnk->fn', d, d)
-            if n > k:
-                # The k smallest distances, ties broken by pool order: everything below the
-                # k-th distance, then the first tied entries until k are taken.
-                kth = np.partition(dist, k - 1, axis=1)[:, k - 1:k]
-                tied = dist == kth
-                need = k - np.sum(dist < kth, axis=1, keepdims=True)
-                chosen = (dist < kth) | (tied & (np.cumsum(tied, axis=1) <= need))
-            else:
-                chosen = np.ones_like(dist, dtype=bool)
-            v = values[a:a + rows, None]
-            below = np.sum(chosen & (ref_values[None, :] < v), axis=1)
-            equal = np.sum(chosen & (ref_values[None, :] == v), axis=1)
-            out[a:a + rows] = (below + 0.5 * equal) / np.sum(chosen, axis=1)
+            out[a:a + rows] = candidates[_k_nearest(np.einsum('fnk,fnk->fn', d, d), k)]
+        return out
+
+    def _tree_nearest(self, kind: str, queries: np.ndarray, exclude: np.ndarray, k: int
+                      ) -> np.ndarray:
+        """:meth:`_brute_nearest` through a k-d tree of the pool, with the same answer.
+
+        The tree returns the nearest ``2k`` drives; a query that has fewer than ``k`` left
+        once its own sequence is dropped asks again for four times as many. The squared
+        distances of what came back are recomputed as the brute force computes them and
+        ranked by (distance, pool index). A row whose k-th distance is not clearly below the
+        farthest one returned (a tie at the edge of what the tree gave back) is answered by
+        brute force.
+        """
+        from scipy.spatial import cKDTree
+
+        arrays = self._arrays()
+        space = arrays[kind][2]
+        tree = arrays.get(f'{kind}_tree')
+        if tree is None:
+            tree = arrays[f'{kind}_tree'] = cKDTree(space)
+        total = len(space)
+        out = np.empty((len(queries), k), dtype=np.int64)
+        pending, ask = np.arange(len(queries)), 2 * k
+        while pending.size:
+            ask = min(total, ask)
+            q = queries[pending]
+            found = tree.query(q, k=ask)[1].reshape(len(pending), ask)
+            enough = np.count_nonzero(~exclude[found], axis=1) >= k
+            rows, found, q = pending[enough], found[enough], q[enough]
+            d = space[found] - q[:, None, :]
+            d2 = np.where(exclude[found], np.inf, np.einsum('fnk,fnk->fn', d, d))
+            order = np.lexsort((found, d2), axis=-1)[:, :k]
+            out[rows] = np.take_along_axis(found, order, axis=1)
+            if ask < total and rows.size:
+                kth = np.take_along_axis(d2, order[:, -1:], axis=1)[:, 0]
+                far = space[found[:, -1]] - q
+                unsure = ~(kth < np.einsum('fk,fk->f', far, far) * (1.0 - 1e-9))
+                if unsure.any():
+                    out[rows[unsure]] = self._brute_nearest(space, q[unsure], exclude, k)
+            pending, ask = pending[~enough], 4 * ask
         return out
 
     def percentiles(self, motion: Motion, sequence: str

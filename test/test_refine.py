@@ -398,15 +398,38 @@ def test_batched_stage2_percentiles_equal_the_plain_rule(synthetic_frames):
         expected = (_reference_percentile(rows, 'turn', motion, sequence),
                     _reference_percentile(rows, 'slope', motion, sequence))
         assert pool.percentiles(motion, sequence) == pytest.approx(expected, abs=1e-12)
-    # A whole sequence at once (as describe_many does), also one the pool has never seen.
-    for sequence in ('s2', 's9', 'unseen'):
-        mine = [r for r in rows if r[0] == sequence] or rows[:30]
-        got = pool.percentiles_many([r[1] for r in mine], sequence)
-        assert len(got) == len(mine)
-        for (_, motion, _), pair in zip(mine, got):
-            assert pair == pytest.approx((_reference_percentile(rows, 'turn', motion, sequence),
-                                          _reference_percentile(rows, 'slope', motion,
-                                                                sequence)), abs=1e-12)
+    # A whole sequence at once (as describe_many does), also one the pool has never seen;
+    # by brute force and through the k-d tree that large pools use.
+    for brute_force_max in (10_000, 0):
+        pool.brute_force_max = brute_force_max
+        for sequence in ('s2', 's9', 'unseen'):
+            mine = [r for r in rows if r[0] == sequence] or rows[:30]
+            got = pool.percentiles_many([r[1] for r in mine], sequence)
+            assert len(got) == len(mine)
+            for (_, motion, _), pair in zip(mine, got):
+                assert pair == pytest.approx(
+                    (_reference_percentile(rows, 'turn', motion, sequence),
+                     _reference_percentile(rows, 'slope', motion, sequence)), abs=1e-12)
+
+
+def test_tree_neighbours_equal_brute_force_with_ties():
+    from offroad_vla_training.refine import MotionPool
+
+    rng = np.random.default_rng(5)
+    pool = MotionPool()
+    # Coarse values: many drives at exactly the same place in the retrieval space.
+    space = np.round(rng.normal(size=(3000, 2)), 1)
+    exclude = rng.random(3000) < 0.1
+    queries = np.round(rng.normal(size=(500, 2)), 1)
+    pool._frozen = {'turn': (np.zeros(3000, dtype=np.int64), np.zeros(3000), space)}
+    # Also the query's own sequence filling its whole neighbourhood (the tree must ask again).
+    crowded = np.linalg.norm(space, axis=1) < 1.0
+    near_queries = np.round(rng.normal(size=(200, 2)) * 0.3, 1)
+    for k in (1, 24):
+        for ex, q in ((exclude, queries), (crowded, near_queries)):
+            tree = pool._tree_nearest('turn', q, ex, k)
+            brute = pool._brute_nearest(space, q, ex, k)
+            np.testing.assert_array_equal(np.sort(tree, axis=1), np.sort(brute, axis=1))
 
 
 def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_frames,
@@ -489,3 +512,12 @@ def test_obstacles_equal_a_cell_by_cell_reference(synthetic_frames):
             assert o.along == pytest.approx(e[3], abs=1e-9)
         nonempty += bool(obstacles)
     assert nonempty >= 3
+
+
+def test_k_nearest_breaks_ties_in_pool_order():
+    rng = np.random.default_rng(11)
+    for k in (1, 3, 24):
+        dist = rng.integers(0, 6, size=(300, 40)).astype(float)  # many exact ties
+        idx = refine._k_nearest(dist, k)
+        expected = np.argsort(dist, axis=1, kind='stable')[:, :k]
+        assert [sorted(r) for r in idx.tolist()] == [sorted(r) for r in expected.tolist()]
