@@ -37,29 +37,25 @@ class Describer:
     def needs_refiner(self) -> bool:
         return self.mode == 'reason' and self.language == 'refined'
 
-    def __call__(self, frame: Frame):
+    def __call__(self, frame: Frame) -> Tuple[Optional[str], Dict[str, object]]:
         """``(text, meta)``; text None with meta['reason'] when the frame has no usable text."""
-        if self.mode != 'reason':
-            return '', {'language': None}
-        if self.language == 'raw':
-            text = ' '.join(frame.caption.split())
-            if not text:
-                return None, {'reason': 'no caption'}
-            return text, {'language': 'raw'}
-        describe = getattr(self.refiner, 'describe', None)
-        if describe is not None:
-            refinement = describe(frame)
-            return refinement.text, {'language': 'refined', 'refiner': self.refiner.name,
-                                     'refine': refinement.summary()}
-        return self.refiner.refine(frame), {'language': 'refined', 'refiner': self.refiner.name}
+        return self.many([frame])[0]
 
     def many(self, frames: Sequence[Frame]) -> List[Tuple[Optional[str], Dict[str, object]]]:
         """``self(frame)`` for several frames (the offline refiner does them at once)."""
+        if self.mode != 'reason':
+            return [('', {'language': None}) for _ in frames]
+        if self.language == 'raw':
+            texts = [' '.join(frame.caption.split()) for frame in frames]
+            return [(t, {'language': 'raw'}) if t else (None, {'reason': 'no caption'})
+                    for t in texts]
+        name = self.refiner.name
         describe_many = getattr(self.refiner, 'describe_many', None)
-        if self.needs_refiner() and describe_many is not None:
-            return [(r.text, {'language': 'refined', 'refiner': self.refiner.name,
-                              'refine': r.summary()}) for r in describe_many(frames)]
-        return [self(frame) for frame in frames]
+        if describe_many is not None:
+            return [(r.text, {'language': 'refined', 'refiner': name, 'refine': r.summary()})
+                    for r in describe_many(frames)]
+        return [(self.refiner.refine(frame), {'language': 'refined', 'refiner': name})
+                for frame in frames]
 
 
 def chunks(frames: Iterable[Frame], size: int = 256) -> Iterator[List[Frame]]:
