@@ -1,7 +1,8 @@
 """Bag -> training frames speed against the floor of only iterating the bag with rosbags.
 
-    .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--width 640 --height 360]
-                                              [--repeat 3] [--workers N]
+    .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--long-factor 3]
+                                              [--width 640 --height 360] [--repeat 3]
+                                              [--workers N]
 
 Writes two drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo): one with
 ``CompressedImage`` JPEG, one with raw ``Image`` rgb8. For each, side by side in one run:
@@ -14,12 +15,13 @@ Writes two drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo): one with
 
 Then the whole ``build_sft --bag`` (frames, refined text from geometry, JSON records written)
 is timed the same way. Prints frames/s and the ratio ours/floor in wall time and in CPU time,
-for raw images with the default stored (level 0) PNG and with ``--png-level fast``. The
-targets (< 2 for
-CompressedImage, < 4 for raw) are wall-clock ratios. Floor and ours alternate, best of
-``--repeat`` each. PNG encoding runs in worker threads, so the CPU ratio (all threads of the
-process) is above the wall ratio where cores are free; on a loaded machine wall times are noisy
-and the CPU ratio is the steadier figure.
+for raw images with the default stored (level 0) PNG and with ``--png-level fast``; then the
+same for the cost of each extra frame: a drive ``--long-factor`` times longer, minus the
+short one (the floor's fixed cost of opening a bag, ~10 ms for rosbags' AnyReader, flatters
+short drives). The targets (< 2 for CompressedImage, < 4 for raw) are wall-clock ratios.
+Floor and ours alternate, best of ``--repeat`` each. PNG encoding runs in worker threads, so
+the CPU ratio (all threads of the process) is above the wall ratio where cores are free; on a
+loaded machine wall times are noisy and the CPU ratio is the steadier figure.
 """
 from __future__ import annotations
 
@@ -142,9 +144,35 @@ def records(path: Path, work: Path, png_level, workers) -> tuple:
     return wall, cpu
 
 
+def measure(bag: Path, work: Path, png_level, workers, repeat: int) -> dict:
+    """Best-of-``repeat`` wall and CPU seconds of the floor, bag -> frames and the records."""
+    base, runs, full = [], [], []
+    for _ in range(repeat):
+        base.append(floor(bag))
+        runs.append(ours(bag, work, png_level, workers))
+        full.append(records(bag, work, png_level, workers))
+    return {'floor': (min(b[0] for b in base), min(b[1] for b in base)),
+            'frames': (min(r[0] for r in runs), min(r[1] for r in runs)),
+            'records': (min(r[0] for r in full), min(r[1] for r in full)),
+            'count': runs[0][2]}
+
+
+def write_bag(path: Path, seconds: float, width: int, height: int, compressed: bool) -> None:
+    if path.exists():
+        return
+    # Written in a child process: writing leaves this process's malloc heap in a state where
+    # every 700 kB message read afterwards page-faults its memory anew (measured: the floor of
+    # a raw bag 0.09 s right after writing it in the same process, 0.05 s otherwise).
+    with multiprocessing.get_context('fork').Pool(1) as pool:
+        pool.apply(write_drive, (path, seconds, width, height, compressed))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--seconds', type=float, default=20.0)
+    parser.add_argument('--long-factor', type=float, default=3.0,
+                        help='also time a drive this many times longer: the difference gives '
+                        'the cost per extra frame, without the fixed cost of opening a bag')
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=360)
     parser.add_argument('--repeat', type=int, default=3)
@@ -155,38 +183,37 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix='bench_bags_'))
     cases = (('CompressedImage', True, 0, 2.0), ('Image rgb8, stored PNG', False, 0, 4.0),
              ('Image rgb8, fast PNG', False, 'fast', 4.0))
+    long_seconds = args.seconds * args.long_factor
     try:
-        print(f'{args.seconds:g} s drives, {args.width}x{args.height}, camera 10 Hz, odometry '
-              f'50 Hz; {os.cpu_count()} CPUs, {workers} PNG worker threads; best of '
-              f'{args.repeat} (floor and ours alternate). The targets are wall-clock ratios; '
-              f'CPU time counts all threads.')
+        print(f'{args.seconds:g} s and {long_seconds:g} s drives, {args.width}x{args.height}, '
+              f'camera 10 Hz, odometry 50 Hz; {os.cpu_count()} CPUs, {workers} PNG worker '
+              f'threads; best of {args.repeat} (floor and ours alternate). The targets are '
+              f'wall-clock ratios; CPU time counts all threads.')
         for label, compressed, png_level, target in cases:
-            bag = work / ('jpeg' if compressed else 'raw')
-            if not bag.exists():
-                # Written in a child process: writing leaves this process's malloc heap in a
-                # state where every 700 kB message read afterwards page-faults its memory
-                # anew (measured: the floor of a raw bag 0.09 s right after writing it in the
-                # same process, 0.05 s otherwise).
-                with multiprocessing.get_context('fork').Pool(1) as pool:
-                    images = pool.apply(write_drive, (bag, args.seconds, args.width,
-                                                      args.height, compressed))
-            size = sum(f.stat().st_size for f in bag.iterdir()) / 2**20
-            base, runs, full = [], [], []
-            for _ in range(args.repeat):
-                base.append(floor(bag))
-                runs.append(ours(bag, work, png_level, workers))
-                full.append(records(bag, work, png_level, workers))
-            base_wall, base_cpu = min(b[0] for b in base), min(b[1] for b in base)
-            wall, cpu, frames = min(r[0] for r in runs), min(r[1] for r in runs), runs[0][2]
-            r_wall, r_cpu = min(r[0] for r in full), min(r[1] for r in full)
-            print(f'{label:23s} {images} images, {size:.0f} MiB: floor {base_wall:.3f} s wall '
-                  f'/ {base_cpu:.3f} s CPU')
-            print(f'  bag -> frames           {wall:.3f} s wall / {cpu:.3f} s CPU '
-                  f'({frames} frames, {frames / wall:.0f} frames/s); ratio wall '
-                  f'{wall / base_wall:.2f} (target < {target:g}), CPU {cpu / base_cpu:.2f}')
-            print(f'  build_sft --bag records {r_wall:.3f} s wall / {r_cpu:.3f} s CPU '
-                  f'({frames / r_wall:.0f} frames/s); ratio wall {r_wall / base_wall:.2f}, '
-                  f'CPU {r_cpu / base_cpu:.2f}')
+            kind = 'jpeg' if compressed else 'raw'
+            short, long = work / f'{kind}_short', work / f'{kind}_long'
+            write_bag(short, args.seconds, args.width, args.height, compressed)
+            size = sum(f.stat().st_size for f in short.iterdir()) / 2**20
+            m = measure(short, work, png_level, workers, args.repeat)
+            (fw, fc), (ow, oc), (rw, rc) = m['floor'], m['frames'], m['records']
+            print(f'{label:23s} {args.seconds:g} s, {size:.0f} MiB: floor {fw:.3f} s wall / '
+                  f'{fc:.3f} s CPU')
+            print(f'  bag -> frames           {ow:.3f} s wall / {oc:.3f} s CPU '
+                  f'({m["count"]} frames, {m["count"] / ow:.0f} frames/s); ratio wall '
+                  f'{ow / fw:.2f} (target < {target:g}), CPU {oc / fc:.2f}')
+            print(f'  build_sft --bag records {rw:.3f} s wall / {rc:.3f} s CPU '
+                  f'({m["count"] / rw:.0f} frames/s); ratio wall {rw / fw:.2f}, '
+                  f'CPU {rc / fc:.2f}')
+            if args.long_factor > 1:
+                write_bag(long, long_seconds, args.width, args.height, compressed)
+                n = measure(long, work, png_level, workers, args.repeat)
+                extra = n['count'] - m['count']
+                per = {k: 1e6 * (n[k][0] - m[k][0]) / extra
+                       for k in ('floor', 'frames', 'records')}
+                print(f'  per extra frame ({args.seconds:g} -> {long_seconds:g} s, wall): floor '
+                      f'{per["floor"]:.0f} us, bag -> frames {per["frames"]:.0f} us (ratio '
+                      f'{per["frames"] / per["floor"]:.2f}), records {per["records"]:.0f} us '
+                      f'(ratio {per["records"] / per["floor"]:.2f})')
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

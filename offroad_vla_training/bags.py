@@ -1000,10 +1000,18 @@ _PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 _STORED_BLOCK = 65535  # the largest stored deflate block
 
 
+# The stored PNG's checksums (CRC-32 per chunk, Adler-32 of the zlib stream) are most of its
+# cost: python-isal's SIMD versions (the data extra) are 6-20x faster than zlib's, same values.
+try:
+    from isal.isal_zlib import adler32 as _adler32, crc32 as _crc32
+except ImportError:
+    _adler32, _crc32 = zlib.adler32, zlib.crc32
+
+
 def _png_chunk(kind: bytes, pieces: Sequence) -> list:
-    crc, size = zlib.crc32(kind), 0
+    crc, size = _crc32(kind), 0
     for piece in pieces:
-        crc = zlib.crc32(piece, crc)
+        crc = _crc32(piece, crc)
         size += len(piece)
     return [struct.pack('>I', size) + kind, *pieces, struct.pack('>I', crc)]
 
@@ -1035,7 +1043,7 @@ def stored_png(rgb: np.ndarray) -> list:
         size = min(_STORED_BLOCK, len(flat) - start)
         pieces.append(struct.pack('<BHH', start + size == len(flat), size, size ^ 0xFFFF))
         pieces.append(flat[start:start + size])
-    pieces.append(struct.pack('>I', zlib.adler32(flat)))
+    pieces.append(struct.pack('>I', _adler32(flat)))
     header = struct.pack('>IIBBBBB', w, h, 8, 2, 0, 0, 0)
     return [_PNG_SIGNATURE, *_png_chunk(b'IHDR', [header]), *_png_chunk(b'IDAT', pieces),
             *_png_chunk(b'IEND', [])]

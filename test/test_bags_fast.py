@@ -314,3 +314,14 @@ def test_a_bad_image_is_skipped_in_place_by_the_worker_threads(tmp_path, workers
     assert [f.extra['stamp_ns'] for f in frames] == [
         START_NS + i * 100_000_000 + 3_000_000 for i in kept]
     assert all("'xyz9'" in reason for _, reason in report.examples if 'bad image' in reason)
+
+
+def test_stored_png_checksums_do_not_depend_on_the_library(monkeypatch):
+    import zlib
+
+    assert bags._crc32 is not zlib.crc32  # isal, from the data extra
+    rgb = np.random.default_rng(4).integers(0, 256, (300, 250, 3), dtype=np.uint8)  # 4 blocks
+    fast = b''.join(bytes(b) for b in bags.stored_png(rgb))
+    monkeypatch.setattr(bags, '_crc32', zlib.crc32)
+    monkeypatch.setattr(bags, '_adler32', zlib.adler32)
+    assert b''.join(bytes(b) for b in bags.stored_png(rgb)) == fast
