@@ -9,7 +9,6 @@ this small the per-call overhead of numpy costs more than the work.
 """
 from __future__ import annotations
 
-import math
 import os
 import re
 from dataclasses import dataclass
@@ -58,7 +57,7 @@ def obstacles_near_path(waypoints, occupancy: np.ndarray, corridor: float = DEFA
     not reach them.
     """
     finder = _ObstacleFinder(corridor, on_path, origin, resolution, labels)
-    finder.add_grid(0, waypoints, np.asarray(occupancy))
+    finder.add_grid(0, finder.geometry([waypoints])[0], np.asarray(occupancy))
     return finder.run(1)[0] or []
 
 
@@ -80,10 +79,10 @@ def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
     finder = _ObstacleFinder(corridor, on_path, origin, resolution, labels)
     failed = set()
     layout_cache: Dict[Tuple[bytes, int], Optional[Tuple[int, Tuple[int, int, int]]]] = {}
-    for i, (w, path) in enumerate(zip(waypoints, paths)):
+    for i, (geometry, path) in enumerate(zip(finder.geometry(waypoints), paths)):
         try:
-            if not finder.add_npy(i, w, path, layout_cache):
-                finder.add_grid(i, w, load_occupancy(path))
+            if not finder.add_npy(i, geometry, path, layout_cache):
+                finder.add_grid(i, geometry, load_occupancy(path))
         except (OSError, ValueError):
             failed.add(i)
     found = finder.run(len(paths))
@@ -122,15 +121,33 @@ class _ObstacleFinder:
         self.boxes: List[Tuple[int, int, int]] = []  # lo_ix, lo_iy, width
         self.columns: List[np.ndarray] = []  # (cells, nz) voxel columns, row-major in the box
 
-    def _box(self, polyline: np.ndarray, shape) -> Optional[Tuple[int, int, int, int]]:
-        seg = np.diff(polyline, axis=0)
-        if not np.hypot(seg[:, 0], seg[:, 1]).sum() >= 1e-6:
+    def geometry(self, waypoints: Sequence) -> List[Tuple[np.ndarray, Optional[Tuple]]]:
+        """``(polyline, box)`` per path: the XY polyline and the grid index ranges
+        ``(lo_ix, hi_ix, lo_iy, hi_iy)`` its corridor spans before clipping to a grid (None
+        for a path shorter than a micrometre). Paths of one length are done as one array."""
+        shapes = {np.shape(w) for w in waypoints}
+        if len(shapes) == 1:
+            w = np.asarray(waypoints, dtype=np.float64)
+            if w.ndim == 3 and w.shape[2] == 3 and np.all(np.isfinite(w)):
+                p = np.concatenate([np.zeros((len(w), 1, 2)), w[:, :, :2]], axis=1)
+                return self._geometry(p)
+        return [self._geometry(_polyline(w)[None])[0] for w in waypoints]
+
+    def _geometry(self, p: np.ndarray) -> List[Tuple[np.ndarray, Optional[Tuple]]]:
+        seg = p[:, 1:] - p[:, :-1]
+        moving = np.hypot(seg[..., 0], seg[..., 1]).sum(axis=1) >= 1e-6
+        lo = np.floor((p.min(axis=1) - self.corridor - self.origin) / self.resolution) - 1
+        hi = np.ceil((p.max(axis=1) + self.corridor - self.origin) / self.resolution) + 1
+        boxes = np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], axis=1).astype(int).tolist()
+        return [(p[i], tuple(boxes[i]) if moving[i] else None) for i in range(len(p))]
+
+    @staticmethod
+    def _clip(box: Optional[Tuple], shape) -> Optional[Tuple[int, int, int, int]]:
+        if box is None:
             return None
-        corridor, res = self.corridor, self.resolution
-        lo = (polyline.min(axis=0) - corridor - self.origin) / res
-        hi = (polyline.max(axis=0) + corridor - self.origin) / res
-        lo_ix, lo_iy = max(math.floor(lo[0]) - 1, 0), max(math.floor(lo[1]) - 1, 0)
-        hi_ix, hi_iy = min(math.ceil(hi[0]) + 1, shape[0]), min(math.ceil(hi[1]) + 1, shape[1])
+        lo_ix, hi_ix, lo_iy, hi_iy = box
+        lo_ix, lo_iy = max(lo_ix, 0), max(lo_iy, 0)
+        hi_ix, hi_iy = min(hi_ix, shape[0]), min(hi_iy, shape[1])
         if lo_ix >= hi_ix or lo_iy >= hi_iy:
             return None
         return lo_ix, hi_ix, lo_iy, hi_iy
@@ -142,16 +159,16 @@ class _ObstacleFinder:
         self.boxes.append((lo_ix, lo_iy, crop.shape[1]))
         self.columns.append(crop.reshape(-1, crop.shape[2]))
 
-    def add_grid(self, frame: int, waypoints, grid: np.ndarray) -> None:
+    def add_grid(self, frame: int, geometry, grid: np.ndarray) -> None:
         if grid.ndim != 3:
             raise ValueError(f'occupancy must be a dense [x, y, z] grid, got shape {grid.shape}')
-        polyline = _polyline(waypoints)
-        box = self._box(polyline, grid.shape)
+        polyline, box = geometry
+        box = self._clip(box, grid.shape)
         if box is not None:
             lo_ix, hi_ix, lo_iy, hi_iy = box
             self._add(frame, polyline, lo_ix, lo_iy, grid[lo_ix:hi_ix, lo_iy:hi_iy])
 
-    def add_npy(self, frame: int, waypoints, path, layout_cache: dict) -> bool:
+    def add_npy(self, frame: int, geometry, path, layout_cache: dict) -> bool:
         """Read the corridor rows of a dense uint8 ``.npy``; False: not such a file."""
         if not str(path).endswith('.npy'):
             return False
@@ -166,8 +183,8 @@ class _ObstacleFinder:
             if layout is None:
                 return False
             offset, shape = layout
-            polyline = _polyline(waypoints)
-            box = self._box(polyline, shape)
+            polyline, box = geometry
+            box = self._clip(box, shape)
             if box is None:
                 return True
             lo_ix, hi_ix, lo_iy, hi_iy = box
