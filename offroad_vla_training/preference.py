@@ -75,25 +75,20 @@ def hard_negatives(waypoints, lambda_geo: float = DEFAULT_LAMBDA_GEO,
         return best, best_score
     cw = np.where(valid[cand, :, None], w[cand], 0.0)  # zeros where invalid, masked below
     cv = valid[cand].astype(np.float64)
-    complete = bool(valid.all())  # the usual case: no masking needed (same sums, exactly)
+    if valid.all():  # the usual case: screened in float32, decided in float64
+        return _hard_negatives_complete(w, cw, cand, lambda_geo, chunk_bytes)
     rows = max(1, int(chunk_bytes // (8 * 6 * max(cand.size, 1) * points)))
     czx, czy, czz = (np.ascontiguousarray(cw[None, :, :, a]) for a in range(3))
     for start in range(0, n, rows):
         stop = min(n, start + rows)
         q = np.where(valid[start:stop, :, None], w[start:stop], 0.0)
         dz = np.abs(q[:, None, :, 2] - czz)
-        # sqrt(dx^2 + dy^2) rather than np.hypot (3x slower; no overflow risk at metres).
-        dx = q[:, None, :, 0] - czx
-        dy = q[:, None, :, 1] - czy
-        dxy = np.sqrt(dx * dx + dy * dy)
-        if complete:
-            s = (dz.sum(axis=2) - lambda_geo * dxy.sum(axis=2)) / points
-        else:
-            both = valid[start:stop, None, :] * cv[None, :, :]  # (c, m, N)
-            count = both.sum(axis=2)
-            with np.errstate(invalid='ignore', divide='ignore'):
-                s = ((dz * both).sum(axis=2) - lambda_geo * (dxy * both).sum(axis=2)) / count
-            s[count == 0] = -np.inf
+        dxy = _planar(q[:, None, :, 0] - czx, q[:, None, :, 1] - czy)
+        both = valid[start:stop, None, :] * cv[None, :, :]  # (c, m, N)
+        count = both.sum(axis=2)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            s = ((dz * both).sum(axis=2) - lambda_geo * (dxy * both).sum(axis=2)) / count
+        s[count == 0] = -np.inf
         # Never the frame itself.
         frames = np.arange(start, stop)
         pos = np.minimum(np.searchsorted(cand, frames), cand.size - 1)
@@ -104,6 +99,59 @@ def hard_negatives(waypoints, lambda_geo: float = DEFAULT_LAMBDA_GEO,
         found = np.isfinite(val)
         best[start:stop] = np.where(found, cand[arg], -1)
         best_score[start:stop] = np.where(found, val, -np.inf)
+    return best, best_score
+
+
+def _planar(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    # sqrt(dx^2 + dy^2) rather than np.hypot (3x slower; no overflow risk at metres).
+    return np.sqrt(dx * dx + dy * dy)
+
+
+def _scores(q: np.ndarray, c: np.ndarray, lambda_geo: float) -> np.ndarray:
+    """S of every pair of complete trajectories q (r, N, 3) and c (m, N, 3): (r, m)."""
+    dz = np.abs(q[:, None, :, 2] - c[None, :, :, 2]).sum(axis=2)
+    dxy = _planar(q[:, None, :, 0] - c[None, :, :, 0], q[:, None, :, 1] - c[None, :, :, 1])
+    return (dz - lambda_geo * dxy.sum(axis=2)) / q.shape[1]
+
+
+def _hard_negatives_complete(w: np.ndarray, cw: np.ndarray, cand: np.ndarray,
+                             lambda_geo: float, chunk_bytes: int
+                             ) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`hard_negatives` when every point is valid, with the same answer, faster.
+
+    All pairs are scored in float32 (half the memory traffic of the O(n^2 N) pass). Every
+    candidate within a bound of the float32 error of a row's best is then scored in float64
+    with the very sums of the general path, and the best of those wins (first in candidate
+    order on ties): nothing outside the bound can beat them.
+    """
+    n, points = w.shape[:2]
+    scale = float(np.abs(w).max()) if w.size else 0.0
+    # Rounding to float32 moves each coordinate by <= 6e-8 relative; a score sums 2N such
+    # differences, so its error stays far below this.
+    tol = 1e-5 * (1.0 + scale) * (1.0 + abs(lambda_geo))
+    q32, c32 = w.astype(np.float32), cw.astype(np.float32)
+    best = np.full(n, -1, dtype=np.int64)
+    best_score = np.full(n, -np.inf)
+    rows = max(1, int(chunk_bytes // (4 * 6 * max(cand.size, 1) * points)))
+    for start in range(0, n, rows):
+        stop = min(n, start + rows)
+        s = _scores(q32[start:stop], c32, np.float32(lambda_geo))
+        frames = np.arange(start, stop)
+        pos = np.minimum(np.searchsorted(cand, frames), cand.size - 1)
+        is_cand = cand[pos] == frames
+        s[np.flatnonzero(is_cand), pos[is_cand]] = -np.inf  # never the frame itself
+        top = s.max(axis=1)
+        r, c = np.nonzero((s >= (top - 2 * tol)[:, None]) & np.isfinite(s))
+        if not r.size:
+            continue
+        exact = ((np.abs(w[start + r, :, 2] - cw[c, :, 2]).sum(axis=1)
+                  - lambda_geo * _planar(w[start + r, :, 0] - cw[c, :, 0],
+                                         w[start + r, :, 1] - cw[c, :, 1]).sum(axis=1))
+                 / points)
+        order = np.lexsort((c, -exact, r))  # per row: best exact score, then first candidate
+        first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
+        best[start + r[first]] = cand[c[first]]
+        best_score[start + r[first]] = exact[first]
     return best, best_score
 
 

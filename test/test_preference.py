@@ -120,3 +120,18 @@ def test_lambda_geo_trades_xy_against_z():
     trajs = np.stack([base, a, b])
     assert hard_negatives(trajs, 0.0)[0][0] == 2  # z only: the larger gap
     assert hard_negatives(trajs, 1.0)[0][0] == 1  # XY matters: the deceptive one
+
+
+def test_complete_trajectories_take_the_float32_screen_with_the_same_answer():
+    rng = np.random.default_rng(3)
+    for scale, decimals in ((1.0, None), (30.0, 0), (0.01, 3)):
+        trajs = rng.normal(size=(150, 8, 3)) * scale
+        if decimals is not None:
+            trajs = np.round(trajs, decimals)  # exact ties between candidates
+        trajs[40:60] = trajs[0]  # duplicated drives
+        fast = hard_negatives(trajs, 0.7)  # every point valid: the screened path
+        # One frame without valid points sends the very same frames through the general path.
+        padded = np.concatenate([trajs, np.full((1, 8, 3), np.nan)])
+        general = hard_negatives(padded, 0.7)
+        np.testing.assert_array_equal(fast[0], general[0][:-1])
+        np.testing.assert_array_equal(fast[1], general[1][:-1])
