@@ -1049,9 +1049,9 @@ def stored_png(rgb: np.ndarray) -> list:
             *_png_chunk(b'IEND', [])]
 
 
-def _rgb_pixels(msg) -> np.ndarray:
-    """(H, W, 3) RGB pixels of an Image message: a view into its data for rgb8/bgr8 (no copy),
-    else ``image_to_rgb``."""
+def _packed_view(msg) -> Optional[Tuple[np.ndarray, str]]:
+    """(H, W, 3) view into an rgb8/bgr8/8UC3 Image's data (no copy) and its encoding; None
+    for other encodings or a data buffer that does not fit the header."""
     enc = str(msg.encoding).lower()
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     if enc in ('rgb8', 'bgr8', '8uc3'):
@@ -1059,9 +1059,18 @@ def _rgb_pixels(msg) -> np.ndarray:
         if not isinstance(data, np.ndarray):
             data = np.frombuffer(data, np.uint8)
         if h > 0 and w > 0 and step >= 3 * w and data.size >= h * step:
-            px = data[:h * step].reshape(h, step)[:, :3 * w].reshape(h, w, 3)
-            return px[..., ::-1] if enc == 'bgr8' else px
-    return image_to_rgb(msg)
+            return data[:h * step].reshape(h, step)[:, :3 * w].reshape(h, w, 3), enc
+    return None
+
+
+def _rgb_pixels(msg) -> np.ndarray:
+    """(H, W, 3) RGB pixels of an Image message: a view into its data for rgb8/bgr8 (no copy),
+    else ``image_to_rgb``."""
+    view = _packed_view(msg)
+    if view is None:
+        return image_to_rgb(msg)
+    px, enc = view
+    return px[..., ::-1] if enc == 'bgr8' else px
 
 
 def _encode_to(msg, path: Path, png_level) -> Path:
@@ -1077,18 +1086,13 @@ def image_to_bgr(msg) -> np.ndarray:
     OpenCV encodes); other encodings go through ``image_to_rgb``."""
     import cv2
 
-    enc = str(msg.encoding).lower()
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    if enc in ('rgb8', 'bgr8', '8uc3'):
-        data = msg.data
-        if not isinstance(data, np.ndarray):
-            data = np.frombuffer(data, np.uint8)
-        if h > 0 and w > 0 and step >= 3 * w and data.size >= h * step:
-            px = data[:h * step].reshape(h, step)[:, :3 * w].reshape(h, w, 3)
-            if enc == 'bgr8':
-                return np.ascontiguousarray(px)
-            return cv2.cvtColor(np.ascontiguousarray(px), cv2.COLOR_RGB2BGR)
-    return np.ascontiguousarray(image_to_rgb(msg)[..., ::-1])
+    view = _packed_view(msg)
+    if view is None:
+        return np.ascontiguousarray(image_to_rgb(msg)[..., ::-1])
+    px, enc = view
+    if enc == 'bgr8':
+        return np.ascontiguousarray(px)
+    return cv2.cvtColor(np.ascontiguousarray(px), cv2.COLOR_RGB2BGR)
 
 
 def extract_image(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG) -> Path:
