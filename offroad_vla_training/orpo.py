@@ -173,6 +173,11 @@ def _trainer_class():
 
 def build_model(cfg: OrpoConfig, bf16: bool):
     """(model ready for training, processor, fused) per the config."""
+    from transformers import set_seed
+
+    # The LoRA weights are drawn here, before the Trainer seeds anything: seed first, so that
+    # a run is reproducible (trl's SFTTrainer wraps the model after seeding, as this does).
+    set_seed(cfg.seed)
     model, processor = load_base(cfg, bf16)
     fused = add_fused_head(model)
     if cfg.train_modules == 'lora':

@@ -162,3 +162,17 @@ def test_orpo_can_start_from_an_sft_adapter(tiny_byte_model_dir, records, tmp_pa
     config = json.loads((out / 'adapter_config.json').read_text())
     # The SFT adapter's rank, not the ORPO config's default of 32: training continued it.
     assert config['r'] == 4
+
+
+def test_orpo_runs_are_reproducible(tiny_byte_model_dir, records, tmp_path):
+    from safetensors.numpy import load_file
+
+    weights = {}
+    for name, seed in (('a', '3'), ('b', '3'), ('c', '4')):
+        out = tmp_path / name
+        run_orpo_cli(common_args(tiny_byte_model_dir, records['orpo'], out, '--max_steps', '3',
+                                 '--lora_r', '4', '--lora_alpha', '8', '--seed', seed))
+        weights[name] = load_file(str(out / 'adapter_model.safetensors'))
+    assert weights['a'].keys() == weights['b'].keys()
+    assert all(np.array_equal(weights['a'][k], weights['b'][k]) for k in weights['a'])
+    assert any(not np.array_equal(weights['a'][k], weights['c'][k]) for k in weights['a'])
