@@ -18,12 +18,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 from offroad_vla_training.frames import Frame, SkipReport
 from offroad_vla_training.records import (add_source_arguments, atomic_output,
-                                          check_arguments, drop, dumps, progress, sft_record,
-                                          source_from_args, targets_of_frames,
+                                          check_arguments, chunks, drop, dumps, progress,
+                                          sft_record, source_from_args, targets_of_frames,
                                           write_report)
 from offroad_vla_training.refine import MotionPool
 
@@ -58,18 +58,6 @@ class Describer:
                 for frame in frames]
 
 
-def chunks(frames: Iterable[Frame], size: int = 256) -> Iterator[List[Frame]]:
-    """Consecutive frames of one sequence, at most ``size`` at a time."""
-    chunk: List[Frame] = []
-    for frame in frames:
-        if chunk and (len(chunk) >= size or frame.sequence != chunk[0].sequence):
-            yield chunk
-            chunk = []
-        chunk.append(frame)
-    if chunk:
-        yield chunk
-
-
 def fit_pool(source, refiner, show_progress: bool = True) -> MotionPool:
     """Stage 2 statistics from a geometry-only pass over the source."""
     config = getattr(refiner, 'config', None) or getattr(refiner.offline, 'config')
@@ -77,9 +65,9 @@ def fit_pool(source, refiner, show_progress: bool = True) -> MotionPool:
     batches = (iter_targets() if iter_targets is not None
                else targets_of_frames(source.iter_frames(report=SkipReport(), light=True)))
     pool = MotionPool(config)
-    for sequence, keys, waypoints in progress(batches, show_progress, 'refiner statistics',
-                                              unit='sequence'):
-        pool.add_many(sequence, waypoints, keys)
+    for sequence, _, waypoints in progress(batches, show_progress, 'refiner statistics',
+                                           unit='sequence'):
+        pool.add_many(sequence, waypoints)
     refiner.pool = pool
     return pool
 

@@ -140,17 +140,25 @@ class OradSource:
         yield from targets_of_frames(self.iter_frames(SkipReport(), light=True))
 
 
+def chunks(frames: Iterable[Frame], size: Optional[int] = 256) -> Iterator[List[Frame]]:
+    """Consecutive frames of one sequence, at most ``size`` at a time (None: no limit)."""
+    chunk: List[Frame] = []
+    for frame in frames:
+        if chunk and (len(chunk) == size or frame.sequence != chunk[0].sequence):
+            yield chunk
+            chunk = []
+        chunk.append(frame)
+    if chunk:
+        yield chunk
+
+
 def targets_of_frames(frames: Iterable[Frame]) -> Iterator[Tuple[str, List[str], np.ndarray]]:
     """Group consecutive frames of one sequence (and waypoint count) into target batches."""
-    batch: List[Frame] = []
-    for frame in itertools.chain(frames, [None]):
-        if batch and (frame is None or frame.sequence != batch[0].sequence
-                      or np.shape(frame.waypoints) != np.shape(batch[0].waypoints)):
-            yield (batch[0].sequence, [f.key for f in batch],
-                   np.stack([np.asarray(f.waypoints, dtype=np.float64) for f in batch]))
-            batch = []
-        if frame is not None:
-            batch.append(frame)
+    for chunk in chunks(frames, size=None):
+        for _, group in itertools.groupby(chunk, key=lambda f: np.shape(f.waypoints)):
+            group = list(group)
+            yield (group[0].sequence, [f.key for f in group],
+                   np.stack([np.asarray(f.waypoints, dtype=np.float64) for f in group]))
 
 
 class BagSource:
@@ -262,11 +270,13 @@ def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -
         parser.error(f'--limit must be >= 1, got {args.limit}')
     if args.workers is not None and args.workers < 0:
         parser.error(f'--workers must be >= 0, got {args.workers}')
-    from offroad_vla_training.bags import parse_png_level  # numpy and scipy only
-    try:
-        args.png_level = parse_png_level(args.png_level)
-    except ValueError as exc:
-        parser.error(str(exc))
+    if args.bag:  # the PNG settings only matter for a bag (no bag reader import otherwise)
+        from offroad_vla_training.bags import parse_png_level
+
+        try:
+            args.png_level = parse_png_level(args.png_level)
+        except ValueError as exc:
+            parser.error(str(exc))
 
 
 def source_from_args(args: argparse.Namespace):

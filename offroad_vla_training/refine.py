@@ -346,14 +346,13 @@ class MotionPool:
     def __len__(self) -> int:
         return len(self._sequence)
 
-    def add(self, sequence: str, waypoints, key: Optional[str] = None) -> Motion:
-        """Add one frame; ``key`` is accepted for symmetry with :meth:`add_many`."""
+    def add(self, sequence: str, waypoints) -> Motion:
+        """Add one frame of ``sequence``."""
         motion = motion_features(waypoints, self.config)
         self.add_motion(sequence, motion)
         return motion
 
-    def add_many(self, sequence: str, waypoints, keys: Optional[Sequence[str]] = None
-                 ) -> List[Motion]:
+    def add_many(self, sequence: str, waypoints) -> List[Motion]:
         """Add F frames of one sequence ((F, N, 3) waypoints) with one vectorised pass."""
         motions = motion_features_batch(np.asarray(waypoints, dtype=np.float64), self.config)
         for motion in motions:

@@ -388,7 +388,7 @@ def test_batched_stage2_percentiles_equal_the_plain_rule(synthetic_frames):
     rows = []
     for i, chunk in enumerate(np.array_split(_random_paths(rng, 300), 6)):
         keys = [f's{i}_{j}' for j in range(len(chunk))]
-        for key, motion in zip(keys, pool.add_many(f's{i}', chunk, keys)):
+        for key, motion in zip(keys, pool.add_many(f's{i}', chunk)):
             rows.append((f's{i}', motion, key))
     # Duplicated motions make exact distance ties: the pool order must break them.
     for j in range(5):
