@@ -12,11 +12,14 @@ from ``odom``/``map`` to ``base_link``); poses are interpolated linearly in posi
 in rotation. Images without enough future motion, with a gap in the pose stream or with
 out-of-order stamps are skipped and counted in a ``SkipReport``.
 
-The bag is read once, in log order: images wait (as raw bytes) until the pose stream has passed
-their horizon, so nothing is decoded or written for frames that are skipped. Poses, CameraInfo
-and the kept images are read straight from their CDR bytes (the layouts are documented at the
-readers; a full rosbags decode only where they do not fit): JPEG bytes are written as recorded,
-raw images encoded to PNG in worker threads, in order. A truncated or corrupt bag yields every
+The bag is read once, in log order, a block of messages at a time: an MCAP chunk, through the
+file's chunk index (``mcap_chunks``), where the storage is indexed MCAP; else rosbags' or the
+mcap library's message stream. Images wait (as views of their bytes) until the pose stream
+has passed their horizon, so nothing is decoded or written for frames that are skipped.
+Poses (a block's at once), CameraInfo and the kept images are read straight from their CDR
+bytes (the layouts are documented at the readers; a full rosbags decode only where they do
+not fit): JPEG bytes are written as recorded, raw images encoded to PNG in worker threads, in
+order. A truncated or corrupt bag yields every
 frame of its readable part, then raises ``BagReadError`` naming the file and what could be read.
 
 Example::
@@ -32,6 +35,7 @@ import logging
 import math
 import os
 import struct
+import sys
 import threading
 import zlib
 from dataclasses import dataclass, field
@@ -43,6 +47,8 @@ from scipy.spatial.transform import Rotation
 
 from offroad_vla_planner.trajectory import ros_to_model
 from offroad_vla_training.frames import Calibration, Frame, SkipReport
+from offroad_vla_training.mcap_chunks import (IndexedMcap, McapDataError, McapLayoutError,
+                                              MessageBlock)
 
 LOG = logging.getLogger(__name__)
 
@@ -154,6 +160,21 @@ class BagSource:
     def messages(self, topics: Optional[Sequence[str]] = None) -> Iterator[RawMessage]:
         raise NotImplementedError
 
+    def blocks(self, topics: Optional[Sequence[str]] = None,
+               size: int = 64) -> Iterator[MessageBlock]:
+        """The same messages as ``messages``, ``size`` at a time (the converter reads these;
+        sources that can do better hand out whole MCAP chunks)."""
+        block = MessageBlock()
+        for raw in self.messages(topics):
+            block.topics.append(raw.topic)
+            block.log_ns.append(raw.log_ns)
+            block.data.append(raw.data)
+            if len(block.topics) >= size:
+                yield block
+                block = MessageBlock()
+        if block.topics:
+            yield block
+
     def decode(self, msg: RawMessage):
         raise NotImplementedError
 
@@ -183,11 +204,15 @@ class _RosbagsSource(BagSource):
     bag carries (what the data was serialized with), else from the ROS 2 Jazzy store.
     """
 
+    # Read MCAP storage through its chunk index (``mcap_chunks``) where the files allow it.
+    use_index = True
+
     def __init__(self, path: Path):
         from rosbags.rosbag2 import Reader
 
         self.path = path
         self.error = None
+        self._indexed: List[IndexedMcap] = []
         self._reader = Reader(path)
         self._reader.open()
         self.topics = {t: info.msgtype for t, info in self._reader.topics.items()
@@ -210,6 +235,42 @@ class _RosbagsSource(BagSource):
         except Exception as exc:  # any storage failure: keep what was read
             self.error = f'{type(exc).__name__}: {exc}'
 
+    def _indexed_files(self) -> Optional[List[IndexedMcap]]:
+        """The storage files as ``IndexedMcap`` when all of them are indexed MCAP files
+        without rosbag2 compression, else None (rosbags reads them)."""
+        if not self.use_index or self._reader.compression_mode:
+            return None
+        storages = getattr(self._reader.storage, 'storages', None) or []
+        paths = [getattr(storage, 'path', None) for storage in storages]
+        if not paths or any(p is None or Path(p).suffix != '.mcap' for p in paths):
+            return None
+        if not self._indexed:
+            try:
+                for p in paths:
+                    self._indexed.append(IndexedMcap(p))
+            except (McapLayoutError, OSError) as exc:
+                LOG.debug('%s: read through rosbags (%s)', self.path, exc)
+                self._close_indexed()
+                return None
+        return self._indexed
+
+    def blocks(self, topics=None, size=64):
+        files = self._indexed_files()
+        if files is None:
+            yield from super().blocks(topics, size)
+            return
+        for file in files:
+            try:
+                yield from file.blocks(topics)
+            except (McapDataError, OSError) as exc:  # keep what was read
+                self.error = f'{file.path.name}: {exc}'
+                return
+
+    def _close_indexed(self) -> None:
+        for file in self._indexed:
+            file.close()
+        self._indexed = []
+
     def decode(self, msg):
         store = self._stores.get(msg.msgtype)
         if store is None:
@@ -218,6 +279,7 @@ class _RosbagsSource(BagSource):
         return store.deserialize_cdr(msg.data, msg.msgtype)
 
     def close(self):
+        self._close_indexed()
         if self._reader is not None:
             self._reader.close()
             self._reader = None
@@ -473,15 +535,52 @@ class PoseTrack:
     def latest(self) -> Optional[int]:
         return self._last
 
-    def _flush(self) -> None:
-        if not self._stamps:
-            return
-        need = self._stored + len(self._stamps)
+    def extend(self, stamps_ns, pq) -> int:
+        """Append many poses at once: int64 stamps (n,) and rows (n, 7) of x, y, z, qx, qy,
+        qz, qw. The same checks and counts as ``append`` one by one, vectorised (exactly the
+        same arithmetic). Returns how many were kept."""
+        stamps = np.asarray(stamps_ns, dtype=np.int64)
+        pq = np.asarray(pq, dtype=np.float64)
+        if not len(stamps):
+            return 0
+        qx, qy, qz, qw = pq[:, 3], pq[:, 4], pq[:, 5], pq[:, 6]
+        with np.errstate(invalid='ignore', over='ignore'):
+            norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+            valid = np.isfinite(pq[:, 0] + pq[:, 1] + pq[:, 2]) & np.isfinite(norm) & (
+                norm > 1e-9)
+        self.invalid += int(len(stamps) - valid.sum())
+        floor = np.iinfo(np.int64).min
+        running = np.maximum.accumulate(np.where(valid, stamps, floor))
+        before = np.empty_like(running)
+        before[0] = floor if self._last is None else self._last
+        before[1:] = np.maximum(running[:-1], before[0])
+        keep = valid & (stamps > before)
+        self.out_of_order += int(valid.sum() - keep.sum())
+        if not keep.any():
+            return 0
+        self._flush()
+        kept = int(keep.sum())
+        self._reserve(self._stored + kept)
+        rows = pq[keep]
+        rows[:, 3:] /= norm[keep, None]
+        self._t[self._stored:self._stored + kept] = stamps[keep]
+        self._pq[self._stored:self._stored + kept] = rows
+        self._stored += kept
+        self._last = int(stamps[keep][-1])
+        return kept
+
+    def _reserve(self, need: int) -> None:
         if need > len(self._t):
             size = max(need, 2 * len(self._t))
             t, pq = np.zeros(size, dtype=np.int64), np.zeros((size, 7))
             t[:self._stored], pq[:self._stored] = self._t[:self._stored], self._pq[:self._stored]
             self._t, self._pq = t, pq
+
+    def _flush(self) -> None:
+        if not self._stamps:
+            return
+        need = self._stored + len(self._stamps)
+        self._reserve(need)
         self._t[self._stored:need] = self._stamps
         self._pq[self._stored:need] = self._rows
         self._stored = need
@@ -735,6 +834,14 @@ def _skip_string(data, pos: int, order: str) -> int:
     return pos + 4 + length
 
 
+def _pose_offset(data, msgtype: str, order: str) -> int:
+    """Where the 7 doubles of the pose start in a pose message's CDR bytes."""
+    pos = _skip_string(data, 12, order)          # header.frame_id
+    if msgtype == ODOMETRY_TYPE:
+        pos = _skip_string(data, pos, order)     # child_frame_id
+    return pos + (-(pos - 4)) % 8
+
+
 def pose_from_cdr(data, msgtype: str) -> Optional[Tuple[int, Tuple, Tuple]]:
     """(stamp ns, position, xyzw quaternion) read straight from the CDR bytes of an Odometry,
     PoseStamped or PoseWithCovarianceStamped message, or None when the layout does not fit.
@@ -746,14 +853,60 @@ def pose_from_cdr(data, msgtype: str) -> Optional[Tuple[int, Tuple, Tuple]]:
     try:
         order = '<' if data[1] & 1 else '>'
         sec, nsec = struct.unpack_from(order + 'iI', data, 4)
-        pos = _skip_string(data, 12, order)          # header.frame_id
-        if msgtype == ODOMETRY_TYPE:
-            pos = _skip_string(data, pos, order)     # child_frame_id
-        pos += (-(pos - 4)) % 8
-        values = struct.unpack_from(order + '7d', data, pos)
+        values = struct.unpack_from(order + '7d', data, _pose_offset(data, msgtype, order))
     except (struct.error, IndexError, TypeError):
         return None
     return sec * 1_000_000_000 + nsec, values[:3], values[3:]
+
+
+def poses_from_cdr(datas: Sequence, msgtype: str) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pose_from_cdr`` for many messages of one type: stamps (n,) int64, rows (n, 7) of
+    x, y, z, qx, qy, qz, qw, and a mask of the messages read (the others need a full decode).
+
+    Messages of one publisher share one layout (same length, same frame id strings), so the
+    fields sit at the same offsets in all of them: those are read with one numpy gather. The
+    layout is taken from the first message and checked on every row (length, byte order,
+    string lengths); a message that differs goes through ``pose_from_cdr``.
+    """
+    n = len(datas)
+    stamps, rows = np.zeros(n, dtype=np.int64), np.zeros((n, 7))
+    ok = np.zeros(n, dtype=bool)
+    if not n:
+        return stamps, rows, ok
+    first = bytes(datas[0][:4096])
+    size = len(datas[0])
+    try:
+        little = bool(first[1] & 1)
+        pos = _pose_offset(first, msgtype, '<')
+    except (struct.error, IndexError):
+        little, pos = False, size
+    same = [i for i, d in enumerate(datas) if len(d) == size]
+    if little and n > 1 and pos + 56 <= size and len(same) > 1:
+        arr = np.frombuffer(b''.join([datas[i] for i in same]), dtype=np.uint8)
+        arr = arr.reshape(len(same), size)
+        head = np.frombuffer(first, dtype=np.uint8)
+        # Every byte the layout was computed from must match: the encapsulation, and the
+        # length fields of the strings before the pose (frame_id, child_frame_id).
+        strings = [12]
+        if msgtype == ODOMETRY_TYPE:
+            after = _skip_string(first, 12, '<')
+            strings.append(after + (-(after - 4)) % 4)
+        fits = (arr[:, :2] == head[:2]).all(axis=1)
+        for at in strings:
+            fits &= (arr[:, at:at + 4] == head[at:at + 4]).all(axis=1)
+        idx = np.asarray(same)[fits]
+        arr = arr[fits]
+        sec = np.ascontiguousarray(arr[:, 4:8]).view('<i4')[:, 0].astype(np.int64)
+        nsec = np.ascontiguousarray(arr[:, 8:12]).view('<u4')[:, 0].astype(np.int64)
+        stamps[idx] = sec * 1_000_000_000 + nsec
+        rows[idx] = np.ascontiguousarray(arr[:, pos:pos + 56]).view('<f8')
+        ok[idx] = True
+    for i in np.flatnonzero(~ok):
+        fast = pose_from_cdr(datas[i], msgtype)
+        if fast is not None:
+            stamps[i], rows[i, :3], rows[i, 3:] = fast[0], fast[1], fast[2]
+            ok[i] = True
+    return stamps, rows, ok
 
 
 def camera_info_from_cdr(data) -> Optional[Tuple[str, np.ndarray]]:
@@ -915,11 +1068,38 @@ def compressed_kind(data: bytes) -> Optional[str]:
     return None
 
 
+# Linux can create a file with no name (O_TMPFILE) and give it its name once complete
+# (linkat through /proc/self/fd): as atomic as a temp file and a rename, but ~35 % cheaper per
+# image on ext4 (no second directory entry to create and rename). Switched off for good at
+# the first folder or system that refuses it.
+_ANONYMOUS_FILES = [sys.platform.startswith('linux') and hasattr(os, 'O_TMPFILE')]
+_PROC_FDS: Dict[int, int] = {}  # pid -> descriptor of its /proc/self/fd
+_PROC_FDS_LOCK = threading.Lock()
+
+
+def _proc_fd_dir() -> int:
+    """A descriptor of this process's /proc/self/fd, opened once per process (a forked child
+    must not use its parent's: 'self' is resolved when the folder is opened)."""
+    pid = os.getpid()
+    with _PROC_FDS_LOCK:
+        fd = _PROC_FDS.get(pid)
+        if fd is None:
+            for old in _PROC_FDS.values():  # inherited across a fork
+                os.close(old)
+            _PROC_FDS.clear()
+            fd = _PROC_FDS[pid] = os.open('/proc/self/fd', os.O_RDONLY | os.O_DIRECTORY)
+        return fd
+
+
 def _write_atomic(path: Path, *buffers) -> None:
-    """Write bytes (or any buffers, concatenated) via a temp file in the same folder and a
-    rename (readers never see half a file), with unbuffered OS calls (no copy into a Python
-    file buffer; several buffers go out in one ``writev``)."""
+    """Write bytes (or any buffers, concatenated) so that readers never see half a file: into
+    an unnamed file linked under its name when complete (Linux), else via a temp file in the
+    same folder and a rename. Unbuffered OS calls (no copy into a Python file buffer; several
+    buffers go out in one ``writev``)."""
     target = os.fspath(path)
+    views = [memoryview(b).cast('B') for b in buffers]
+    if _ANONYMOUS_FILES[0] and _write_anonymous(target, views):
+        return
     folder, name = os.path.split(target)
     tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
     flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, 'O_BINARY', 0)
@@ -930,7 +1110,7 @@ def _write_atomic(path: Path, *buffers) -> None:
         fd = os.open(tmp, flags, 0o666)
     try:
         try:
-            _write_all(fd, [memoryview(b).cast('B') for b in buffers])
+            _write_all(fd, views)
         finally:
             os.close(fd)
         os.replace(tmp, target)
@@ -938,6 +1118,36 @@ def _write_atomic(path: Path, *buffers) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _write_anonymous(target: str, views: List[memoryview]) -> bool:
+    """``_write_atomic`` with O_TMPFILE; False (nothing written) where that is unsupported."""
+    folder = os.path.dirname(target) or '.'
+    try:
+        fd = os.open(folder, os.O_TMPFILE | os.O_WRONLY, 0o666)
+    except FileNotFoundError:
+        os.makedirs(folder, exist_ok=True)
+        return _write_anonymous(target, views)
+    except OSError:  # EOPNOTSUPP, EISDIR (old kernels), ...: this file system cannot
+        _ANONYMOUS_FILES[0] = False
+        return False
+    try:
+        _write_all(fd, views)
+        try:
+            # linkat(AT_SYMLINK_FOLLOW) of /proc/self/fd/N: os.link follows only with a dir fd.
+            procs = _proc_fd_dir()
+            try:
+                os.link(str(fd), target, src_dir_fd=procs)
+            except FileExistsError:  # replace an older file atomically: a temp, a rename
+                tmp = f'{target}.{os.getpid()}.{threading.get_ident()}.tmp'
+                os.link(str(fd), tmp, src_dir_fd=procs)
+                os.replace(tmp, target)
+        except OSError:  # no /proc, or linking refused: use named temp files from now on
+            _ANONYMOUS_FILES[0] = False
+            return False
+    finally:
+        os.close(fd)
+    return True
 
 
 def _write_all(fd: int, views: List[memoryview]) -> None:
@@ -1334,6 +1544,18 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
         source.close()
 
 
+def _run_image_jobs(jobs: List[Callable[[], Path]]) -> List[object]:
+    """Run image jobs in order (in a worker thread): each one's Path, or the exception it
+    raised (one bad image never stops the others)."""
+    results: List[object] = []
+    for job in jobs:
+        try:
+            results.append(job())
+        except Exception as exc:
+            results.append(exc)
+    return results
+
+
 def default_workers() -> int:
     """PNG encoding threads when not given: min(4, the CPUs this process may use)."""
     try:
@@ -1428,11 +1650,15 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         workers = default_workers()
     pool = None
     compressed = image_type.endswith('CompressedImage')
+    # JPEG bytes are written inline: a worker thread needs the GIL back after each file call,
+    # which it gets only at the reading thread's switch interval (measured 20 % slower).
     if workers > 0 and not compressed:
         from concurrent.futures import ThreadPoolExecutor
 
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix='png')
-    inflight: collections.deque = collections.deque()  # (key, frame, future) in stamp order
+    # (key, frame, future or None, index of the frame's result in the future's list), in
+    # stamp order.
+    inflight: collections.deque = collections.deque()
     existing = existing_files(out_dir)
 
     def decide(items: List[_Pending]) -> None:
@@ -1442,6 +1668,7 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         if positions is not None:
             q0 = np.broadcast_to(quat_conjugate(quats[:, :1]), (len(items), num_waypoints, 4))
             rel = ros_to_model(quat_rotate(q0, positions[:, 1:] - positions[:, :1]))
+        kept = []
         for i, item in enumerate(items):
             key = f'{split}_{sequence}_{item.timestamp}'
             if problems[i] is not None:
@@ -1470,19 +1697,35 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
                           target='poses',
                           extra={'stamp_ns': item.stamp_ns, 'bag': str(path),
                                  'image_topic': image_topic, 'pose_topic': pose_topic})
-            inflight.append((key, frame, pool.submit(job) if callable(job) else None))
+            kept.append((key, frame, job if callable(job) else None))
+        # The batch's writes and encodes go to the workers in ``workers`` runs of
+        # consecutive frames: one task per run, not per frame (a task costs about as much
+        # as writing a JPEG).
+        jobs = [entry for entry in kept if entry[2] is not None]
+        runs = max(1, min(workers, len(jobs)))
+        size = -(-len(jobs) // runs) if jobs else 1
+        futures = {}
+        for start in range(0, len(jobs), size):
+            run = jobs[start:start + size]
+            future = pool.submit(_run_image_jobs, [job for _, _, job in run])
+            for index, (key, _, _) in enumerate(run):
+                futures[key] = (future, index)
+        for key, frame, job in kept:
+            future, index = futures.get(key, (None, 0))
+            inflight.append((key, frame, future, index))
 
     def drain(limit: int) -> Iterator[Frame]:
         """Yield finished frames in order, waiting while more than ``limit`` are in flight."""
         while inflight and (len(inflight) > limit or inflight[0][2] is None
                             or inflight[0][2].done()):
-            key, frame, future = inflight.popleft()
+            key, frame, future, index = inflight.popleft()
             if future is not None:
-                try:
-                    frame.image_path = future.result()
-                except Exception as exc:
-                    report.skip(key, f'bad image: {type(exc).__name__}: {exc}', 'bad image')
+                result = future.result()[index]
+                if isinstance(result, Exception):
+                    report.skip(key, f'bad image: {type(result).__name__}: {result}',
+                                'bad image')
                     continue
+                frame.image_path = result
             report.keep()
             yield frame
 
@@ -1507,62 +1750,80 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         from tqdm import tqdm
 
         bar = tqdm(total=source.message_count, desc=f'bag {sequence}', unit='msg')
-    try:
-        for raw in source.messages(wanted):
-            counts[raw.topic] += 1
-            last_log_ns = raw.log_ns
-            if bar is not None:
-                bar.update(1)
+
+    def add_poses(datas: List, logs: List[int]) -> None:
+        """A block's pose messages, read together (see ``poses_from_cdr``)."""
+        stamps, rows, ok = poses_from_cdr(datas, pose_type)
+        for i in np.flatnonzero(~ok):
             try:
-                if raw.topic == image_topic:
-                    stamp = header_stamp_ns(raw.data) or raw.log_ns
-                    ts = ms_timestamp(stamp)
-                    key = f'{split}_{sequence}_{ts}'
-                    if last_image_ns is not None and stamp <= last_image_ns:
-                        report.skip(key, f'out-of-order image stamp: {stamp / 1e9:.3f} s after '
-                                    f'{last_image_ns / 1e9:.3f} s', 'out-of-order image stamp')
-                        continue
-                    last_image_ns = stamp
-                    if ts in seen_ts:
-                        report.skip(key, 'duplicate timestamp: two images in one millisecond',
-                                    'duplicate timestamp')
-                        continue
-                    seen_ts.add(ts)
-                    pending.append(_Pending(stamp, ts, raw))
-                elif raw.topic == info_topic:
-                    if camera.K is None:
-                        fast = camera_info_from_cdr(raw.data)
-                        if fast is None:
-                            msg = source.decode(raw)
-                            fast = (str(msg.header.frame_id),
-                                    np.asarray(msg.k, dtype=np.float64).reshape(3, 3))
-                        camera.frame_id, camera.K = fast[0].lstrip('/'), fast[1]
-                elif raw.topic in (TF_TOPIC, TF_STATIC_TOPIC):
-                    msg = source.decode(raw)
-                    for tr in msg.transforms:
-                        tf.add(tr.header.frame_id, tr.child_frame_id,
-                               _stamp(tr.header, raw.log_ns), _vec(tr.transform.translation),
-                               _quat(tr.transform.rotation), static=raw.topic == TF_STATIC_TOPIC)
-                if raw.topic == pose_topic and not use_tf:
-                    fast = pose_from_cdr(raw.data, pose_type)
-                    if fast is not None:
-                        track.append(fast[0] if fast[0] > 0 else raw.log_ns, fast[1], fast[2])
-                    else:
-                        msg = source.decode(raw)
-                        pose = msg.pose.pose if pose_type != POSE_TYPES[0] else msg.pose
-                        track.append(_stamp(msg.header, raw.log_ns), _vec(pose.position),
-                                     _quat(pose.orientation))
+                msg = source.decode(RawMessage(pose_topic, pose_type, logs[i], datas[i]))
+                pose = msg.pose.pose if pose_type != POSE_TYPES[0] else msg.pose
+                stamps[i] = _stamp(msg.header, logs[i])
+                rows[i] = _vec(pose.position) + _quat(pose.orientation)
+                ok[i] = True
             except Exception as exc:  # an undecodable message: count it, go on
                 counts['undecodable'] += 1
-                LOG.debug('undecodable message on %s: %s', raw.topic, exc)
-                continue
-            if raw.topic == pose_topic or raw.topic == image_topic:
-                # Cheap test first: most messages make no image decidable.
-                head = pending[0] if pending else None
-                if head is not None and (len(pending) > MAX_PENDING_IMAGES or (
-                        (latest := poses_latest()) is not None
-                        and head.stamp_ns + horizon_ns <= latest)):
-                    yield from ready(final=False)
+                LOG.debug('undecodable message on %s: %s', pose_topic, exc)
+        stamps = np.where(stamps > 0, stamps, np.asarray(logs, dtype=np.int64))
+        track.extend(stamps[ok], rows[ok])
+
+    try:
+        for block in source.blocks(wanted):
+            counts.update(block.topics)
+            last_log_ns = block.log_ns[-1]
+            if bar is not None:
+                bar.update(len(block))
+            pose_datas, pose_logs = [], []
+            for topic, log_ns, data in zip(block.topics, block.log_ns, block.data):
+                if topic == pose_topic and not use_tf:
+                    pose_datas.append(data)
+                    pose_logs.append(log_ns)
+                    continue
+                try:
+                    if topic == image_topic:
+                        stamp = header_stamp_ns(data) or log_ns
+                        ts = ms_timestamp(stamp)
+                        if last_image_ns is not None and stamp <= last_image_ns:
+                            report.skip(f'{split}_{sequence}_{ts}',
+                                        f'out-of-order image stamp: {stamp / 1e9:.3f} s after '
+                                        f'{last_image_ns / 1e9:.3f} s', 'out-of-order image stamp')
+                            continue
+                        last_image_ns = stamp
+                        if ts in seen_ts:
+                            report.skip(f'{split}_{sequence}_{ts}',
+                                        'duplicate timestamp: two images in one millisecond',
+                                        'duplicate timestamp')
+                            continue
+                        seen_ts.add(ts)
+                        pending.append(_Pending(stamp, ts,
+                                                RawMessage(topic, image_type, log_ns, data)))
+                    elif topic == info_topic:
+                        if camera.K is None:
+                            fast = camera_info_from_cdr(data)
+                            if fast is None:
+                                msg = source.decode(RawMessage(topic, CAMERA_INFO_TYPE, log_ns,
+                                                               data))
+                                fast = (str(msg.header.frame_id),
+                                        np.asarray(msg.k, dtype=np.float64).reshape(3, 3))
+                            camera.frame_id, camera.K = fast[0].lstrip('/'), fast[1]
+                    elif topic in (TF_TOPIC, TF_STATIC_TOPIC):
+                        msg = source.decode(RawMessage(topic, TF_TYPE, log_ns, data))
+                        for tr in msg.transforms:
+                            tf.add(tr.header.frame_id, tr.child_frame_id,
+                                   _stamp(tr.header, log_ns), _vec(tr.transform.translation),
+                                   _quat(tr.transform.rotation),
+                                   static=topic == TF_STATIC_TOPIC)
+                except Exception as exc:  # an undecodable message: count it, go on
+                    counts['undecodable'] += 1
+                    LOG.debug('undecodable message on %s: %s', topic, exc)
+            if pose_datas:
+                add_poses(pose_datas, pose_logs)
+            # Cheap test first: most blocks make no image decidable.
+            head = pending[0] if pending else None
+            if head is not None and (len(pending) > MAX_PENDING_IMAGES or (
+                    (latest := poses_latest()) is not None
+                    and head.stamp_ns + horizon_ns <= latest)):
+                yield from ready(final=False)
         if bar is not None:
             bar.close()
         yield from ready(final=True)

@@ -406,8 +406,10 @@ class MotionPool:
                 'slope': (grade, np.stack([log_len, turn_deg / 30.0], axis=1))}
 
     # Above this many pooled drives of a kind, neighbours come from a k-d tree (brute force
-    # costs O(pool) per frame: ~0.5 ms at 20,000 drives, i.e. minutes for a full split).
-    brute_force_max = 2048
+    # costs O(pool) per frame: ~0.5 ms at 20,000 drives, i.e. minutes for a full split; the
+    # tree is already cheaper at a few hundred: describing a 560-frame bag took 30 instead
+    # of 51 us a frame, with the same text).
+    brute_force_max = 256
 
     def _percentiles(self, kind: str, values: np.ndarray, queries: np.ndarray, sequence: str
                      ) -> Optional[np.ndarray]:

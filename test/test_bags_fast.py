@@ -26,10 +26,18 @@ START_NS = 1_700_000_000_000_000_000
 
 
 def _slow_paths(monkeypatch):
-    """Make every CDR fast path decline, so each message is deserialized by rosbags."""
+    """Make every CDR fast path decline, so each message is deserialized by rosbags, and read
+    the bag through rosbags' own message iteration instead of the chunk index."""
     for name in ('image_from_cdr', 'compressed_payload', 'pose_from_cdr',
                  'camera_info_from_cdr'):
         monkeypatch.setattr(bags, name, lambda *args: None)
+
+    def no_bulk_poses(datas, msgtype):
+        n = len(datas)
+        return np.zeros(n, dtype=np.int64), np.zeros((n, 7)), np.zeros(n, dtype=bool)
+
+    monkeypatch.setattr(bags, 'poses_from_cdr', no_bulk_poses)
+    monkeypatch.setattr(bags._RosbagsSource, 'use_index', False)
 
 
 def _count_decodes(monkeypatch) -> dict:
@@ -325,3 +333,83 @@ def test_stored_png_checksums_do_not_depend_on_the_library(monkeypatch):
     monkeypatch.setattr(bags, '_crc32', zlib.crc32)
     monkeypatch.setattr(bags, '_adler32', zlib.adler32)
     assert b''.join(bytes(b) for b in bags.stored_png(rgb)) == fast
+
+
+@pytest.mark.parametrize('msgtype', ['nav_msgs/msg/Odometry', 'geometry_msgs/msg/PoseStamped'])
+def test_bulk_pose_reading_agrees_with_one_message_at_a_time(msgtype):
+    """``poses_from_cdr`` (one numpy gather for messages sharing a layout) against
+    ``pose_from_cdr`` per message, on a mix of layouts: frame ids of other lengths, a
+    big-endian message, a truncated one; then ``PoseTrack.extend`` against ``append``."""
+    msgs = Messages()
+    store = msgs.store
+    rng = np.random.default_rng(8)
+    datas = []
+    for i in range(40):
+        stamp = START_NS + i * 20_000_000 + int(rng.integers(-30_000_000, 5_000_000))
+        p = tuple(rng.normal(size=3) * 10)
+        q = tuple(rng.normal(size=4))
+        if i == 7:
+            p = (float('nan'), 0.0, 0.0)
+        if i == 9:
+            q = (0.0, 0.0, 0.0, 0.0)
+        frame_id = 'odom' if i % 11 else 'map_frame'
+        if msgtype.endswith('Odometry'):
+            msg = msgs.odometry(stamp, p, q, frame_id=frame_id,
+                                child='base_link' if i % 13 else 'bl')
+        else:
+            msg = msgs.pose_stamped(stamp, p, q, frame_id=frame_id)
+        data = store.serialize_cdr(msg, msgtype, little_endian=i != 17)
+        datas.append(memoryview(data[:30]) if i == 23 else memoryview(data))
+    stamps, rows, ok = bags.poses_from_cdr(datas, msgtype)
+    assert ok.sum() == 39 and not ok[23]
+    for i, data in enumerate(datas):
+        one = bags.pose_from_cdr(data, msgtype)
+        if one is None:
+            assert not ok[i]
+            continue
+        assert stamps[i] == one[0]
+        np.testing.assert_array_equal(rows[i], np.array(one[1] + one[2]))
+    bulk, single = bags.PoseTrack(capacity=4), bags.PoseTrack(capacity=4)
+    for start in range(0, 40, 9):  # several extends, growing the arrays
+        part = [i for i in range(start, min(40, start + 9)) if ok[i]]
+        bulk.extend(stamps[part], rows[part])
+        for i in part:
+            single.append(stamps[i], rows[i, :3], rows[i, 3:])
+    assert (bulk.invalid, bulk.out_of_order) == (single.invalid, single.out_of_order)
+    assert bulk.invalid == 2 and bulk.out_of_order > 0
+    assert bulk.latest == single.latest
+    np.testing.assert_array_equal(bulk.stamps, single.stamps)
+    np.testing.assert_array_equal(bulk._pq[:bulk.n], single._pq[:single.n])
+
+
+@pytest.mark.parametrize('anonymous', [True, False])
+def test_atomic_writes_with_and_without_unnamed_files(tmp_path, monkeypatch, anonymous):
+    """Both ways of writing a file atomically (an O_TMPFILE file linked under its name, or a
+    temp file renamed): new folders, replacing a file, several buffers, a forked child (whose
+    /proc/self/fd is not its parent's), and nothing else left in the folder."""
+    import multiprocessing
+    import os
+
+    if anonymous and not bags._ANONYMOUS_FILES[0]:
+        pytest.skip('this system has no O_TMPFILE')
+    monkeypatch.setattr(bags, '_ANONYMOUS_FILES', [anonymous])
+    folder = tmp_path / 'a' / 'b'
+    bags._write_atomic(folder / 'x.bin', b'first version, longer')
+    bags._write_atomic(folder / 'x.bin', b'new', memoryview(b'-parts'),
+                       np.arange(3, dtype=np.uint8))
+    assert (folder / 'x.bin').read_bytes() == b'new-parts\x00\x01\x02'
+    assert bags._ANONYMOUS_FILES == [anonymous]  # still the same way: nothing fell back
+
+    def child():
+        bags._write_atomic(folder / f'child_{os.getpid()}.bin', b'from the child')
+        assert bags._ANONYMOUS_FILES == [anonymous]  # else exit code 1
+
+    process = multiprocessing.get_context('fork').Process(target=child)
+    process.start()
+    process.join(30)
+    assert process.exitcode == 0
+    bags._write_atomic(folder / 'y.bin', b'parent again')
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == [f'child_{process.pid}.bin', 'x.bin', 'y.bin']
+    assert (folder / f'child_{process.pid}.bin').read_bytes() == b'from the child'
+    assert (folder / 'y.bin').read_bytes() == b'parent again'
