@@ -35,8 +35,6 @@ import logging
 import math
 import os
 import struct
-import sys
-import threading
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +44,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from offroad_vla_planner.trajectory import ros_to_model
+from offroad_vla_training.file_output import RangeWriter
+from offroad_vla_training.file_output import write_atomic as _write_atomic
 from offroad_vla_training.frames import Calibration, Frame, SkipReport
 from offroad_vla_training.mcap_chunks import (IndexedMcap, McapDataError, McapLayoutError,
                                               MessageBlock)
@@ -67,7 +67,9 @@ WORLD_FRAMES = ('odom', 'map', 'world')
 # Images held back waiting for future poses before they are decided with what is known.
 MAX_PENDING_IMAGES = 2000
 # Images whose future is known are turned into frames this many at a time.
-DECIDE_BATCH = 16
+DECIDE_BATCH = 64
+# JPEG frames written in the reading process before a writer process takes over.
+WRITER_AFTER = 256
 # Camera mount used when no transform base_link -> camera is in the bag (assumed, configurable;
 # the planner node's default camera_xyz).
 DEFAULT_CAMERA_XYZ = (0.0, 0.0, 1.5)
@@ -178,6 +180,10 @@ class BagSource:
     def decode(self, msg: RawMessage):
         raise NotImplementedError
 
+    def mapped_files(self) -> List[object]:
+        """The memory maps that ``blocks`` hands out views of (for ``RangeWriter``)."""
+        return []
+
     def close(self) -> None:
         pass
 
@@ -265,6 +271,10 @@ class _RosbagsSource(BagSource):
             except (McapDataError, OSError) as exc:  # keep what was read
                 self.error = f'{file.path.name}: {exc}'
                 return
+
+    def mapped_files(self):
+        files = self._indexed_files()
+        return [file.buffer for file in files] if files else []
 
     def _close_indexed(self) -> None:
         for file in self._indexed:
@@ -1068,102 +1078,6 @@ def compressed_kind(data: bytes) -> Optional[str]:
     return None
 
 
-# Linux can create a file with no name (O_TMPFILE) and give it its name once complete
-# (linkat through /proc/self/fd): as atomic as a temp file and a rename, but ~35 % cheaper per
-# image on ext4 (no second directory entry to create and rename). Switched off for good at
-# the first folder or system that refuses it.
-_ANONYMOUS_FILES = [sys.platform.startswith('linux') and hasattr(os, 'O_TMPFILE')]
-_PROC_FDS: Dict[int, int] = {}  # pid -> descriptor of its /proc/self/fd
-_PROC_FDS_LOCK = threading.Lock()
-
-
-def _proc_fd_dir() -> int:
-    """A descriptor of this process's /proc/self/fd, opened once per process (a forked child
-    must not use its parent's: 'self' is resolved when the folder is opened)."""
-    pid = os.getpid()
-    with _PROC_FDS_LOCK:
-        fd = _PROC_FDS.get(pid)
-        if fd is None:
-            for old in _PROC_FDS.values():  # inherited across a fork
-                os.close(old)
-            _PROC_FDS.clear()
-            fd = _PROC_FDS[pid] = os.open('/proc/self/fd', os.O_RDONLY | os.O_DIRECTORY)
-        return fd
-
-
-def _write_atomic(path: Path, *buffers) -> None:
-    """Write bytes (or any buffers, concatenated) so that readers never see half a file: into
-    an unnamed file linked under its name when complete (Linux), else via a temp file in the
-    same folder and a rename. Unbuffered OS calls (no copy into a Python file buffer; several
-    buffers go out in one ``writev``)."""
-    target = os.fspath(path)
-    views = [memoryview(b).cast('B') for b in buffers]
-    if _ANONYMOUS_FILES[0] and _write_anonymous(target, views):
-        return
-    folder, name = os.path.split(target)
-    tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
-    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, 'O_BINARY', 0)
-    try:
-        fd = os.open(tmp, flags, 0o666)
-    except FileNotFoundError:
-        os.makedirs(folder, exist_ok=True)
-        fd = os.open(tmp, flags, 0o666)
-    try:
-        try:
-            _write_all(fd, views)
-        finally:
-            os.close(fd)
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _write_anonymous(target: str, views: List[memoryview]) -> bool:
-    """``_write_atomic`` with O_TMPFILE; False (nothing written) where that is unsupported."""
-    folder = os.path.dirname(target) or '.'
-    try:
-        fd = os.open(folder, os.O_TMPFILE | os.O_WRONLY, 0o666)
-    except FileNotFoundError:
-        os.makedirs(folder, exist_ok=True)
-        return _write_anonymous(target, views)
-    except OSError:  # EOPNOTSUPP, EISDIR (old kernels), ...: this file system cannot
-        _ANONYMOUS_FILES[0] = False
-        return False
-    try:
-        _write_all(fd, views)
-        try:
-            # linkat(AT_SYMLINK_FOLLOW) of /proc/self/fd/N: os.link follows only with a dir fd.
-            procs = _proc_fd_dir()
-            try:
-                os.link(str(fd), target, src_dir_fd=procs)
-            except FileExistsError:  # replace an older file atomically: a temp, a rename
-                tmp = f'{target}.{os.getpid()}.{threading.get_ident()}.tmp'
-                os.link(str(fd), tmp, src_dir_fd=procs)
-                os.replace(tmp, target)
-        except OSError:  # no /proc, or linking refused: use named temp files from now on
-            _ANONYMOUS_FILES[0] = False
-            return False
-    finally:
-        os.close(fd)
-    return True
-
-
-def _write_all(fd: int, views: List[memoryview]) -> None:
-    writev = getattr(os, 'writev', None)
-    views = [v for v in views if len(v)]
-    while views:
-        if writev is None or len(views) == 1:
-            done = os.write(fd, views[0])
-        else:
-            done = writev(fd, views[:512])  # under every system's IOV_MAX
-        while views and done >= len(views[0]):
-            done -= len(views.pop(0))
-        if done:
-            views[0] = views[0][done:]
-
-
 def existing_files(folder) -> Dict[str, int]:
     """Name -> size of the files in ``folder`` ({} if it does not exist): one directory scan
     instead of a ``stat`` per frame when deciding which images are already extracted."""
@@ -1318,6 +1232,21 @@ def extract_image(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG) -> P
     return job() if callable(job) else job
 
 
+class CopyJob:
+    """Write compressed image bytes to ``path`` as they are; returns the path. A callable
+    ``image_job``; ``target`` (the path as text) and ``payload`` let the writer process take
+    it over instead."""
+
+    __slots__ = ('path', 'target', 'payload')
+
+    def __init__(self, path: Path, target: str, payload):
+        self.path, self.target, self.payload = path, target, payload
+
+    def __call__(self) -> Path:
+        _write_atomic(self.target, self.payload)
+        return self.path
+
+
 def image_job(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG,
               payload=None, existing: Optional[Dict[str, int]] = None):
     """The file for an image message: a Path when nothing (more) is to be done, else a
@@ -1342,9 +1271,11 @@ def image_job(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG,
             fmt = getattr(msg, 'format', '?') if msg is not None else '?'
             raise ValueError(f'unsupported compressed image format {str(fmt)!r} '
                              '(neither JPEG nor PNG bytes)')
-        path = out_stem.with_suffix(ext)
+        # String operations, not pathlib: this runs once per frame (~3 us saved).
+        target = os.fspath(out_stem) + ext
+        path = Path(target)
         if existing is not None:
-            same = existing.get(path.name) == len(payload)
+            same = existing.get(os.path.basename(target)) == len(payload)
         else:
             try:
                 same = path.stat().st_size == len(payload)
@@ -1352,14 +1283,10 @@ def image_job(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG,
                 same = False
         if same:
             return path
-
-        def write():  # in a worker thread: the file calls release the GIL
-            _write_atomic(path, payload)
-            return path
-
-        return write
-    path = out_stem.with_suffix('.png')
-    if (path.name in existing) if existing is not None else path.exists():
+        return CopyJob(path, target, payload)
+    target = os.fspath(out_stem) + '.png'
+    path = Path(target)
+    if (os.path.basename(target) in existing) if existing is not None else path.exists():
         return path
     _png_params(png_level)  # a bad level fails here, not in a worker
     return lambda: _encode_to(msg, path, png_level)
@@ -1650,16 +1577,21 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         workers = default_workers()
     pool = None
     compressed = image_type.endswith('CompressedImage')
-    # JPEG bytes are written inline: a worker thread needs the GIL back after each file call,
-    # which it gets only at the reading thread's switch interval (measured 20 % slower).
+    # JPEG bytes lying in a mapped (stored) MCAP chunk are written by a child process beside
+    # the reading (``RangeWriter``); other JPEG bytes inline: a worker thread needs the GIL
+    # back after each file call, which it gets only at the reading thread's switch interval
+    # (measured 20 % slower than inline).
+    # Started once WRITER_AFTER frames are written (starting it costs a few ms: a short drive
+    # is done sooner without).
+    writers = {'writer': None, 'wanted': compressed and workers > 0, 'written': 0}
     if workers > 0 and not compressed:
         from concurrent.futures import ThreadPoolExecutor
 
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix='png')
-    # (key, frame, future or None, index of the frame's result in the future's list), in
-    # stamp order.
+    # (key, frame, ticket/future or None, index of the frame's result in it), in stamp order.
     inflight: collections.deque = collections.deque()
     existing = existing_files(out_dir)
+    out_folder = os.fspath(out_dir)
 
     def decide(items: List[_Pending]) -> None:
         """Waypoints for a batch of images at once; kept ones go into ``inflight``."""
@@ -1669,12 +1601,16 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
             q0 = np.broadcast_to(quat_conjugate(quats[:, :1]), (len(items), num_waypoints, 4))
             rel = ros_to_model(quat_rotate(q0, positions[:, 1:] - positions[:, :1]))
         kept = []
+        writer = writers['writer']
+        if writer is None and writers['wanted'] and writers['written'] >= WRITER_AFTER:
+            writer = writers['writer'] = RangeWriter.start(source.mapped_files())
+            writers['wanted'] = False
         for i, item in enumerate(items):
             key = f'{split}_{sequence}_{item.timestamp}'
             if problems[i] is not None:
                 report.skip(key, str(problems[i]), problems[i].category)
                 continue
-            stem = out_dir / item.timestamp
+            stem = os.path.join(out_folder, item.timestamp)
             try:
                 # Only the kept frames' images are touched, straight from their CDR bytes
                 # (JPEG bytes sliced, raw pixels viewed); a full decode only if that fails.
@@ -1685,47 +1621,56 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
                 if payload is None and msg is None:
                     msg = source.decode(item.raw)
                 job = image_job(msg, image_type, stem, png_level, payload, existing)
-                if callable(job) and pool is None:
+                if callable(job) and pool is None and (
+                        writer is None or writer.locate(job.payload) is None):
                     job = job()
             except Exception as exc:  # one bad image never stops the conversion
                 report.skip(key, f'bad image: {type(exc).__name__}: {exc}', 'bad image')
                 continue
             frame = Frame(dataset='bag', split=split, sequence=sequence,
                           timestamp=item.timestamp,
-                          image_path=job if isinstance(job, Path) else stem,
+                          image_path=job if isinstance(job, Path) else Path(stem),
                           waypoints=rel[i], dt=dt, calib=calibration(item.stamp_ns),
                           target='poses',
                           extra={'stamp_ns': item.stamp_ns, 'bag': str(path),
                                  'image_topic': image_topic, 'pose_topic': pose_topic})
+            if isinstance(job, CopyJob):
+                frame.image_path = job.path
             kept.append((key, frame, job if callable(job) else None))
-        # The batch's writes and encodes go to the workers in ``workers`` runs of
-        # consecutive frames: one task per run, not per frame (a task costs about as much
-        # as writing a JPEG).
         jobs = [entry for entry in kept if entry[2] is not None]
-        runs = max(1, min(workers, len(jobs)))
-        size = -(-len(jobs) // runs) if jobs else 1
-        futures = {}
-        for start in range(0, len(jobs), size):
-            run = jobs[start:start + size]
-            future = pool.submit(_run_image_jobs, [job for _, _, job in run])
-            for index, (key, _, _) in enumerate(run):
-                futures[key] = (future, index)
-        for key, frame, job in kept:
-            future, index = futures.get(key, (None, 0))
-            inflight.append((key, frame, future, index))
+        writers['written'] += len(kept)
+        tasks = {}
+        if writer is not None and jobs:
+            ticket = writer.submit([writer.locate(job.payload) + (len(job.payload), job.target)
+                                    for _, _, job in jobs])
+            tasks = {key: (ticket, index) for index, (key, _, _) in enumerate(jobs)}
+        elif jobs:
+            # Encodes go to the threads in ``workers`` runs of consecutive frames: one task per
+            # run, not per frame.
+            runs = max(1, min(workers, len(jobs)))
+            size = -(-len(jobs) // runs)
+            for start in range(0, len(jobs), size):
+                run = jobs[start:start + size]
+                future = pool.submit(_run_image_jobs, [job for _, _, job in run])
+                for index, (key, _, _) in enumerate(run):
+                    tasks[key] = (future, index)
+        for key, frame, _ in kept:
+            task, index = tasks.get(key, (None, 0))
+            inflight.append((key, frame, task, index))
 
     def drain(limit: int) -> Iterator[Frame]:
         """Yield finished frames in order, waiting while more than ``limit`` are in flight."""
         while inflight and (len(inflight) > limit or inflight[0][2] is None
                             or inflight[0][2].done()):
-            key, frame, future, index = inflight.popleft()
-            if future is not None:
-                result = future.result()[index]
-                if isinstance(result, Exception):
-                    report.skip(key, f'bad image: {type(result).__name__}: {result}',
-                                'bad image')
+            key, frame, task, index = inflight.popleft()
+            if task is not None:
+                result = task.result()[index]  # a Path, None (written), or what went wrong
+                if isinstance(result, (Exception, str)):
+                    name = type(result).__name__ + ': ' if isinstance(result, Exception) else ''
+                    report.skip(key, f'bad image: {name}{result}', 'bad image')
                     continue
-                frame.image_path = result
+                if result is not None:
+                    frame.image_path = result
             report.keep()
             yield frame
 
@@ -1743,7 +1688,7 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         if decidable and (final or len(decidable) >= DECIDE_BATCH):
             decide(decidable)
             decidable.clear()
-        yield from drain(0 if final else DECIDE_BATCH + 2 * workers)
+        yield from drain(0 if final else 2 * DECIDE_BATCH + 2 * workers)
 
     bar = None
     if progress:
@@ -1830,6 +1775,8 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+        if writers['writer'] is not None:
+            writers['writer'].close()
     info.update(messages=dict(counts), pose_out_of_order=track.out_of_order,
                 pose_invalid=track.invalid, tf_conflicts=tf.conflicts,
                 frames=report.kept - kept_before)

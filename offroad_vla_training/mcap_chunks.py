@@ -192,8 +192,10 @@ class IndexedMcap:
         return ChunkEntry(start, end, offset, length, ids, compression, compressed,
                           uncompressed)
 
-    def topics(self) -> Dict[int, str]:
-        return dict(self.channels)
+    @property
+    def buffer(self) -> mmap.mmap:
+        """The read-only map of the whole file (the blocks' views point into it)."""
+        return self._map
 
     def _records(self, chunk: ChunkEntry):
         """The chunk's records, decompressed and checked (a view into the map if stored)."""

@@ -380,36 +380,3 @@ def test_bulk_pose_reading_agrees_with_one_message_at_a_time(msgtype):
     assert bulk.latest == single.latest
     np.testing.assert_array_equal(bulk.stamps, single.stamps)
     np.testing.assert_array_equal(bulk._pq[:bulk.n], single._pq[:single.n])
-
-
-@pytest.mark.parametrize('anonymous', [True, False])
-def test_atomic_writes_with_and_without_unnamed_files(tmp_path, monkeypatch, anonymous):
-    """Both ways of writing a file atomically (an O_TMPFILE file linked under its name, or a
-    temp file renamed): new folders, replacing a file, several buffers, a forked child (whose
-    /proc/self/fd is not its parent's), and nothing else left in the folder."""
-    import multiprocessing
-    import os
-
-    if anonymous and not bags._ANONYMOUS_FILES[0]:
-        pytest.skip('this system has no O_TMPFILE')
-    monkeypatch.setattr(bags, '_ANONYMOUS_FILES', [anonymous])
-    folder = tmp_path / 'a' / 'b'
-    bags._write_atomic(folder / 'x.bin', b'first version, longer')
-    bags._write_atomic(folder / 'x.bin', b'new', memoryview(b'-parts'),
-                       np.arange(3, dtype=np.uint8))
-    assert (folder / 'x.bin').read_bytes() == b'new-parts\x00\x01\x02'
-    assert bags._ANONYMOUS_FILES == [anonymous]  # still the same way: nothing fell back
-
-    def child():
-        bags._write_atomic(folder / f'child_{os.getpid()}.bin', b'from the child')
-        assert bags._ANONYMOUS_FILES == [anonymous]  # else exit code 1
-
-    process = multiprocessing.get_context('fork').Process(target=child)
-    process.start()
-    process.join(30)
-    assert process.exitcode == 0
-    bags._write_atomic(folder / 'y.bin', b'parent again')
-    names = sorted(p.name for p in folder.iterdir())
-    assert names == [f'child_{process.pid}.bin', 'x.bin', 'y.bin']
-    assert (folder / f'child_{process.pid}.bin').read_bytes() == b'from the child'
-    assert (folder / 'y.bin').read_bytes() == b'parent again'

@@ -1,0 +1,263 @@
+"""Files written so that no reader sees half of one, and a process that writes them in bulk.
+
+``write_atomic`` is how the converters write every image: an interrupted run leaves whole files
+or none. ``RangeWriter`` writes byte ranges of memory-mapped files (JPEG frames inside an MCAP
+chunk) to files from a forked child process, so the kernel's copy into the page cache (about
+as long as rosbags takes to read the frame) runs beside the reading instead of after it.
+
+Why a process, not a thread: a thread needs the GIL back after each of the four calls a file
+takes (open, write, link, close), and a reading thread that never waits hands it over only at
+the interpreter's switch interval (5 ms), so a writer thread made the conversion slower.
+"""
+from __future__ import annotations
+
+import collections
+import multiprocessing
+import os
+import sys
+import threading
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+# Linux can create a file with no name (O_TMPFILE) and give it its name once complete
+# (linkat through /proc/self/fd): as atomic as a temp file and a rename, but ~35 % cheaper per
+# image on ext4 (no second directory entry to create and rename). Switched off for good at
+# the first folder or system that refuses it.
+_ANONYMOUS_FILES = [sys.platform.startswith('linux') and hasattr(os, 'O_TMPFILE')]
+_PROC_FDS: Dict[int, int] = {}  # pid -> descriptor of its /proc/self/fd
+_PROC_FDS_LOCK = threading.Lock()
+
+
+def _proc_fd_dir() -> int:
+    """A descriptor of this process's /proc/self/fd, opened once per process (a forked child
+    must not use its parent's: 'self' is resolved when the folder is opened)."""
+    pid = os.getpid()
+    with _PROC_FDS_LOCK:
+        fd = _PROC_FDS.get(pid)
+        if fd is None:
+            for old in _PROC_FDS.values():  # inherited across a fork
+                os.close(old)
+            _PROC_FDS.clear()
+            fd = _PROC_FDS[pid] = os.open('/proc/self/fd', os.O_RDONLY | os.O_DIRECTORY)
+        return fd
+
+
+def write_atomic(path: Path, *buffers) -> None:
+    """Write bytes (or any buffers, concatenated) so that readers never see half a file: into
+    an unnamed file linked under its name when complete (Linux), else via a temp file in the
+    same folder and a rename. Unbuffered OS calls (no copy into a Python file buffer; several
+    buffers go out in one ``writev``)."""
+    target = os.fspath(path)
+    views = [memoryview(b).cast('B') for b in buffers]
+    if _ANONYMOUS_FILES[0] and _write_anonymous(target, views):
+        return
+    folder, name = os.path.split(target)
+    tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, 'O_BINARY', 0)
+    try:
+        fd = os.open(tmp, flags, 0o666)
+    except FileNotFoundError:
+        os.makedirs(folder, exist_ok=True)
+        fd = os.open(tmp, flags, 0o666)
+    try:
+        try:
+            _write_all(fd, views)
+        finally:
+            os.close(fd)
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _write_anonymous(target: str, views: List[memoryview]) -> bool:
+    """``_write_atomic`` with O_TMPFILE; False (nothing written) where that is unsupported."""
+    folder = os.path.dirname(target) or '.'
+    try:
+        fd = os.open(folder, os.O_TMPFILE | os.O_WRONLY, 0o666)
+    except FileNotFoundError:
+        os.makedirs(folder, exist_ok=True)
+        return _write_anonymous(target, views)
+    except OSError:  # EOPNOTSUPP, EISDIR (old kernels), ...: this file system cannot
+        _ANONYMOUS_FILES[0] = False
+        return False
+    try:
+        _write_all(fd, views)
+        try:
+            # linkat(AT_SYMLINK_FOLLOW) of /proc/self/fd/N: os.link follows only with a dir fd.
+            procs = _proc_fd_dir()
+            try:
+                os.link(str(fd), target, src_dir_fd=procs)
+            except FileExistsError:  # replace an older file atomically: a temp, a rename
+                tmp = f'{target}.{os.getpid()}.{threading.get_ident()}.tmp'
+                os.link(str(fd), tmp, src_dir_fd=procs)
+                os.replace(tmp, target)
+        except OSError:  # no /proc, or linking refused: use named temp files from now on
+            _ANONYMOUS_FILES[0] = False
+            return False
+    finally:
+        os.close(fd)
+    return True
+
+
+def _write_all(fd: int, views: List[memoryview]) -> None:
+    writev = getattr(os, 'writev', None)
+    views = [v for v in views if len(v)]
+    while views:
+        if writev is None or len(views) == 1:
+            done = os.write(fd, views[0])
+        else:
+            done = writev(fd, views[:512])  # under every system's IOV_MAX
+        while views and done >= len(views[0]):
+            done -= len(views.pop(0))
+        if done:
+            views[0] = views[0][done:]
+
+
+def _writer_main(conn, maps) -> None:
+    """The child: write each ``(map index, offset, length, path)`` job of a batch; reply
+    with one None or error text per job. Ends at None, at EOF or at Ctrl-C."""
+    views = [memoryview(m) for m in maps]
+    try:
+        while True:
+            try:
+                jobs = conn.recv()
+            except EOFError:
+                return
+            if jobs is None:
+                return
+            results = []
+            for index, offset, length, target in jobs:
+                try:
+                    write_atomic(target, views[index][offset:offset + length])
+                    results.append(None)
+                except Exception as exc:  # reported per file; the others go on
+                    results.append(f'{type(exc).__name__}: {exc}')
+            conn.send(results)
+    except KeyboardInterrupt:
+        return
+
+
+class Ticket:
+    """One submitted batch: ``done()`` without waiting, ``result()`` waits; one None or
+    error text per job, in order."""
+
+    def __init__(self, writer: 'RangeWriter', jobs: List[Tuple[int, int, int, str]]):
+        self._writer, self.jobs = writer, jobs
+        self._results: Optional[List[Optional[str]]] = None
+
+    def done(self) -> bool:
+        if self._results is None:
+            self._writer._collect(block=False)
+        return self._results is not None
+
+    def result(self) -> List[Optional[str]]:
+        while self._results is None:
+            self._writer._collect(block=True)
+        return self._results
+
+
+class RangeWriter:
+    """Writes byte ranges of memory-mapped files to files, in a forked child process.
+
+    The child inherits the maps (no bytes cross the pipe, only offsets and names) and writes
+    with ``write_atomic``. Batches finish in submission order. If the child dies, the batches
+    it still had are written here, and so is everything after.
+
+    Use ``RangeWriter.start(maps)``: None where a child cannot help (one CPU, no ``fork``).
+    """
+
+    def __init__(self, maps: Sequence):
+        self._maps = list(maps)
+        self._bases = [np.frombuffer(m, dtype=np.uint8).ctypes.data for m in self._maps]
+        context = multiprocessing.get_context('fork')
+        self._conn, child = context.Pipe()
+        self._process = context.Process(target=_writer_main, args=(child, self._maps),
+                                        name='image-writer', daemon=True)
+        self._process.start()
+        child.close()
+        self._pending: collections.deque = collections.deque()
+        self._broken = False
+
+    @classmethod
+    def start(cls, maps: Sequence) -> Optional['RangeWriter']:
+        if not maps or 'fork' not in multiprocessing.get_all_start_methods():
+            return None
+        try:
+            cpus = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cpus = os.cpu_count() or 1
+        if cpus < 2:
+            return None
+        try:
+            return cls(maps)
+        except OSError:
+            return None
+
+    def locate(self, view) -> Optional[Tuple[int, int]]:
+        """``(map index, offset)`` of a memoryview into one of the maps, else None."""
+        owner = getattr(view, 'obj', None)
+        for index, m in enumerate(self._maps):
+            if owner is m:
+                start = np.frombuffer(view, dtype=np.uint8).ctypes.data - self._bases[index]
+                return index, int(start)
+        return None
+
+    def submit(self, jobs: List[Tuple[int, int, int, str]]) -> Ticket:
+        ticket = Ticket(self, jobs)
+        if not self._broken:
+            try:
+                self._conn.send(jobs)
+                self._pending.append(ticket)
+                return ticket
+            except (OSError, ValueError):
+                self._give_up()
+        ticket._results = self._write_here(jobs)
+        return ticket
+
+    def _collect(self, block: bool) -> None:
+        """Take the next reply if there is one (waiting for it if ``block``)."""
+        if not self._pending:
+            return
+        try:
+            if not block and not self._conn.poll():
+                return
+            results = self._conn.recv()
+        except (EOFError, OSError):
+            self._give_up()
+            return
+        self._pending.popleft()._results = results
+
+    def _give_up(self) -> None:
+        """The child is gone: write what it had not finished here."""
+        self._broken = True
+        while self._pending:
+            ticket = self._pending.popleft()
+            ticket._results = self._write_here(ticket.jobs)
+
+    def _write_here(self, jobs) -> List[Optional[str]]:
+        results = []
+        for index, offset, length, target in jobs:
+            try:
+                write_atomic(target, memoryview(self._maps[index])[offset:offset + length])
+                results.append(None)
+            except Exception as exc:
+                results.append(f'{type(exc).__name__}: {exc}')
+        return results
+
+    def close(self) -> None:
+        """Finish the submitted batches and stop the child."""
+        while self._pending:
+            self._collect(block=True)
+        try:
+            self._conn.send(None)
+        except (OSError, ValueError):
+            pass
+        # Every file is written once the last reply is in; the child exits by itself (tearing
+        # down its copy of the address space takes a few ms, not waited for here; it is reaped
+        # by multiprocessing later).
+        self._process.join(0)
+        self._conn.close()
