@@ -1,11 +1,12 @@
 """Bag -> training frames speed against the floor of only iterating the bag with rosbags.
 
-    .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--long-factor 3]
+    .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--long-factor 6]
                                               [--width 640 --height 360] [--repeat 3]
                                               [--workers N]
 
-Writes two drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo): one with
-``CompressedImage`` JPEG, one with raw ``Image`` rgb8. For each, side by side in one run:
+Writes two drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo; speed, curvature and grade
+varying along the drive): one with ``CompressedImage`` JPEG, one with raw ``Image`` rgb8. For
+each, side by side in one run:
 
 - floor: ``rosbags.highlevel.AnyReader.messages()`` over every message (no decoding);
 - ours: ``records.BagSource.iter_frames`` (what ``build_sft --bag`` reads frames from, i.e.
@@ -17,11 +18,12 @@ Then the whole ``build_sft --bag`` (frames, refined text from geometry, JSON rec
 is timed the same way. Prints frames/s and the ratio ours/floor in wall time and in CPU time,
 for raw images with the default stored (level 0) PNG and with ``--png-level fast``; then the
 same for the cost of each extra frame: a drive ``--long-factor`` times longer, minus the
-short one (the floor's fixed cost of opening a bag, ~10 ms for rosbags' AnyReader, flatters
-short drives). The targets (< 2 for CompressedImage, < 4 for raw) are wall-clock ratios.
-Floor and ours alternate, best of ``--repeat`` each. PNG encoding runs in worker threads, so
-the CPU ratio (all threads of the process) is above the wall ratio where cores are free; on a
-loaded machine wall times are noisy and the CPU ratio is the steadier figure.
+short one (the floor's fixed cost of opening a bag flatters short drives, and the JPEG writer
+process only starts after 256 frames). The targets (< 2 for CompressedImage, < 4 for raw)
+are wall-clock ratios. Floor and ours alternate, best of ``--repeat`` each. PNG encoding runs
+in worker threads and JPEG writing in a child process, so the CPU ratio (this process only
+for the child's work, all threads for PNG) differs from the wall ratio; on a loaded machine
+wall times are noisy.
 """
 from __future__ import annotations
 
@@ -64,15 +66,24 @@ def write_drive(path: Path, seconds: float, width: int, height: int, compressed:
     images = camera_images(n_img, width, height)
     K = [[0.8 * width, 0, width / 2], [0, 0.8 * width, height / 2], [0, 0, 1]]
     t0 = 1_700_000_000_000_000_000
-    speed, kappa = 5.0, 0.02
+    # A drive whose speed, curvature and grade keep changing (so frames differ in motion, as
+    # on a real drive: a constant arc gives every frame the same motion, and the refiner's
+    # neighbour search then spends its time on exact ties).
+    steps = int(seconds * 50) + 1
+    t = np.arange(steps) / 50
+    speed = 5.0 + 1.5 * np.sin(2 * np.pi * t / 17)
+    kappa = 0.03 * np.sin(2 * np.pi * t / 23)
+    grade = 0.05 * np.sin(2 * np.pi * t / 31)
+    yaw = np.concatenate([[0.0], np.cumsum(kappa * speed / 50)[:-1]])
+    ds = speed / 50
+    xyz = np.stack([np.cumsum(ds * np.cos(yaw)), np.cumsum(ds * np.sin(yaw)),
+                    np.cumsum(ds * grade)], axis=1) - [ds[0], 0.0, 0.0]
     with BagWriter(path) as bag:
         next_img = 0
-        for i in range(int(seconds * 50) + 1):
+        for i in range(steps):
             ns = t0 + i * 20_000_000
-            s = speed * i / 50
-            yaw = kappa * s
-            q = (0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2))
-            p = (np.sin(yaw) / kappa, (1 - np.cos(yaw)) / kappa, 0.02 * s)
+            q = (0.0, 0.0, np.sin(yaw[i] / 2), np.cos(yaw[i] / 2))
+            p = tuple(xyz[i])
             bag.write('/odom', 'nav_msgs/msg/Odometry', ns, msgs.odometry(ns, p, q))
             if i % 5 == 0 and next_img < n_img:
                 rgb = next(images)
@@ -144,13 +155,45 @@ def records(path: Path, work: Path, png_level, workers) -> tuple:
     return wall, cpu
 
 
+def _preload() -> None:
+    """Import here what the measured code imports, so no child pays for imports."""
+    import rosbags.highlevel  # noqa: F401
+    import rosbags.rosbag2  # noqa: F401
+
+    from offroad_vla_training import build_sft, mcap_chunks, refine_llm  # noqa: F401
+
+
+def isolated(fn, *args):
+    """``fn(*args)`` in a child forked from this (clean) process: every measurement starts
+    from the same heap. In one long-lived process the floor of a raw bag varied 2x from run
+    to run (0.05-0.10 s for 20 s, CPU-bound: glibc's heap state decides whether each 700 kB
+    message read page-faults fresh memory)."""
+    context = multiprocessing.get_context('fork')
+    receive, send = context.Pipe(duplex=False)
+
+    def child():
+        try:
+            send.send((True, fn(*args)))
+        except BaseException as exc:  # reported in the parent
+            send.send((False, repr(exc)))
+
+    # Not a Pool: its workers are daemonic and may not start the JPEG writer process.
+    process = context.Process(target=child)
+    process.start()
+    ok, value = receive.recv()
+    process.join()
+    if not ok:
+        raise RuntimeError(f'{fn.__name__} failed: {value}')
+    return value
+
+
 def measure(bag: Path, work: Path, png_level, workers, repeat: int) -> dict:
     """Best-of-``repeat`` wall and CPU seconds of the floor, bag -> frames and the records."""
     base, runs, full = [], [], []
     for _ in range(repeat):
-        base.append(floor(bag))
-        runs.append(ours(bag, work, png_level, workers))
-        full.append(records(bag, work, png_level, workers))
+        base.append(isolated(floor, bag))
+        runs.append(isolated(ours, bag, work, png_level, workers))
+        full.append(isolated(records, bag, work, png_level, workers))
     return {'floor': (min(b[0] for b in base), min(b[1] for b in base)),
             'frames': (min(r[0] for r in runs), min(r[1] for r in runs)),
             'records': (min(r[0] for r in full), min(r[1] for r in full)),
@@ -165,21 +208,26 @@ def write_bag(path: Path, seconds: float, width: int, height: int, compressed: b
     # a raw bag 0.09 s right after writing it in the same process, 0.05 s otherwise).
     with multiprocessing.get_context('fork').Pool(1) as pool:
         pool.apply(write_drive, (path, seconds, width, height, compressed))
+    # Flush it to disk now: write-back of a just-written bag of several 100 MB otherwise runs
+    # during the first measurements and slows the floor (measured up to 2x on raw bags).
+    os.sync()
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--seconds', type=float, default=20.0)
-    parser.add_argument('--long-factor', type=float, default=3.0,
+    parser.add_argument('--long-factor', type=float, default=6.0,
                         help='also time a drive this many times longer: the difference gives '
                         'the cost per extra frame, without the fixed cost of opening a bag')
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=360)
     parser.add_argument('--repeat', type=int, default=3)
     parser.add_argument('--workers', type=int, default=None,
-                        help='PNG encoding threads (default: the converter\'s, min(4, CPUs))')
+                        help='PNG encoding threads (default: the converter\'s, min(4, CPUs)); '
+                        '0 also writes JPEG frames without the writer process')
     args = parser.parse_args()
     workers = default_workers() if args.workers is None else args.workers
+    _preload()
     work = Path(tempfile.mkdtemp(prefix='bench_bags_'))
     cases = (('CompressedImage', True, 0, 2.0), ('Image rgb8, stored PNG', False, 0, 4.0),
              ('Image rgb8, fast PNG', False, 'fast', 4.0))

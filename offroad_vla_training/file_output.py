@@ -190,11 +190,11 @@ class RangeWriter:
             cpus = len(os.sched_getaffinity(0))
         except (AttributeError, OSError):
             cpus = os.cpu_count() or 1
-        if cpus < 2:
-            return None
+        if cpus < 2 or multiprocessing.current_process().daemon:
+            return None  # a daemonic process (a Pool or DataLoader worker) may not fork
         try:
             return cls(maps)
-        except OSError:
+        except (OSError, AssertionError):
             return None
 
     def locate(self, view) -> Optional[Tuple[int, int]]:
