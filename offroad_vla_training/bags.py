@@ -1446,7 +1446,10 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
             the raw pixels); ``'fast'`` (zlib level 1, Huffman only) or a zlib level 1..9
             compress.
         workers: threads encoding PNGs while the bag is read (default: up to 4 by CPU
-            count; 0 encodes in the calling thread). A frame is yielded once its file exists.
+            count; 0 encodes in the calling thread). For JPEG bytes in stored MCAP chunks,
+            any value above 0 lets a child process write them once ``WRITER_AFTER`` frames
+            are done (``file_output.RangeWriter``; not on one CPU or in a daemonic process).
+            A frame is yielded once its file exists.
 
     Raises:
         ValueError: bad arguments or topics (named, with what the bag offers).

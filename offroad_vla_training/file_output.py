@@ -249,15 +249,19 @@ class RangeWriter:
         return results
 
     def close(self) -> None:
-        """Finish the submitted batches and stop the child."""
-        while self._pending:
-            self._collect(block=True)
+        """Stop the child. Batches not answered yet are dropped, not finished: the caller
+        stopped waiting for them (an exception, Ctrl-C, a consumer that stopped early)."""
         try:
             self._conn.send(None)
         except (OSError, ValueError):
             pass
-        # Every file is written once the last reply is in; the child exits by itself (tearing
-        # down its copy of the address space takes a few ms, not waited for here; it is reaped
-        # by multiprocessing later).
-        self._process.join(0)
+        if self._pending:
+            self._pending.clear()
+            self._process.terminate()  # mid-batch: unnamed files vanish with the process
+            self._process.join(5)
+        else:
+            # Every file is written once the last reply is in; the child exits by itself
+            # (tearing down its copy of the address space takes a few ms, not waited for
+            # here; multiprocessing reaps it later).
+            self._process.join(0)
         self._conn.close()

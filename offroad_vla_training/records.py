@@ -231,7 +231,8 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
                         '(default stored: lossless and fastest, the size of the pixels; fast '
                         'or 1..9 give smaller files for one zlib pass per frame)')
     parser.add_argument('--workers', type=int, metavar='N',
-                        help='--bag: PNG encoding threads (default: min(4, CPUs); 0: none)')
+                        help='--bag: PNG encoding threads (default: min(4, CPUs); 0: none, '
+                        'and JPEG frames written without the writer process)')
     parser.add_argument('--out', required=True, metavar='FILE.jsonl')
     parser.add_argument('--language', choices=LANGUAGES, default='refined',
                         help='raw scene_data captions or refined action-aligned text')

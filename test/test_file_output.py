@@ -130,3 +130,28 @@ def test_conversion_with_the_writer_process_writes_the_same_files(tmp_path, monk
         np.testing.assert_array_equal(a.waypoints, b.waypoints)
     folder = fast[0].image_path.parent
     assert sorted(os.listdir(folder)) == sorted(f.image_path.name for f in fast)
+
+
+def test_a_conversion_stopped_early_stops_its_writer_process(tmp_path, monkeypatch):
+    if os.cpu_count() < 2:
+        pytest.skip('one CPU: no writer process')
+    bag = tmp_path / 'drive'
+    write_arc_bag(bag, duration=40.0, width=32, height=24, image_kind='jpeg')
+    started = []
+    original = RangeWriter.start.__func__
+    monkeypatch.setattr(bags.RangeWriter, 'start',
+                        classmethod(lambda cls, maps: started.append(original(cls, maps))
+                                    or started[-1]))
+    monkeypatch.setattr(bags, 'WRITER_AFTER', 10)
+    monkeypatch.setattr(bags, 'DECIDE_BATCH', 8)
+    frames = bags.iter_bag_frames(bag, tmp_path / 'out', workers=1)
+    got = [next(frames) for _ in range(150)]
+    frames.close()  # the consumer stops: batches in flight are dropped, the child stopped
+    assert len(started) == 1 and started[0] is not None
+    process = started[0]._process
+    process.join(10)
+    assert not process.is_alive()
+    folder = got[0].image_path.parent
+    names = os.listdir(folder)
+    assert all(f.image_path.is_file() for f in got)
+    assert not [n for n in names if not n.endswith('.jpg')]  # no temporary files
