@@ -73,8 +73,9 @@ WRITER_AFTER = 256
 # Camera mount used when no transform base_link -> camera is in the bag (assumed, configurable;
 # the planner node's default camera_xyz).
 DEFAULT_CAMERA_XYZ = (0.0, 0.0, 1.5)
-# Fast lossless PNG: zlib level 1, Huffman-only after the 'up' filter is ~3x faster than plain
-# level 1 for a few % more bytes (measured on 640x360 camera-like frames: 5.7 against 17 ms).
+# Fast lossless PNG: the 'up' filter, then python-isal's deflate at level 1 (``fast_png``,
+# 1.4 ms for a 640x360 camera-like frame); without isal, OpenCV's zlib level 1 Huffman-only
+# after the same filter (6.5 ms; plain level 1 takes 18 ms for a few % fewer bytes).
 # Level 0 (stored, our own writer) takes 0.5 ms but keeps every pixel byte.
 FAST_PNG = 'fast'
 STORED_PNG = 0
@@ -1107,6 +1108,9 @@ def write_png(rgb: np.ndarray, path: Path, png_level=FAST_PNG) -> Path:
     if png_level == 0:
         _write_atomic(path, *stored_png(rgb))
         return path
+    if png_level == FAST_PNG and _isal_compress is not None:
+        _write_atomic(path, *fast_png(rgb))
+        return path
     return _write_bgr_png(np.ascontiguousarray(rgb[..., ::-1]), path, png_level)
 
 
@@ -1168,9 +1172,45 @@ def stored_png(rgb: np.ndarray) -> list:
         pieces.append(struct.pack('<BHH', start + size == len(flat), size, size ^ 0xFFFF))
         pieces.append(flat[start:start + size])
     pieces.append(struct.pack('>I', _adler32(flat)))
-    header = struct.pack('>IIBBBBB', w, h, 8, 2, 0, 0, 0)
-    return [_PNG_SIGNATURE, *_png_chunk(b'IHDR', [header]), *_png_chunk(b'IDAT', pieces),
+    return _png_file(w, h, pieces)
+
+
+def _png_file(width: int, height: int, idat: Sequence) -> list:
+    """The buffers of an 8-bit truecolour PNG file whose IDAT holds the zlib stream ``idat``
+    (a sequence of buffers)."""
+    header = struct.pack('>IIBBBBB', width, height, 8, 2, 0, 0, 0)
+    return [_PNG_SIGNATURE, *_png_chunk(b'IHDR', [header]), *_png_chunk(b'IDAT', idat),
             *_png_chunk(b'IEND', [])]
+
+
+try:
+    from isal.isal_zlib import compress as _isal_compress
+except ImportError:
+    _isal_compress = None
+
+
+def fast_png(rgb: np.ndarray) -> Optional[list]:
+    """An (H, W, 3) uint8 RGB image as the buffers of a compressed PNG file: each scanline
+    'up'-filtered (its difference to the line above, filter type 2), then deflated by
+    python-isal at its level 1. None without python-isal (then OpenCV encodes 'fast').
+
+    Written here because OpenCV's fastest setting (zlib level 1, Huffman only, up filter)
+    takes 6.5 ms for a 640x360 frame; this takes 1.4 ms for a file of the same size
+    (509 kB of 691 kB), and isal works without the GIL, so worker threads encode in parallel.
+    """
+    if _isal_compress is None:
+        return None
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3 or 0 in rgb.shape:
+        raise ValueError(f'fast_png needs an (H, W, 3) uint8 image, got {rgb.shape} '
+                         f'{rgb.dtype}')
+    h, w = rgb.shape[:2]
+    rows = np.ascontiguousarray(rgb).reshape(h, 3 * w)
+    lines = np.empty((h, 1 + 3 * w), np.uint8)
+    lines[:, 0] = 2
+    lines[0, 1:] = rows[0]
+    np.subtract(rows[1:], rows[:-1], out=lines[1:, 1:])  # uint8: modulo 256, as PNG wants
+    return _png_file(w, h, [_isal_compress(memoryview(lines).cast('B'), 1)])
 
 
 def _packed_view(msg) -> Optional[Tuple[np.ndarray, str]]:
@@ -1201,6 +1241,9 @@ def _encode_to(msg, path: Path, png_level) -> Path:
     """Convert, encode and write one raw Image message (runs in the worker threads)."""
     if png_level == 0:
         _write_atomic(path, *stored_png(_rgb_pixels(msg)))
+        return path
+    if png_level == FAST_PNG and _isal_compress is not None:
+        _write_atomic(path, *fast_png(_rgb_pixels(msg)))
         return path
     return _write_bgr_png(image_to_bgr(msg), path, png_level)
 
@@ -1442,9 +1485,9 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
         progress: show a tqdm bar over messages.
         info: filled with what was read (topics, counts, error) for reports.
         png_level: PNG settings for raw images: 0 (default, ``DEFAULT_PNG``) stores the
-            pixels uncompressed (about 10x faster to write than ``'fast'``, files the size of
-            the raw pixels); ``'fast'`` (zlib level 1, Huffman only) or a zlib level 1..9
-            compress.
+            pixels uncompressed (about 3x faster to write than ``'fast'``, files the size of
+            the raw pixels); ``'fast'`` (``fast_png``: isal deflate level 1) or a zlib level
+            1..9 compress.
         workers: threads encoding PNGs while the bag is read (default: up to 4 by CPU
             count; 0 encodes in the calling thread). For JPEG bytes in stored MCAP chunks,
             any value above 0 lets a child process write them once ``WRITER_AFTER`` frames

@@ -279,7 +279,8 @@ def test_bag_source_passes_png_settings(tmp_path):
         # Stored: signature, IHDR, IDAT (zlib header, one 5-byte block header, 48 scanlines
         # of 1 + 64 * 3 bytes, Adler-32), IEND.
         stored_size = 8 + 25 + (12 + 2 + 5 + 48 * (1 + 64 * 3) + 4) + 12
-        assert x.image_path.stat().st_size == stored_size != y.image_path.stat().st_size
+        assert x.image_path.stat().st_size == stored_size
+        assert y.image_path.read_bytes() != x.image_path.read_bytes()  # filtered, deflated
         assert z.image_path.read_bytes() == x.image_path.read_bytes()
 
 
@@ -380,3 +381,30 @@ def test_bulk_pose_reading_agrees_with_one_message_at_a_time(msgtype):
     assert bulk.latest == single.latest
     np.testing.assert_array_equal(bulk.stamps, single.stamps)
     np.testing.assert_array_equal(bulk._pq[:bulk.n], single._pq[:single.n])
+
+
+@pytest.mark.parametrize('with_isal', [True, False])
+def test_fast_png_is_a_valid_png_with_the_exact_pixels(tmp_path, monkeypatch, with_isal):
+    """``fast_png`` ('up' filter + isal deflate) and, without isal, OpenCV's 'fast' setting:
+    every shape (one row, one column, odd sizes), strided views, decoded by PIL and OpenCV to
+    the exact pixels, and smaller than stored for camera-like content."""
+    if with_isal and bags._isal_compress is None:
+        pytest.skip('python-isal is not installed')
+    if not with_isal:
+        monkeypatch.setattr(bags, '_isal_compress', None)
+        assert bags.fast_png(np.zeros((2, 2, 3), np.uint8)) is None
+    rng = np.random.default_rng(5)
+    smooth = cv2.resize(rng.integers(0, 255, (12, 20, 3), dtype=np.uint8), (160, 96),
+                        interpolation=cv2.INTER_CUBIC)
+    wide = rng.integers(0, 256, (7, 90, 4), dtype=np.uint8)[..., :3]  # a strided view
+    images = [smooth, wide, rng.integers(0, 256, (1, 17, 3), dtype=np.uint8),
+              rng.integers(0, 256, (13, 1, 3), dtype=np.uint8), smooth[::-1, ::2]]
+    for index, rgb in enumerate(images):
+        path = bags.write_png(rgb, tmp_path / f'{index}.png', 'fast')
+        np.testing.assert_array_equal(_pixels(path)[..., ::-1], rgb)
+        np.testing.assert_array_equal(np.asarray(Image.open(path).convert('RGB')), rgb)
+    stored = bags.write_png(smooth, tmp_path / 'stored.png', 0)
+    assert (tmp_path / '0.png').stat().st_size < 0.8 * stored.stat().st_size
+    if with_isal:
+        with pytest.raises(ValueError, match='uint8'):
+            bags.fast_png(np.zeros((4, 4, 3), np.uint16))
