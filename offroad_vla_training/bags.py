@@ -884,7 +884,7 @@ def poses_from_cdr(datas: Sequence, msgtype: str) -> Tuple[np.ndarray, np.ndarra
     ok = np.zeros(n, dtype=bool)
     if not n:
         return stamps, rows, ok
-    first = bytes(datas[0][:4096])
+    first = bytes(datas[0])
     size = len(datas[0])
     try:
         little = bool(first[1] & 1)

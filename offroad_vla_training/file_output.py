@@ -22,8 +22,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 # Linux can create a file with no name (O_TMPFILE) and give it its name once complete
-# (linkat through /proc/self/fd): as atomic as a temp file and a rename, but ~35 % cheaper per
-# image on ext4 (no second directory entry to create and rename). Switched off for good at
+# (linkat through /proc/self/fd): as atomic as a temp file and a rename, and cheaper (no
+# second directory entry to create and rename; on ext4 here 37 against 55 us for a 110 kB
+# file written alone, 4-7 us a frame inside the JPEG conversion). Switched off for good at
 # the first folder or system that refuses it.
 _ANONYMOUS_FILES = [sys.platform.startswith('linux') and hasattr(os, 'O_TMPFILE')]
 _PROC_FDS: Dict[int, int] = {}  # pid -> descriptor of its /proc/self/fd
