@@ -168,7 +168,8 @@ class RangeWriter:
     with ``write_atomic``. Batches finish in submission order. If the child dies, the batches
     it still had are written here, and so is everything after.
 
-    Use ``RangeWriter.start(maps)``: None where a child cannot help (one CPU, no ``fork``).
+    Use ``RangeWriter.start(maps)``: None where a child cannot help or is not safe to fork
+    (one CPU, not Linux, a daemonic process).
     """
 
     def __init__(self, maps: Sequence):
@@ -185,8 +186,8 @@ class RangeWriter:
 
     @classmethod
     def start(cls, maps: Sequence) -> Optional['RangeWriter']:
-        if not maps or 'fork' not in multiprocessing.get_all_start_methods():
-            return None
+        if not maps or not sys.platform.startswith('linux'):
+            return None  # fork is missing (Windows) or unsafe (macOS) elsewhere
         try:
             cpus = len(os.sched_getaffinity(0))
         except (AttributeError, OSError):
