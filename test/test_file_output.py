@@ -17,6 +17,9 @@ from bag_drives import write_arc_bag  # noqa: E402
 from offroad_vla_training import bags, file_output  # noqa: E402
 from offroad_vla_training.file_output import RangeWriter  # noqa: E402
 
+# What RangeWriter.start looks at: the CPUs this process may run on.
+ONE_CPU = len(os.sched_getaffinity(0)) < 2 if hasattr(os, 'sched_getaffinity') else True
+
 
 @pytest.mark.parametrize('anonymous', [True, False])
 def test_atomic_writes_with_and_without_unnamed_files(tmp_path, monkeypatch, anonymous):
@@ -118,7 +121,7 @@ def test_conversion_with_the_writer_process_writes_the_same_files(tmp_path, monk
     for frame in bags.iter_bag_frames(bag, tmp_path / 'process', workers=2):
         assert frame.image_path.is_file()  # a frame comes once its file is complete
         fast.append(frame)
-    if os.cpu_count() < 2:
+    if ONE_CPU:
         pytest.skip('one CPU: no writer process')
     assert len(started) == 1 and started[0] is not None
     inline = list(bags.iter_bag_frames(bag, tmp_path / 'inline', workers=0))
@@ -133,7 +136,7 @@ def test_conversion_with_the_writer_process_writes_the_same_files(tmp_path, monk
 
 
 def test_a_conversion_stopped_early_stops_its_writer_process(tmp_path, monkeypatch):
-    if os.cpu_count() < 2:
+    if ONE_CPU:
         pytest.skip('one CPU: no writer process')
     bag = tmp_path / 'drive'
     write_arc_bag(bag, duration=40.0, width=32, height=24, image_kind='jpeg')
