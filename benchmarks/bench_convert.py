@@ -10,7 +10,8 @@ in one run on the same files with a warm page cache:
 and prints frames/s and the ratio of each builder's per-frame cost to ``read`` (target < 2).
 Peak memory (VmHWM of a child process, minus the same child that only imports) is measured
 for two world sizes to show it does not grow with the frame count. Finally the negative
-mining cost for a 40,000-frame split is measured on synthetic trajectories.
+mining cost for a 40,000-frame split, and for one long sequence (a bag) by the all-pairs and
+the bound-pruned search, is measured on synthetic trajectories.
 
 Usage: python benchmarks/bench_convert.py [--frames 200] [--scenes 2] [--width 640 --height 360]
 """
@@ -29,7 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offroad_vla_training import build_orpo, build_sft  # noqa: E402
+from offroad_vla_training import build_orpo, build_sft, preference  # noqa: E402
 from offroad_vla_training.preference import hard_negatives  # noqa: E402
 from offroad_vla_training.refine import MotionPool  # noqa: E402
 from offroad_vla_training.synthetic import generate_world  # noqa: E402
@@ -138,17 +139,32 @@ def main() -> int:
                 row.append(peak_rss_mb(argv) - base)
             print(f'{name:22s}' + ''.join(f'{v:14.1f}' for v in row))
 
-    # Negative mining at the scale of ORAD-3D training (39,489 frames, 100 sequences).
+    # Negative mining at the scale of ORAD-3D training (39,489 frames, 100 sequences), and
+    # for a bag, which is one long sequence: the all-pairs search against the bound-pruned
+    # one (what hard_negatives uses from PRUNE_MIN candidates), side by side, same answer.
     rng = np.random.default_rng(0)
     seq = rng.normal(size=(400, 8, 3))
     t_400 = timed(lambda: hard_negatives(seq, 1.0), repeat=3)
-    long_seq = rng.normal(size=(4000, 8, 3))
-    t_4000 = timed(lambda: hard_negatives(long_seq, 1.0), repeat=1)
-    print(f'\nnegative mining: 400-frame sequence {1e3 * t_400:.1f} ms, 4000-frame sequence '
-          f'{t_4000:.2f} s (O(n^2) per sequence)')
-    print(f'  40,000-frame split as 100 x 400 frames: ~{100 * t_400:.1f} s; '
-          f'as one 40,000-frame sequence: ~{t_4000 * 100 / 60:.0f} min (never the case in '
-          f'ORAD-3D)')
+    print(f'\nnegative mining: 400-frame sequence {1e3 * t_400:.1f} ms; a 40,000-frame split as '
+          f'100 x 400 frames: ~{100 * t_400:.1f} s')
+    print('one long sequence (a bag; drive-like paths: speed, curvature, grade vary):')
+    print(f'{"frames":>8s} {"all pairs s":>12s} {"pruned s":>9s} {"ratio":>6s}')
+    for frames in (4000, 16000):
+        t = np.arange(1, 9)[None, :] * 0.5
+        s = rng.uniform(2, 8, (frames, 1)) * t
+        drive = np.stack([0.5 * rng.normal(0, 0.05, (frames, 1)) * s ** 2, s,
+                          rng.normal(0, 0.05, (frames, 1)) * s], axis=2)
+        cand = np.arange(frames)
+        t_all = timed(lambda: preference._hard_negatives_complete(
+            drive, drive, cand, 1.0, preference._CHUNK_BYTES), repeat=1)
+        t_pruned = timed(lambda: preference._hard_negatives_pruned(drive, cand, 1.0),
+                         repeat=1)
+        same = all(np.array_equal(a, b) for a, b in zip(
+            preference._hard_negatives_complete(drive, drive, cand, 1.0,
+                                                preference._CHUNK_BYTES),
+            preference._hard_negatives_pruned(drive, cand, 1.0))) if frames <= 4000 else None
+        print(f'{frames:8d} {t_all:12.2f} {t_pruned:9.2f} {t_all / t_pruned:6.1f}'
+              + ('' if same is None else f'  (same answer: {same})'))
 
     # Stage 2 at the same scale: percentiles among 40,000 pooled drives in 100 sequences,
     # through the k-d tree (what the refiner uses above MotionPool.brute_force_max) and by

@@ -11,8 +11,10 @@ over the points valid in both trajectories. Ties go to the earliest candidate.
 Cost: per sequence, all pairs: O(n^2 * N) for n frames of N waypoints, evaluated in numpy
 chunks sized to ~2 MB of temporaries. ORAD-3D's training split (39,489 frames in 100
 sequences, ~400 frames each, the longest a few thousand) is ~1.6e7 pairs, well under a minute
-on one core (see ``benchmarks/bench_convert.py``); only a single sequence as long as the whole
-split (1.6e9 pairs) would take tens of minutes. Memory: the waypoints of one sequence.
+on one core (see ``benchmarks/bench_convert.py``). A bag is one sequence, though: an hour at
+10 Hz is 36,000 frames, 1.3e9 pairs (~110 s here). From ``PRUNE_MIN`` complete candidates on,
+most pairs are ruled out by bounds instead (``_hard_negatives_pruned``, the same answer;
+~9x faster at 36,000 frames). Memory: the waypoints of one sequence.
 """
 from __future__ import annotations
 
@@ -22,6 +24,11 @@ import numpy as np
 
 DEFAULT_LAMBDA_GEO = 1.0  # the paper gives no value; assumed, keep it configurable
 _CHUNK_BYTES = 2 * 2 ** 20  # temporaries that stay in cache run fastest
+# From this many candidates (all points valid, lambda_geo > 0) bounds prune the pairs: below
+# it the all-pairs float32 screen is as fast (measured: 1.2x at 800, 2.2x at 2,000).
+PRUNE_MIN = 2048
+_PIVOTS = 8
+SURVIVORS_MAX = 0.25  # of the pairs past the coarse bound, or the all-pairs search takes over
 
 
 def score(tau, tau_plus, lambda_geo: float = DEFAULT_LAMBDA_GEO) -> float:
@@ -75,6 +82,8 @@ def hard_negatives(waypoints, lambda_geo: float = DEFAULT_LAMBDA_GEO,
         return best, best_score
     cw = np.where(valid[cand, :, None], w[cand], 0.0)  # zeros where invalid, masked below
     cv = valid[cand].astype(np.float64)
+    if valid.all() and lambda_geo > 0 and cand.size >= max(PRUNE_MIN, 2):  # long bags
+        return _hard_negatives_pruned(w, cand, lambda_geo, chunk_bytes)
     if valid.all():  # the usual case: screened in float32, decided in float64
         return _hard_negatives_complete(w, cw, cand, lambda_geo, chunk_bytes)
     rows = max(1, int(chunk_bytes // (8 * 6 * max(cand.size, 1) * points)))
@@ -152,6 +161,119 @@ def _hard_negatives_complete(w: np.ndarray, cw: np.ndarray, cand: np.ndarray,
         first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
         best[start + r[first]] = cand[c[first]]
         best_score[start + r[first]] = exact[first]
+    return best, best_score
+
+
+def _exact_scores(w: np.ndarray, q: np.ndarray, c: np.ndarray, lambda_geo: float
+                  ) -> np.ndarray:
+    """S of the pairs (w[q[k]], w[c[k]]) of complete trajectories, in float64, with the very
+    operations of :func:`_hard_negatives_complete` (so the same bits)."""
+    return ((np.abs(w[q, :, 2] - w[c, :, 2]).sum(axis=1)
+             - lambda_geo * _planar(w[q, :, 0] - w[c, :, 0], w[q, :, 1] - w[c, :, 1]).sum(axis=1))
+            / w.shape[1])
+
+
+def _hard_negatives_pruned(w: np.ndarray, cand: np.ndarray, lambda_geo: float,
+                           chunk_bytes: int = _CHUNK_BYTES, pivots: int = _PIVOTS,
+                           block: int = 64, seeds: int = 16) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`hard_negatives` for many complete candidates and ``lambda_geo > 0``, with the
+    same answer, without scoring most pairs.
+
+    S = A - lambda * B with A = mean_i |dz_i| and B = mean_i ||dxy_i||; both are metrics, so
+    for pivot trajectories r: B(q, c) >= |B(q, r) - B(c, r)| and A(q, c) <= A(q, r) + A(c, r)
+    (r = 0 included), which bounds S(q, c) from above using distances to 8 pivots only
+    (farthest-first among the candidates). Each query first scores the candidates next to it
+    in the order of their distance to the first pivot, which gives a score its best must
+    reach; blocks of candidates whose bound stays below it even at their best are skipped
+    whole, the others are bounded pair by pair, and only pairs whose bound reaches it are
+    scored exactly (float64, ``_exact_scores``). The best of those wins, the first candidate
+    on ties; pairs ruled out cannot beat it (the bounds hold with a margin far above
+    rounding), so the answer is the all-pairs one.
+
+    The bounds rule out all but a fraction of a per cent of the pairs of real and drive-like
+    paths (their XY spread is large against their Z). Where they do not (paths like noise,
+    Z as large as XY), more than a quarter of the pairs of the first blocks survive the coarse
+    pass; the search then hands over to the all-pairs one instead of getting slower than it.
+    """
+    n = len(w)
+    m = cand.size
+    best = np.full(n, -1, dtype=np.int64)
+    best_score = np.full(n, -np.inf)
+
+    def b_to(r):  # B of every frame to trajectory r
+        return _planar(w[:, :, 0] - r[:, 0], w[:, :, 1] - r[:, 1]).mean(axis=1)
+
+    chosen = [int(cand[0])]
+    nearest = b_to(w[chosen[0]])
+    for _ in range(min(pivots, m) - 1):
+        chosen.append(int(cand[np.argmax(nearest[cand])]))
+        nearest = np.minimum(nearest, b_to(w[chosen[-1]]))
+    bp = np.stack([b_to(w[r]) for r in chosen], axis=1)  # (n, P)
+    ap = np.stack([np.abs(w[:, :, 2]).mean(axis=1)]
+                  + [np.abs(w[:, :, 2] - w[r, :, 2]).mean(axis=1) for r in chosen], axis=1)
+    scale = float(np.abs(w).max())
+    tol = 1e-9 * (1.0 + scale) * (1.0 + lambda_geo)
+    # Candidates in the order of their distance to the first pivot, in blocks with their
+    # key range and largest A to 0.
+    by_key = cand[np.argsort(bp[cand, 0], kind='stable')]
+    key = bp[by_key, 0]
+    blocks = -(-m // block)
+    pad = blocks * block - m
+    keys = np.concatenate([key, np.full(pad, key[-1])]).reshape(blocks, block)
+    lo_key, hi_key = keys.min(axis=1), keys.max(axis=1)
+    top_a = np.concatenate([ap[by_key, 0], np.full(pad, -np.inf)]).reshape(blocks, block)
+    top_a = top_a.max(axis=1)
+    # The candidates' pivot distances in key order, one row per pivot: the gathers below
+    # then read memory in order (3x faster than gathering rows of ``bp`` at 36,000 frames).
+    key_b = np.ascontiguousarray(bp[by_key].T)
+    key_a = np.ascontiguousarray(ap[by_key].T)
+    queries = np.argsort(bp[:, 0], kind='stable')
+    seen = kept = 0
+    rows = int(max(16, min(256, 2 ** 25 // (8 * m))))  # (rows x m) arrays of ~32 MB at most
+    for start in range(0, n, rows):
+        q = queries[start:start + rows]
+        r_count = len(q)
+        # A first bar to reach: the best exact score among the key neighbours.
+        at = np.searchsorted(key, bp[q[[0, -1]], 0])
+        near = by_key[max(0, at[0] - seeds // 2):min(m, at[1] + seeds // 2 + 1)]
+        qq, cc = np.repeat(q, len(near)), np.tile(near, r_count)
+        bar = np.where(qq == cc, -np.inf, _exact_scores(w, qq, cc, lambda_geo))
+        bar = bar.reshape(r_count, len(near)).max(axis=1)
+        # Blocks that some query may still need: lambda * (key gap) - (their best A) within
+        # the query's own A to 0 minus its bar.
+        slack = ap[q, 0] - bar + tol
+        kq = bp[q, 0][:, None]
+        gap = np.maximum(0.0, np.maximum(lo_key[None, :] - kq, kq - hi_key[None, :]))
+        need = np.flatnonzero((lambda_geo * gap - top_a[None, :] <= slack[:, None]).any(axis=0))
+        j = (need[:, None] * block + np.arange(block)[None, :]).reshape(-1)
+        j = j[j < m]
+        c = by_key[j]
+        # A coarse pass over the block's pairs with two pivots, then all pivots on what
+        # is left (most pairs fall at the first).
+        lower_b = np.abs(bp[q, None, 0] - key_b[0, j][None, :])
+        np.maximum(lower_b, np.abs(bp[q, None, 1] - key_b[1, j][None, :]), out=lower_b)
+        upper_a = ap[q, None, 0] + key_a[0, j][None, :]
+        np.minimum(upper_a, ap[q, None, 1] + key_a[1, j][None, :], out=upper_a)
+        r, col = np.nonzero(upper_a - lambda_geo * lower_b >= (bar - tol)[:, None])
+        seen += lower_b.size
+        kept += r.size
+        if kept > SURVIVORS_MAX * seen:  # the bounds do not bite on these paths
+            return _hard_negatives_complete(w, w[cand], cand, lambda_geo, chunk_bytes)
+        jj = j[col]
+        lower_b = np.max(np.abs(bp[q[r]] - key_b[:, jj].T), axis=1)
+        upper_a = np.min(ap[q[r]] + key_a[:, jj].T, axis=1)
+        fine = upper_a - lambda_geo * lower_b >= bar[r] - tol
+        r, col = r[fine], col[fine]
+        pair_q, pair_c = q[r], c[col]
+        keep = pair_q != pair_c  # never the frame itself
+        r, pair_q, pair_c = r[keep], pair_q[keep], pair_c[keep]
+        if not r.size:
+            continue
+        exact = _exact_scores(w, pair_q, pair_c, lambda_geo)
+        order = np.lexsort((pair_c, -exact, r))  # per query: best score, then first candidate
+        first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
+        best[pair_q[first]] = pair_c[first]
+        best_score[pair_q[first]] = exact[first]
     return best, best_score
 
 

@@ -135,3 +135,72 @@ def test_complete_trajectories_take_the_float32_screen_with_the_same_answer():
         general = hard_negatives(padded, 0.7)
         np.testing.assert_array_equal(fast[0], general[0][:-1])
         np.testing.assert_array_equal(fast[1], general[1][:-1])
+
+
+def _real_orad_paths():
+    """The ground-truth paths of the real ORAD-3D test frames (first 8 points)."""
+    path = (Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'orad3d_real'
+            / 'test_frames_claude_haiku_outputs.jsonl')
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return np.array([r['gt_points'][:8] for r in rows if len(r['gt_points']) >= 8])
+
+
+@pytest.mark.parametrize('lam', [0.05, 1.0, 4.0])
+def test_pruned_search_gives_the_all_pairs_answer(monkeypatch, lam):
+    """Long sequences (a bag is one) go through the bound-pruned search: the same indices and
+    the same score bits as the all-pairs float32-screened search, on real ORAD-3D paths, on
+    drives with exact ties and duplicates, and with frames that may not be negatives."""
+    from offroad_vla_training import preference
+
+    rng = np.random.default_rng(11)
+    real = _real_orad_paths()
+    assert len(real) > 700
+    t = np.arange(1, 9)[None, :] * 0.5
+    speed, curve, grade = (rng.uniform(1, 9, (600, 1)), rng.normal(0, 0.05, (600, 1)),
+                           rng.normal(0, 0.08, (600, 1)))
+    s = speed * t
+    drives = np.stack([0.5 * curve * s ** 2, s, grade * s], axis=2)
+    tied = np.round(drives, 0)  # many exact ties between candidates
+    tied[100:130] = tied[5]  # duplicated drives
+    monkeypatch.setattr(preference, 'PRUNE_MIN', 10)
+    pruned_calls, handed_over = [], []
+    original = preference._hard_negatives_pruned
+    monkeypatch.setattr(preference, '_hard_negatives_pruned',
+                        lambda *a, **k: pruned_calls.append(1) or original(*a, **k))
+    complete = preference._hard_negatives_complete
+    monkeypatch.setattr(preference, '_hard_negatives_complete',
+                        lambda *a, **k: handed_over.append(1) or complete(*a, **k))
+    for trajs in (real, drives, tied, np.concatenate([real, drives])):
+        eligible = rng.random(len(trajs)) > 0.2
+        for mask in (None, eligible):
+            got = hard_negatives(trajs, lam, eligible=mask)
+            assert not handed_over  # the bounds did the work
+            cand = np.flatnonzero(np.ones(len(trajs), bool) if mask is None else mask)
+            want = complete(trajs, trajs[cand], cand, lam, preference._CHUNK_BYTES)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])
+            assert (got[0] != np.arange(len(trajs))).all()
+            if mask is not None:
+                assert mask[got[0]].all()
+    assert len(pruned_calls) == 8
+    # lambda_geo 0 (z only) has no XY bound to prune with: the all-pairs search answers.
+    hard_negatives(drives, 0.0)
+    assert len(pruned_calls) == 8 and handed_over == [1]
+
+
+def test_pruned_search_hands_over_where_the_bounds_do_not_bite(monkeypatch):
+    """Paths like noise (Z as large as XY): the coarse bound keeps most pairs, so the search
+    goes back to all pairs (same answer) rather than getting slower than it."""
+    from offroad_vla_training import preference
+
+    monkeypatch.setattr(preference, 'PRUNE_MIN', 10)
+    complete = []
+    original = preference._hard_negatives_complete
+    monkeypatch.setattr(preference, '_hard_negatives_complete',
+                        lambda *a, **k: complete.append(1) or original(*a, **k))
+    noise = np.random.default_rng(4).normal(size=(700, 8, 3))
+    got = hard_negatives(noise, 1.0)
+    assert complete == [1]  # handed over
+    want = original(noise, noise, np.arange(700), 1.0, preference._CHUNK_BYTES)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
