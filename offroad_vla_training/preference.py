@@ -14,7 +14,8 @@ sequences, ~400 frames each, the longest a few thousand) is ~1.6e7 pairs, well u
 on one core (see ``benchmarks/bench_convert.py``). A bag is one sequence, though: an hour at
 10 Hz is 36,000 frames, 1.3e9 pairs (~110 s here). From ``PRUNE_MIN`` complete candidates on,
 most pairs are ruled out by bounds instead (``_hard_negatives_pruned``, the same answer;
-~9x faster at 36,000 frames). Memory: the waypoints of one sequence.
+measured on drive-like paths: 4x faster at 4,000 and 16,000 frames, 36,000 frames in 11 s).
+Memory: the waypoints of one sequence, and up to ~130 MB of temporaries for a long one.
 """
 from __future__ import annotations
 
