@@ -15,7 +15,7 @@ on one core (see ``benchmarks/bench_convert.py``). A bag is one sequence, though
 10 Hz is 36,000 frames, 1.3e9 pairs (~110 s here). From ``PRUNE_MIN`` complete candidates on,
 most pairs are ruled out by bounds instead (``_hard_negatives_pruned``, the same answer;
 measured on drive-like paths: 4x faster at 4,000 and 16,000 frames, 36,000 frames in 11 s).
-Memory: the waypoints of one sequence, and up to ~130 MB of temporaries for a long one.
+Memory: the waypoints of one sequence, and ~150 MB of temporaries for a 36,000-frame one.
 """
 from __future__ import annotations
 
