@@ -1667,29 +1667,29 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
                 if payload is None and msg is None:
                     msg = source.decode(item.raw)
                 job = image_job(msg, image_type, stem, png_level, payload, existing)
-                if callable(job) and pool is None and (
-                        writer is None or writer.locate(job.payload) is None):
+                # Where the writer process can take the bytes: (map index, offset).
+                at = writer.locate(job.payload) if callable(job) and writer else None
+                if callable(job) and pool is None and at is None:
                     job = job()
             except Exception as exc:  # one bad image never stops the conversion
                 report.skip(key, f'bad image: {type(exc).__name__}: {exc}', 'bad image')
                 continue
+            image_path = (job if isinstance(job, Path) else
+                          job.path if isinstance(job, CopyJob) else Path(stem))
             frame = Frame(dataset='bag', split=split, sequence=sequence,
-                          timestamp=item.timestamp,
-                          image_path=job if isinstance(job, Path) else Path(stem),
+                          timestamp=item.timestamp, image_path=image_path,
                           waypoints=rel[i], dt=dt, calib=calibration(item.stamp_ns),
                           target='poses',
                           extra={'stamp_ns': item.stamp_ns, 'bag': str(path),
                                  'image_topic': image_topic, 'pose_topic': pose_topic})
-            if isinstance(job, CopyJob):
-                frame.image_path = job.path
-            kept.append((key, frame, job if callable(job) else None))
+            kept.append((key, frame, job if callable(job) else None, at))
         jobs = [entry for entry in kept if entry[2] is not None]
         writers['written'] += len(kept)
         tasks = {}
         if writer is not None and jobs:
-            ticket = writer.submit([writer.locate(job.payload) + (len(job.payload), job.target)
-                                    for _, _, job in jobs])
-            tasks = {key: (ticket, index) for index, (key, _, _) in enumerate(jobs)}
+            ticket = writer.submit([at + (len(job.payload), job.target)
+                                    for _, _, job, at in jobs])
+            tasks = {key: (ticket, index) for index, (key, _, _, _) in enumerate(jobs)}
         elif jobs:
             # Encodes go to the threads in ``workers`` runs of consecutive frames: one task per
             # run, not per frame.
@@ -1697,10 +1697,10 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
             size = -(-len(jobs) // runs)
             for start in range(0, len(jobs), size):
                 run = jobs[start:start + size]
-                future = pool.submit(_run_image_jobs, [job for _, _, job in run])
-                for index, (key, _, _) in enumerate(run):
+                future = pool.submit(_run_image_jobs, [job for _, _, job, _ in run])
+                for index, (key, _, _, _) in enumerate(run):
                     tasks[key] = (future, index)
-        for key, frame, _ in kept:
+        for key, frame, _, _ in kept:
             task, index = tasks.get(key, (None, 0))
             inflight.append((key, frame, task, index))
 

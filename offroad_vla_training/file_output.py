@@ -75,7 +75,7 @@ def write_atomic(path: Path, *buffers) -> None:
 
 
 def _write_anonymous(target: str, views: List[memoryview]) -> bool:
-    """``_write_atomic`` with O_TMPFILE; False (nothing written) where that is unsupported."""
+    """``write_atomic`` with O_TMPFILE; False (nothing written) where that is unsupported."""
     folder = os.path.dirname(target) or '.'
     try:
         fd = os.open(folder, os.O_TMPFILE | os.O_WRONLY, 0o666)

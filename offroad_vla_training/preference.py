@@ -81,12 +81,12 @@ def hard_negatives(waypoints, lambda_geo: float = DEFAULT_LAMBDA_GEO,
     cand = np.flatnonzero(ok)
     if n == 0 or cand.size == 0:
         return best, best_score
-    cw = np.where(valid[cand, :, None], w[cand], 0.0)  # zeros where invalid, masked below
-    cv = valid[cand].astype(np.float64)
     if valid.all() and lambda_geo > 0 and cand.size >= max(PRUNE_MIN, 2):  # long bags
         return _hard_negatives_pruned(w, cand, lambda_geo, chunk_bytes)
+    cw = np.where(valid[cand, :, None], w[cand], 0.0)  # zeros where invalid, masked below
     if valid.all():  # the usual case: screened in float32, decided in float64
         return _hard_negatives_complete(w, cw, cand, lambda_geo, chunk_bytes)
+    cv = valid[cand].astype(np.float64)
     rows = max(1, int(chunk_bytes // (8 * 6 * max(cand.size, 1) * points)))
     czx, czy, czz = (np.ascontiguousarray(cw[None, :, :, a]) for a in range(3))
     for start in range(0, n, rows):
@@ -154,23 +154,27 @@ def _hard_negatives_complete(w: np.ndarray, cw: np.ndarray, cand: np.ndarray,
         r, c = np.nonzero((s >= (top - 2 * tol)[:, None]) & np.isfinite(s))
         if not r.size:
             continue
-        exact = ((np.abs(w[start + r, :, 2] - cw[c, :, 2]).sum(axis=1)
-                  - lambda_geo * _planar(w[start + r, :, 0] - cw[c, :, 0],
-                                         w[start + r, :, 1] - cw[c, :, 1]).sum(axis=1))
-                 / points)
-        order = np.lexsort((c, -exact, r))  # per row: best exact score, then first candidate
-        first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
+        exact = _exact_scores(w, cw, start + r, c, lambda_geo)
+        first = _best_of_each_row(r, c, exact)
         best[start + r[first]] = cand[c[first]]
         best_score[start + r[first]] = exact[first]
     return best, best_score
 
 
-def _exact_scores(w: np.ndarray, q: np.ndarray, c: np.ndarray, lambda_geo: float
-                  ) -> np.ndarray:
-    """S of the pairs (w[q[k]], w[c[k]]) of complete trajectories, in float64, with the very
-    operations of :func:`_hard_negatives_complete` (so the same bits)."""
-    return ((np.abs(w[q, :, 2] - w[c, :, 2]).sum(axis=1)
-             - lambda_geo * _planar(w[q, :, 0] - w[c, :, 0], w[q, :, 1] - w[c, :, 1]).sum(axis=1))
+def _best_of_each_row(rows: np.ndarray, cols: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """Indices into the pairs (rows, cols, scores): per row, its best score, the first
+    column (candidate order) on ties."""
+    order = np.lexsort((cols, -scores, rows))
+    return order[np.r_[True, rows[order][1:] != rows[order][:-1]]]
+
+
+def _exact_scores(w: np.ndarray, c: np.ndarray, qi: np.ndarray, ci: np.ndarray,
+                  lambda_geo: float) -> np.ndarray:
+    """S in float64 of the pairs (w[qi[k]], c[ci[k]]) of complete trajectories: the one
+    formula both complete-path searches decide with (so they agree to the bit)."""
+    return ((np.abs(w[qi, :, 2] - c[ci, :, 2]).sum(axis=1)
+             - lambda_geo * _planar(w[qi, :, 0] - c[ci, :, 0],
+                                    w[qi, :, 1] - c[ci, :, 1]).sum(axis=1))
             / w.shape[1])
 
 
@@ -238,7 +242,7 @@ def _hard_negatives_pruned(w: np.ndarray, cand: np.ndarray, lambda_geo: float,
         at = np.searchsorted(key, bp[q[[0, -1]], 0])
         near = by_key[max(0, at[0] - seeds // 2):min(m, at[1] + seeds // 2 + 1)]
         qq, cc = np.repeat(q, len(near)), np.tile(near, r_count)
-        bar = np.where(qq == cc, -np.inf, _exact_scores(w, qq, cc, lambda_geo))
+        bar = np.where(qq == cc, -np.inf, _exact_scores(w, w, qq, cc, lambda_geo))
         bar = bar.reshape(r_count, len(near)).max(axis=1)
         # Blocks that some query may still need: lambda * (key gap) - (their best A) within
         # the query's own A to 0 minus its bar.
@@ -270,9 +274,8 @@ def _hard_negatives_pruned(w: np.ndarray, cand: np.ndarray, lambda_geo: float,
         r, pair_q, pair_c = r[keep], pair_q[keep], pair_c[keep]
         if not r.size:
             continue
-        exact = _exact_scores(w, pair_q, pair_c, lambda_geo)
-        order = np.lexsort((pair_c, -exact, r))  # per query: best score, then first candidate
-        first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
+        exact = _exact_scores(w, w, pair_q, pair_c, lambda_geo)
+        first = _best_of_each_row(r, pair_c, exact)
         best[pair_q[first]] = pair_c[first]
         best_score[pair_q[first]] = exact[first]
     return best, best_score
