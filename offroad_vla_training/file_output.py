@@ -21,6 +21,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from offroad_vla_training.forked import can_fork
+
 # Linux can create a file with no name (O_TMPFILE) and give it its name once complete
 # (linkat through /proc/self/fd): as atomic as a temp file and a rename, and cheaper (no
 # second directory entry to create and rename; on ext4 here 37 against 55 us for a 110 kB
@@ -186,14 +188,8 @@ class RangeWriter:
 
     @classmethod
     def start(cls, maps: Sequence) -> Optional['RangeWriter']:
-        if not maps or not sys.platform.startswith('linux'):
-            return None  # fork is missing (Windows) or unsafe (macOS) elsewhere
-        try:
-            cpus = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            cpus = os.cpu_count() or 1
-        if cpus < 2 or multiprocessing.current_process().daemon:
-            return None  # a daemonic process (a Pool or DataLoader worker) may not fork
+        if not maps or not can_fork():
+            return None
         try:
             return cls(maps)
         except (OSError, AssertionError):

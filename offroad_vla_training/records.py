@@ -191,9 +191,24 @@ class BagSource:
 
     def iter_frames(self, report: Optional[SkipReport] = None, light: bool = False
                     ) -> Iterator[Frame]:
+        report = report if report is not None else SkipReport()
+        for frame in self._load(report):
+            report.keep()
+            yield frame
+
+    def held_frames(self, report: Optional[SkipReport] = None) -> List[Frame]:
+        """All frames, as the list this source holds (the bag is read on the first call),
+        counted as kept in ``report``. The builders split the list across processes
+        (``offroad_vla_training.forked``)."""
+        report = report if report is not None else SkipReport()
+        frames = self._load(report)
+        report.kept += len(frames)
+        return frames
+
+    def _load(self, report: SkipReport) -> List[Frame]:
+        """The frames, read on the first call; the first pass's skips go into ``report``."""
         from offroad_vla_training.bags import iter_bag_frames
 
-        report = report if report is not None else SkipReport()
         if self._frames is None:
             first = SkipReport()
             frames = list(iter_bag_frames(self.bag, self.image_dir, self.image_topic,
@@ -206,9 +221,7 @@ class BagSource:
         for reason, count in self._report.counts.items():
             report.counts[reason] += count
         report.examples.extend(self._report.examples[:max(0, 50 - len(report.examples))])
-        for frame in self._frames:
-            report.keep()
-            yield frame
+        return self._frames
 
 
 def add_source_arguments(parser: argparse.ArgumentParser) -> None:
@@ -349,6 +362,18 @@ def progress(iterable: Iterable, enabled: bool, desc: str, unit: str = 'frame') 
     except ImportError:
         return iterable
     return tqdm(iterable, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True,
+                mininterval=0.5)
+
+
+def progress_bar(total: int, enabled: bool, desc: str, unit: str = 'frame'):
+    """A tqdm bar on stderr to ``update`` by hand, or None (disabled or not installed)."""
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True,
                 mininterval=0.5)
 
 

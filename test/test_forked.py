@@ -1,0 +1,118 @@
+"""Work split across forked processes: same results as one process, in order, whatever a child
+does; and ``build_sft --bag`` writes the same records split as in one process."""
+import json
+import logging
+import multiprocessing
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bag_drives import write_arc_bag  # noqa: E402
+
+from offroad_vla_training import build_sft, forked  # noqa: E402
+
+needs_fork = pytest.mark.skipif(not forked.can_fork(), reason='needs Linux and 2 CPUs')
+
+
+def _squares(part, first):
+    return [(x * x, os.getpid(), first) for x in part]
+
+
+@needs_fork
+def test_parts_come_back_in_order_from_other_processes():
+    items = list(range(1000))
+    results = forked.map_parts(_squares, items, parts=3, min_part=100)
+    assert len(results) == 3
+    flat = [row for part in results for row in part]
+    assert [value for value, _, _ in flat] == [x * x for x in items]
+    pids = [{pid for _, pid, _ in part} for part in results]
+    assert pids[0] == {os.getpid()} and all(len(p) == 1 for p in pids)
+    assert len(set.union(*pids)) == 3  # each part in its own process
+    assert [{first for _, _, first in part} for part in results] == [{True}, {False}, {False}]
+    for process in multiprocessing.active_children():
+        process.join(5)  # the children exit by themselves once their part is sent
+    assert not multiprocessing.active_children()
+
+
+def test_small_inputs_stay_in_this_process():
+    results = forked.map_parts(_squares, list(range(10)), parts=4, min_part=100)
+    assert results == [[(x * x, os.getpid(), True) for x in range(10)]]
+
+
+@needs_fork
+@pytest.mark.parametrize('how', ['raise', 'crash', 'unpicklable'])
+def test_a_failing_child_has_its_part_computed_here(how, caplog):
+    parent = os.getpid()
+
+    def fn(part, first):
+        if os.getpid() != parent:
+            if how == 'raise':
+                raise RuntimeError('disk on fire')
+            if how == 'crash':
+                os._exit(3)
+            return [lambda: None]  # cannot be pickled back
+        return [x + 1 for x in part]
+
+    with caplog.at_level(logging.WARNING, logger='offroad_vla_training.forked'):
+        results = forked.map_parts(fn, list(range(600)), parts=2, min_part=100)
+    assert [x for part in results for x in part] == list(range(1, 601))
+    assert 'part 1 of 2 failed in its process' in caplog.text
+    if how == 'raise':
+        assert 'RuntimeError: disk on fire' in caplog.text
+    if how == 'crash':
+        assert 'exit code' in caplog.text
+
+
+@needs_fork
+def test_an_error_here_stops_the_children():
+    parent = os.getpid()
+
+    def fn(part, first):
+        if os.getpid() == parent:
+            raise KeyError('stop')
+        import time
+
+        time.sleep(30)  # a child still computing when the parent gives up
+        return part
+
+    with pytest.raises(KeyError):
+        forked.map_parts(fn, list(range(600)), parts=2, min_part=100)
+    assert not [p for p in multiprocessing.active_children() if p.is_alive()]
+
+
+@needs_fork
+def test_build_sft_bag_records_split_across_processes_are_the_same(tmp_path, monkeypatch):
+    bag = tmp_path / 'drive'
+    write_arc_bag(bag, duration=12.0)
+    out = {}
+    for name, parallel in (('one', False), ('split', True)):
+        calls = []
+
+        def spy(fn, items, real=forked.map_parts, **kw):
+            calls.append(len(items))
+            return real(fn, items, **kw) if parallel else [fn(items, True)]
+
+        monkeypatch.setattr(build_sft, 'map_parts', spy)
+        monkeypatch.setattr(build_sft, 'PARALLEL_MIN', 16)
+        path = tmp_path / name / 'sft.jsonl'
+        argv = ['--bag', str(bag), '--out', str(path), '--no-progress',
+                '--report', str(tmp_path / name / 'report.json')]
+        assert build_sft.main(argv) == 0
+        assert calls and calls[0] > 16
+        out[name] = (path.read_text().replace(f'/{name}/', '/X/'),
+                     json.loads((tmp_path / name / 'report.json').read_text())['skips'])
+    assert out['one'][0] == out['split'][0] and out['one'][0].count('\n') == calls[0]
+    assert out['one'][1] == out['split'][1]
+
+
+def test_the_llm_refiner_is_not_forked():
+    describer = build_sft.Describer('refined', 'reason')
+    describer.refiner = type('Llm', (), {'name': 'llm'})()
+    assert not describer.fork_safe()
+    describer.refiner = type('Offline', (), {'name': 'offline'})()
+    assert describer.fork_safe()
+    assert build_sft.Describer('raw', 'reason').fork_safe()
