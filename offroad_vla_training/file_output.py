@@ -120,20 +120,39 @@ def _write_all(fd: int, views: List[memoryview]) -> None:
             views[0] = views[0][done:]
 
 
-def _writer_main(conn, maps) -> None:
-    """The child: write each ``(map index, offset, length, path)`` job of a batch; reply
-    with one None or error text per job. Ends at None, at EOF or at Ctrl-C."""
+# Each job's claim, shared by the child and the parent: a ring of flags indexed by the job's
+# number (more slots than jobs are ever in flight). The child claims jobs from the oldest,
+# the parent (while it would otherwise wait) from the newest; the lock makes every job
+# written exactly once.
+_FREE, _CHILD, _PARENT = 0, 1, 2
+_SLOTS = 1 << 16
+_STOLEN = '\x00stolen'  # a job the parent claimed: its result is the parent's
+
+
+def _writer_main(conn, maps, claims, lock) -> None:
+    """The child: for each ``(first job number, jobs)`` batch, write each ``(map index,
+    offset, length, path)`` job it can claim; reply with one None, error text or ``_STOLEN``
+    per job. Ends at None, at EOF or at Ctrl-C."""
     views = [memoryview(m) for m in maps]
     try:
         while True:
             try:
-                jobs = conn.recv()
+                batch = conn.recv()
             except EOFError:
                 return
-            if jobs is None:
+            if batch is None:
                 return
+            first, jobs = batch
             results = []
-            for index, offset, length, target in jobs:
+            for number, (index, offset, length, target) in enumerate(jobs, first):
+                slot = number % _SLOTS
+                with lock:
+                    mine = claims[slot] == _FREE
+                    if mine:
+                        claims[slot] = _CHILD
+                if not mine:
+                    results.append(_STOLEN)
+                    continue
                 try:
                     write_atomic(target, views[index][offset:offset + length])
                     results.append(None)
@@ -145,11 +164,12 @@ def _writer_main(conn, maps) -> None:
 
 
 class Ticket:
-    """One submitted batch: ``done()`` without waiting, ``result()`` waits; one None or
-    error text per job, in order."""
+    """One submitted batch: ``done()`` without waiting, ``result()`` waits (writing some of
+    the batches still queued meanwhile); one None or error text per job, in order."""
 
-    def __init__(self, writer: 'RangeWriter', jobs: List[Tuple[int, int, int, str]]):
-        self._writer, self.jobs = writer, jobs
+    def __init__(self, writer: 'RangeWriter', jobs: List[Tuple[int, int, int, str]],
+                 first: int = 0):
+        self._writer, self.jobs, self.first = writer, jobs, first
         self._results: Optional[List[Optional[str]]] = None
 
     def done(self) -> bool:
@@ -159,7 +179,7 @@ class Ticket:
 
     def result(self) -> List[Optional[str]]:
         while self._results is None:
-            self._writer._collect(block=True)
+            self._writer._wait()
         return self._results
 
 
@@ -167,8 +187,11 @@ class RangeWriter:
     """Writes byte ranges of memory-mapped files to files, in a forked child process.
 
     The child inherits the maps (no bytes cross the pipe, only offsets and names) and writes
-    with ``write_atomic``. Batches finish in submission order. If the child dies, the batches
-    it still had are written here, and so is everything after.
+    with ``write_atomic``. Batches finish in submission order. A caller waiting for a batch
+    writes the newest queued jobs itself meanwhile (the child skips them), so neither
+    process waits while there is writing left: the two keep balanced whichever is faster,
+    and the queue's tail is shared at the end. If the child dies, the batches it still had
+    are written here, and so is everything after.
 
     Use ``RangeWriter.start(maps)``: None where a child cannot help or is not safe to fork
     (one CPU, not Linux, a daemonic process).
@@ -178,13 +201,20 @@ class RangeWriter:
         self._maps = list(maps)
         self._bases = [np.frombuffer(m, dtype=np.uint8).ctypes.data for m in self._maps]
         context = multiprocessing.get_context('fork')
+        self._claims = context.RawArray('b', _SLOTS)
+        self._lock = context.Lock()
         self._conn, child = context.Pipe()
-        self._process = context.Process(target=_writer_main, args=(child, self._maps),
+        self._process = context.Process(target=_writer_main,
+                                        args=(child, self._maps, self._claims, self._lock),
                                         name='image-writer', daemon=True)
         self._process.start()
         child.close()
         self._pending: collections.deque = collections.deque()
         self._broken = False
+        self._submitted = 0  # jobs numbered so far
+        self._steal = -1  # the next job number to try to write here (downwards)
+        self._stolen: Dict[int, Optional[str]] = {}  # job number -> result, written here
+        self.written_here = 0
 
     @classmethod
     def start(cls, maps: Sequence) -> Optional['RangeWriter']:
@@ -205,16 +235,59 @@ class RangeWriter:
         return None
 
     def submit(self, jobs: List[Tuple[int, int, int, str]]) -> Ticket:
-        ticket = Ticket(self, jobs)
+        first = self._submitted
+        ticket = Ticket(self, jobs, first)
         if not self._broken:
+            in_flight = first + len(jobs) - (self._pending[0].first if self._pending else first)
+            if in_flight > _SLOTS:
+                raise ValueError(f'more than {_SLOTS} jobs in flight')
+            for number in range(first, first + len(jobs)):
+                self._claims[number % _SLOTS] = _FREE
+            self._submitted += len(jobs)
+            self._steal = self._submitted - 1
             try:
-                self._conn.send(jobs)
+                self._conn.send((first, jobs))
                 self._pending.append(ticket)
                 return ticket
             except (OSError, ValueError):
                 self._give_up()
         ticket._results = self._write_here(jobs)
         return ticket
+
+    def _wait(self) -> None:
+        """Take the next reply; until it comes, write the newest job still free here."""
+        while self._pending and not self._conn.poll():
+            if not self._write_one():
+                break
+        self._collect(block=True)
+
+    def _write_one(self) -> bool:
+        """Claim and write the newest free job; False when the child has them all."""
+        oldest = self._pending[0].first
+        while self._steal >= oldest:
+            number = self._steal
+            self._steal -= 1
+            slot = number % _SLOTS
+            # The child could die holding the lock (killed): never wait for it for long.
+            if not self._lock.acquire(timeout=1.0):
+                self._steal = -1
+                return False
+            try:
+                state = self._claims[slot]
+                if state == _FREE:
+                    self._claims[slot] = _PARENT
+            finally:
+                self._lock.release()
+            if state == _PARENT:
+                continue  # claimed in an earlier wait
+            if state == _CHILD:
+                self._steal = -1  # the child has reached the newest free job: none left
+                return False
+            ticket = next(t for t in reversed(self._pending) if t.first <= number)
+            self._stolen[number] = self._write_here([ticket.jobs[number - ticket.first]])[0]
+            self.written_here += 1
+            return True
+        return False
 
     def _collect(self, block: bool) -> None:
         """Take the next reply if there is one (waiting for it if ``block``)."""
@@ -227,14 +300,20 @@ class RangeWriter:
         except (EOFError, OSError):
             self._give_up()
             return
-        self._pending.popleft()._results = results
+        ticket = self._pending.popleft()
+        ticket._results = [self._stolen.pop(number) if result == _STOLEN else result
+                           for number, result in enumerate(results, ticket.first)]
 
     def _give_up(self) -> None:
-        """The child is gone: write what it had not finished here."""
+        """The child is gone: write what it had not finished here (the jobs written here
+        already keep their results)."""
         self._broken = True
         while self._pending:
             ticket = self._pending.popleft()
-            ticket._results = self._write_here(ticket.jobs)
+            ticket._results = [
+                self._stolen.pop(number) if number in self._stolen
+                else self._write_here([job])[0]
+                for number, job in enumerate(ticket.jobs, ticket.first)]
 
     def _write_here(self, jobs) -> List[Optional[str]]:
         results = []

@@ -15,8 +15,10 @@ much to pickle as to turn into a record), and a Pool's daemonic workers may not 
 from __future__ import annotations
 
 import logging
+import mmap
 import multiprocessing
 import os
+import pickle
 import sys
 from typing import Callable, List, Sequence, TypeVar
 
@@ -42,16 +44,45 @@ def can_fork() -> bool:
             and not multiprocessing.current_process().daemon)
 
 
-def _child(conn, fn, part) -> None:
+# A child's result comes back pickled through memory shared with the parent (a pipe moves a
+# few MB of records text in 64 kB steps: measured 4.5 ms against 1.4 ms for 1.5 MB); a result
+# bigger than this goes through the pipe. The mapping only takes memory where it is written.
+_SHARED_BYTES = 1 << 30
+
+
+def _child(conn, fn, part, shared) -> None:
     try:
-        conn.send((True, fn(part, False)))
+        data = pickle.dumps((True, fn(part, False)), protocol=pickle.HIGHEST_PROTOCOL)
     except BaseException as exc:  # the parent redoes the part and raises it there
-        try:
-            conn.send((False, f'{type(exc).__name__}: {exc}'))
-        except Exception:
-            pass
+        data = pickle.dumps((False, f'{type(exc).__name__}: {exc}'))
+    try:
+        if shared is not None and len(data) <= len(shared):
+            shared[:len(data)] = data
+            conn.send_bytes(b'S' + len(data).to_bytes(8, 'little'))
+        else:
+            conn.send_bytes(b'P' + data)
     finally:
         conn.close()
+
+
+def _receive(receive, shared):
+    """``(ok, value)`` from a child: the pickle's length in ``shared`` ('S'), or the pickle
+    itself ('P')."""
+    message = receive.recv_bytes()
+    if message[:1] == b'S' and shared is not None:
+        return pickle.loads(shared[:int.from_bytes(message[1:9], 'little')])
+    if message[:1] == b'P':
+        return pickle.loads(message[1:])
+    raise pickle.UnpicklingError(f'unexpected message from the child: {message[:16]!r}')
+
+
+def _shared_memory():
+    try:
+        return mmap.mmap(-1, _SHARED_BYTES, flags=mmap.MAP_SHARED | getattr(
+            mmap, 'MAP_ANONYMOUS', getattr(mmap, 'MAP_ANON', 0)) | getattr(
+            mmap, 'MAP_NORESERVE', 0))
+    except (OSError, ValueError, OverflowError):
+        return None
 
 
 def map_parts(fn: Callable[[Sequence[T], bool], R], items: Sequence[T],
@@ -77,16 +108,17 @@ def map_parts(fn: Callable[[Sequence[T], bool], R], items: Sequence[T],
         for k in range(1, parts):
             receive, send = context.Pipe(duplex=False)
             part = items[bounds[k]:bounds[k + 1]]
-            process = context.Process(target=_child, args=(send, fn, part),
+            shared = _shared_memory()
+            process = context.Process(target=_child, args=(send, fn, part, shared),
                                       name=f'part-{k}', daemon=True)
             process.start()
             send.close()
-            children.append((process, receive, part))
+            children.append((process, receive, part, shared))
         results = [fn(items[:bounds[1]], True)]
-        for k, (process, receive, part) in enumerate(children, start=1):
+        for k, (process, receive, part, shared) in enumerate(children, start=1):
             try:
-                ok, value = receive.recv()
-            except (EOFError, OSError):
+                ok, value = _receive(receive, shared)
+            except (EOFError, OSError, pickle.UnpicklingError):
                 ok, value = False, f'the child process ended (exit code {process.exitcode})'
             answered.add(k)
             if not ok:
@@ -96,8 +128,10 @@ def map_parts(fn: Callable[[Sequence[T], bool], R], items: Sequence[T],
             results.append(value)
         return results
     finally:
-        for k, (process, receive, _) in enumerate(children, start=1):
+        for k, (process, receive, _, shared) in enumerate(children, start=1):
             receive.close()
+            if shared is not None:
+                shared.close()
             if k in answered:
                 # The child is exiting by itself (tearing down its copy of the address space
                 # takes a few ms, not waited for: multiprocessing reaps it later).

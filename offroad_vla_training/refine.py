@@ -467,7 +467,9 @@ class MotionPool:
             tree = arrays[f'{kind}_tree'] = cKDTree(space)
         total = len(space)
         out = np.empty((len(queries), k), dtype=np.int64)
-        pending, ask = np.arange(len(queries)), 2 * k
+        # Twice k when drives of the own sequence may come back and be dropped; else one more
+        # than k is enough to see whether the k-th is tied with the next.
+        pending, ask = np.arange(len(queries)), (2 * k if exclude.any() else k + 1)
         while pending.size:
             ask = min(total, ask)
             q = queries[pending]

@@ -88,6 +88,45 @@ def test_range_writer_writes_ranges_in_order_and_reports_each_failure(tmp_path):
     assert len(os.listdir(tmp_path / 'out')) == 59  # nothing else, no temporary files
 
 
+def test_a_waiting_caller_writes_the_newest_jobs_and_each_job_is_written_once(tmp_path,
+                                                                              monkeypatch):
+    """The child is made slow: while waiting for the oldest batch, this process writes jobs
+    from the newest end of the queue, the child skips those, and every file is written once,
+    by one of the two (each logs what it wrote)."""
+    data, buf = _mapped(tmp_path)
+    parent, real = os.getpid(), file_output.write_atomic
+    logs = tmp_path / 'logs'
+    logs.mkdir()
+
+    def logged(target, *buffers):
+        if os.getpid() != parent:
+            import time
+
+            time.sleep(0.002)
+        real(target, *buffers)
+        with open(logs / str(os.getpid()), 'a') as log:
+            log.write(f'{target}\n')
+
+    monkeypatch.setattr(file_output, 'write_atomic', logged)
+    writer = RangeWriter([buf])
+    batches = [[(0, 3000 * b + 7 * k, 2000 + k, str(tmp_path / 'out' / f'{b}_{k:02d}'))
+                for k in range(16)] for b in range(4)]
+    tickets = [writer.submit(jobs) for jobs in batches]
+    for ticket, jobs in zip(tickets, batches):
+        assert ticket.result() == [None] * len(jobs)
+        for _, offset, length, target in jobs:
+            assert Path(target).read_bytes() == data[offset:offset + length]
+    writer.close()
+    assert writer.written_here > 0
+    mine = (logs / str(parent)).read_text().split()
+    theirs = [line for log in logs.iterdir() if log.name != str(parent)
+              for line in log.read_text().split()]
+    assert len(mine) == writer.written_here and not set(mine) & set(theirs)
+    assert sorted(mine + theirs) == sorted(job[3] for jobs in batches for job in jobs)
+    assert max(mine) == batches[-1][-1][3]  # taken from the newest end
+    assert len(os.listdir(tmp_path / 'out')) == 64
+
+
 def test_range_writer_finishes_the_work_of_a_killed_child_itself(tmp_path):
     data, buf = _mapped(tmp_path)
     writer = RangeWriter([buf])

@@ -38,6 +38,18 @@ def test_parts_come_back_in_order_from_other_processes():
     assert not multiprocessing.active_children()
 
 
+@needs_fork
+@pytest.mark.parametrize('room', ['small', 'none'])
+def test_results_too_big_for_the_shared_memory_come_through_the_pipe(room, monkeypatch):
+    if room == 'small':
+        monkeypatch.setattr(forked, '_SHARED_BYTES', 64)
+    else:
+        monkeypatch.setattr(forked, '_shared_memory', lambda: None)
+    items = [str(x) * 50 for x in range(800)]
+    results = forked.map_parts(lambda part, first: ''.join(part), items, parts=2, min_part=100)
+    assert ''.join(results) == ''.join(items) and len(results) == 2
+
+
 def test_small_inputs_stay_in_this_process():
     results = forked.map_parts(_squares, list(range(10)), parts=4, min_part=100)
     assert results == [[(x * x, os.getpid(), True) for x in range(10)]]

@@ -425,8 +425,9 @@ def test_tree_neighbours_equal_brute_force_with_ties():
     # Also the query's own sequence filling its whole neighbourhood (the tree must ask again).
     crowded = np.linalg.norm(space, axis=1) < 1.0
     near_queries = np.round(rng.normal(size=(200, 2)) * 0.3, 1)
+    nothing = np.zeros(3000, dtype=bool)  # one sequence (a bag): the tree asks for k + 1
     for k in (1, 24):
-        for ex, q in ((exclude, queries), (crowded, near_queries)):
+        for ex, q in ((exclude, queries), (crowded, near_queries), (nothing, queries)):
             tree = pool._tree_nearest('turn', q, ex, k)
             brute = pool._brute_nearest(space, q, ex, k)
             np.testing.assert_array_equal(np.sort(tree, axis=1), np.sort(brute, axis=1))
