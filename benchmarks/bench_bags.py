@@ -1,27 +1,29 @@
 """Bag -> training frames speed against the floor of only iterating the bag with rosbags.
 
-    .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--long-factor 6]
-                                              [--width 640 --height 360] [--repeat 3]
+    .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--long 60 120]
+                                              [--width 640 --height 360] [--repeat 5]
                                               [--workers N]
 
-Writes two drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo; speed, curvature and grade
-varying along the drive): one with ``CompressedImage`` JPEG, one with raw ``Image`` rgb8. For
-each, side by side in one run:
+Writes drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo; speed, curvature and grade
+varying along the drive) with ``CompressedImage`` JPEG and with raw ``Image`` rgb8. For each,
+side by side in one run:
 
 - floor: ``rosbags.highlevel.AnyReader.messages()`` over every message (no decoding);
 - ours: ``records.BagSource.iter_frames`` (what ``build_sft --bag`` reads frames from, i.e.
   ``bags.iter_bag_frames``) into a fresh image folder: poses read and interpolated,
   8 waypoints per frame, every kept image written (JPEG bytes as they are, raw images as one
-  PNG encode each).
+  PNG encode each);
+- the whole ``build_sft --bag`` (frames, refined text from geometry, JSON records written).
 
-Then the whole ``build_sft --bag`` (frames, refined text from geometry, JSON records written)
-is timed the same way. Prints frames/s and the ratio ours/floor in wall time and in CPU time,
-for raw images with the default stored (level 0) PNG and with ``--png-level fast``; then the
-same for the cost of each extra frame: a drive ``--long-factor`` times longer, minus the
-short one (the floor's fixed cost of opening a bag flatters short drives, and the JPEG writer
-process only starts after 256 frames). The targets (< 2 for CompressedImage, < 4 for raw)
-are wall-clock ratios. Floor and ours alternate, best of ``--repeat`` each. PNG encoding runs
-in worker threads and JPEG writing in a child process, so the CPU ratio (this process only
+Prints frames/s and the ratio ours/floor in wall time and in CPU time for a short drive
+(``--seconds``) and two long ones (``--long``), for raw images with the default stored
+(level 0) PNG and with ``--png-level fast``; then the cost of each extra frame: the longest
+drive minus the other long one. That is the steady state of a long bag, free of fixed costs
+(opening the bag, starting the JPEG writer process after its first 64 frames and the record
+processes from 512 frames, flushing the output), which the short drive shows instead. The
+targets (< 2 for CompressedImage, < 4 for raw) are wall-clock ratios. Floor and ours
+alternate, best of ``--repeat`` each, every one in a fresh forked process. JPEG writing runs
+in a child process and PNG encoding in worker threads, so the CPU ratio (this process only
 for the child's work, all threads for PNG) differs from the wall ratio; on a loaded machine
 wall times are noisy.
 """
@@ -213,15 +215,22 @@ def write_bag(path: Path, seconds: float, width: int, height: int, compressed: b
     os.sync()
 
 
+def _line(label: str, m: dict, target: float) -> str:
+    (fw, fc), (ow, oc), (rw, rc) = m['floor'], m['frames'], m['records']
+    return (f'  {label}: floor {fw:.3f} s; bag -> frames {ow:.3f} s ({m["count"] / ow:.0f} '
+            f'frames/s), ratio wall {ow / fw:.2f} (target < {target:g}), CPU {oc / fc:.2f}; '
+            f'build_sft --bag {rw:.3f} s, ratio wall {rw / fw:.2f}, CPU {rc / fc:.2f}')
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--seconds', type=float, default=20.0)
-    parser.add_argument('--long-factor', type=float, default=6.0,
-                        help='also time a drive this many times longer: the difference gives '
-                        'the cost per extra frame, without the fixed cost of opening a bag')
+    parser.add_argument('--seconds', type=float, default=20.0, help='the short drive')
+    parser.add_argument('--long', type=float, nargs=2, default=(60.0, 120.0),
+                        metavar=('A', 'B'), help='two long drives: B minus A gives the cost '
+                        'per extra frame (0 0: none)')
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=360)
-    parser.add_argument('--repeat', type=int, default=3)
+    parser.add_argument('--repeat', type=int, default=5)
     parser.add_argument('--workers', type=int, default=None,
                         help='PNG encoding threads (default: the converter\'s, min(4, CPUs)); '
                         '0 also writes JPEG frames without the writer process')
@@ -231,37 +240,32 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix='bench_bags_'))
     cases = (('CompressedImage', True, 0, 2.0), ('Image rgb8, stored PNG', False, 0, 4.0),
              ('Image rgb8, fast PNG', False, 'fast', 4.0))
-    long_seconds = args.seconds * args.long_factor
+    drives = [args.seconds] + [d for d in args.long if d > 0]
     try:
-        print(f'{args.seconds:g} s and {long_seconds:g} s drives, {args.width}x{args.height}, '
+        print(f'drives of {", ".join(f"{d:g}" for d in drives)} s, {args.width}x{args.height}, '
               f'camera 10 Hz, odometry 50 Hz; {os.cpu_count()} CPUs, {workers} PNG worker '
               f'threads; best of {args.repeat} (floor and ours alternate). The targets are '
-              f'wall-clock ratios; CPU time counts all threads.')
+              f'wall-clock ratios; CPU time counts this process and its threads.')
         for label, compressed, png_level, target in cases:
             kind = 'jpeg' if compressed else 'raw'
-            short, long = work / f'{kind}_short', work / f'{kind}_long'
-            write_bag(short, args.seconds, args.width, args.height, compressed)
-            size = sum(f.stat().st_size for f in short.iterdir()) / 2**20
-            m = measure(short, work, png_level, workers, args.repeat)
-            (fw, fc), (ow, oc), (rw, rc) = m['floor'], m['frames'], m['records']
-            print(f'{label:23s} {args.seconds:g} s, {size:.0f} MiB: floor {fw:.3f} s wall / '
-                  f'{fc:.3f} s CPU')
-            print(f'  bag -> frames           {ow:.3f} s wall / {oc:.3f} s CPU '
-                  f'({m["count"]} frames, {m["count"] / ow:.0f} frames/s); ratio wall '
-                  f'{ow / fw:.2f} (target < {target:g}), CPU {oc / fc:.2f}')
-            print(f'  build_sft --bag records {rw:.3f} s wall / {rc:.3f} s CPU '
-                  f'({m["count"] / rw:.0f} frames/s); ratio wall {rw / fw:.2f}, '
-                  f'CPU {rc / fc:.2f}')
-            if args.long_factor > 1:
-                write_bag(long, long_seconds, args.width, args.height, compressed)
-                n = measure(long, work, png_level, workers, args.repeat)
-                extra = n['count'] - m['count']
-                per = {k: 1e6 * (n[k][0] - m[k][0]) / extra
+            print(label)
+            found = {}
+            for seconds in drives:
+                bag = work / f'{kind}_{seconds:g}'
+                write_bag(bag, seconds, args.width, args.height, compressed)
+                size = sum(f.stat().st_size for f in bag.iterdir()) / 2**20
+                found[seconds] = m = measure(bag, work, png_level, workers, args.repeat)
+                print(_line(f'{seconds:g} s ({size:.0f} MiB, {m["count"]} frames)', m, target))
+            if len(drives) == 3:
+                a, b = found[drives[1]], found[drives[2]]
+                extra = b['count'] - a['count']
+                per = {k: 1e6 * (b[k][0] - a[k][0]) / extra
                        for k in ('floor', 'frames', 'records')}
-                print(f'  per extra frame ({args.seconds:g} -> {long_seconds:g} s, wall): floor '
+                print(f'  per extra frame ({drives[1]:g} -> {drives[2]:g} s, wall): floor '
                       f'{per["floor"]:.0f} us, bag -> frames {per["frames"]:.0f} us (ratio '
-                      f'{per["frames"] / per["floor"]:.2f}), records {per["records"]:.0f} us '
-                      f'(ratio {per["records"] / per["floor"]:.2f})')
+                      f'{per["frames"] / per["floor"]:.2f}), build_sft --bag '
+                      f'{per["records"]:.0f} us (ratio {per["records"] / per["floor"]:.2f}; '
+                      f'target < {target:g})')
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

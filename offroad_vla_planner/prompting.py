@@ -7,6 +7,7 @@ conversational layout: ``{"role": ..., "content": [{"type": "image"} | {"type": 
 """
 from __future__ import annotations
 
+import functools
 from typing import List, Optional, Sequence, Tuple
 
 MODES = ('reason', 'trajectory_only')
@@ -35,9 +36,11 @@ def check_mode(mode: str) -> str:
     return mode
 
 
+@functools.lru_cache(maxsize=64)
 def user_prompt(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.5,
                 decimals: int = 2) -> str:
-    """The instruction text that follows the image in the user turn."""
+    """The instruction text that follows the image in the user turn (cached: the record
+    builders ask for it once per frame)."""
     from offroad_vla_planner.trajectory import TRAJECTORY_MARKER
 
     template = _REASON_TASK if check_mode(mode) == 'reason' else _TRAJECTORY_ONLY_TASK

@@ -196,7 +196,7 @@ def as_waypoints(waypoints, name: str = 'waypoints') -> np.ndarray:
         raise ValueError(f'{name} must have shape (N, 3), got {array.shape}')
     if array.shape[0] == 0:
         raise ValueError(f'{name} is empty')
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise ValueError(f'{name} contains non-finite values')
     return array
 

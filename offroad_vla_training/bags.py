@@ -69,7 +69,10 @@ MAX_PENDING_IMAGES = 2000
 # Images whose future is known are turned into frames this many at a time.
 DECIDE_BATCH = 64
 # JPEG frames written in the reading process before a writer process takes over.
-WRITER_AFTER = 256
+WRITER_AFTER = 64
+# Pose messages read together (``poses_from_cdr``): each call's numpy work costs about as
+# much as reading 50 messages, and an MCAP chunk holds only a few dozen.
+POSE_BATCH = 256
 # Camera mount used when no transform base_link -> camera is in the bag (assumed, configurable;
 # the planner node's default camera_xyz).
 DEFAULT_CAMERA_XYZ = (0.0, 0.0, 1.5)
@@ -1291,7 +1294,8 @@ class CopyJob:
 
 
 def image_job(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG,
-              payload=None, existing: Optional[Dict[str, int]] = None):
+              payload=None, existing: Optional[Dict[str, int]] = None,
+              folder: Optional[Path] = None):
     """The file for an image message: a Path when nothing (more) is to be done, else a
     callable that converts, encodes and writes it (or writes the compressed bytes as they
     are) and returns the Path (safe to run in a worker thread: OpenCV and the file calls
@@ -1301,6 +1305,8 @@ def image_job(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG,
     when already at hand (then ``msg`` may be None). ``existing`` (from ``existing_files`` of
     the output folder) replaces the per-file check on disk. An extracted image is reused:
     a PNG when it exists (it is written atomically), compressed bytes when the size matches.
+    ``folder``, the folder ``out_stem`` lies in as a Path, makes the returned Path from it
+    (joining a name costs half of parsing a whole path, and this runs once per frame).
 
     Raises:
         ValueError: for an unsupported compressed format (raw encodings fail in the job).
@@ -1316,7 +1322,7 @@ def image_job(msg, msgtype: str, out_stem: Path, png_level=DEFAULT_PNG,
                              '(neither JPEG nor PNG bytes)')
         # String operations, not pathlib: this runs once per frame (~3 us saved).
         target = os.fspath(out_stem) + ext
-        path = Path(target)
+        path = folder / os.path.basename(target) if folder is not None else Path(target)
         if existing is not None:
             same = existing.get(os.path.basename(target)) == len(payload)
         else:
@@ -1627,8 +1633,8 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
     # the reading (``RangeWriter``); other JPEG bytes inline: a worker thread needs the GIL
     # back after each file call, which it gets only at the reading thread's switch interval
     # (measured 20 % slower than inline).
-    # Started once WRITER_AFTER frames are written (starting it costs a few ms: a short drive
-    # is done sooner without).
+    # Started once WRITER_AFTER frames are written (starting it costs ~3 ms: a drive of a few
+    # seconds is done sooner without).
     writers = {'writer': None, 'wanted': compressed and workers > 0, 'written': 0}
     if workers > 0 and not compressed:
         from concurrent.futures import ThreadPoolExecutor
@@ -1666,7 +1672,7 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
                     payload, msg = None, image_from_cdr(item.raw.data)
                 if payload is None and msg is None:
                     msg = source.decode(item.raw)
-                job = image_job(msg, image_type, stem, png_level, payload, existing)
+                job = image_job(msg, image_type, stem, png_level, payload, existing, out_dir)
                 # Where the writer process can take the bytes: (map index, offset).
                 at = writer.locate(job.payload) if callable(job) and writer else None
                 if callable(job) and pool is None and at is None:
@@ -1758,13 +1764,14 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
         stamps = np.where(stamps > 0, stamps, np.asarray(logs, dtype=np.int64))
         track.extend(stamps[ok], rows[ok])
 
+    pose_datas: List = []
+    pose_logs: List[int] = []
     try:
         for block in source.blocks(wanted):
             counts.update(block.topics)
             last_log_ns = block.log_ns[-1]
             if bar is not None:
                 bar.update(len(block))
-            pose_datas, pose_logs = [], []
             for topic, log_ns, data in zip(block.topics, block.log_ns, block.data):
                 if topic == pose_topic and not use_tf:
                     pose_datas.append(data)
@@ -1807,14 +1814,18 @@ def _convert(source: BagSource, image_dir: Path, image_topic, pose_topic, num_wa
                 except Exception as exc:  # an undecodable message: count it, go on
                     counts['undecodable'] += 1
                     LOG.debug('undecodable message on %s: %s', topic, exc)
-            if pose_datas:
+            if len(pose_datas) >= POSE_BATCH or (pose_datas
+                                                 and len(pending) > MAX_PENDING_IMAGES):
                 add_poses(pose_datas, pose_logs)
+                pose_datas, pose_logs = [], []
             # Cheap test first: most blocks make no image decidable.
             head = pending[0] if pending else None
             if head is not None and (len(pending) > MAX_PENDING_IMAGES or (
                     (latest := poses_latest()) is not None
                     and head.stamp_ns + horizon_ns <= latest)):
                 yield from ready(final=False)
+        if pose_datas:
+            add_poses(pose_datas, pose_logs)
         if bar is not None:
             bar.close()
         yield from ready(final=True)
