@@ -159,10 +159,15 @@ def records(path: Path, work: Path, png_level, workers) -> tuple:
 
 def _preload() -> None:
     """Import here what the measured code imports, so no child pays for imports."""
+    import multiprocessing.connection  # noqa: F401  (the JPEG writer and record processes)
+    import multiprocessing.popen_fork  # noqa: F401
+    import multiprocessing.sharedctypes  # noqa: F401
+    import multiprocessing.synchronize  # noqa: F401
+
     import rosbags.highlevel  # noqa: F401
     import rosbags.rosbag2  # noqa: F401
 
-    from offroad_vla_training import build_sft, mcap_chunks, refine_llm  # noqa: F401
+    from offroad_vla_training import build_sft, mcap_chunks, orad3d, refine_llm  # noqa: F401
 
 
 def isolated(fn, *args):

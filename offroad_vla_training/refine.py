@@ -673,18 +673,28 @@ def _turn_sentence(motion: Motion, strength: Optional[str], key: str) -> str:
         return _pick(key, 'still', _STILL)
     if motion.turn == 'straight':
         return _pick(key, 'straight', _STRAIGHT)
-    words = {'dir': motion.turn, 'adj': _pick(key, 'tadj', _TURN_ADJ[strength]),
-             'adv': _pick(key, 'tadv', _TURN_ADV[strength])}
     late = motion.onset > 0.4
-    text = _pick(key, 'turn', _TURN_LATE if late else _TURN_MAIN).format(**words)
+    template = _pick(key, 'turn', _TURN_LATE if late else _TURN_MAIN)
+    text = template.format(**_words(template, key, 't', _TURN_ADJ[strength],
+                                    _TURN_ADV[strength]), dir=motion.turn)
     if motion.counter:
         text += _pick(key, 'counter', _TURN_COUNTER)
     return text
 
 
+def _words(template: str, key: str, prefix: str, adjectives: Sequence[str],
+           adverbs: Sequence[str]) -> Dict[str, str]:
+    """The adjective and adverb a template uses (each slot's pick is independent of the
+    others, so skipping an unused one changes no text)."""
+    words = {}
+    if '{adj}' in template:
+        words['adj'] = _pick(key, f'{prefix}adj', adjectives)
+    if '{adv}' in template:
+        words['adv'] = _pick(key, f'{prefix}adv', adverbs)
+    return words
+
+
 def _slope_sentence(motion: Motion, strength: str, key: str, config: RefineConfig) -> str:
-    words = {'adv': _pick(key, 'sadv', _SLOPE_ADV[strength]),
-             'adj': _pick(key, 'sadj', _SLOPE_ADJ[strength])}
     if len(motion.phases) > 1:
         parts = [_pick(key, f'phase{i}', _PHASE_LATER_FLAT if i and c == 'flat' else _PHASE[c])
                  for i, c in enumerate(motion.phases)]
@@ -694,7 +704,9 @@ def _slope_sentence(motion: Motion, strength: str, key: str, config: RefineConfi
         else:
             text = f'{lead} {parts[0]} at first, then {parts[1]} and finally {parts[2]}'
     else:
-        text = _pick(key, 'slope', _SLOPE_WHOLE[motion.slope]).format(**words)
+        template = _pick(key, 'slope', _SLOPE_WHOLE[motion.slope])
+        text = template.format(**_words(template, key, 's', _SLOPE_ADJ[strength],
+                                        _SLOPE_ADV[strength]))
     if motion.roughness > config.rough_std:
         text += _pick(key, 'rough', _ROUGH)
     return text
