@@ -134,6 +134,7 @@ def _writer_main(conn, maps, claims, lock) -> None:
     offset, length, path)`` job it can claim; reply with one None, error text or ``_STOLEN``
     per job. Ends at None, at EOF or at Ctrl-C."""
     views = [memoryview(m) for m in maps]
+    parent = os.getppid()
     try:
         while True:
             try:
@@ -146,10 +147,15 @@ def _writer_main(conn, maps, claims, lock) -> None:
             results = []
             for number, (index, offset, length, target) in enumerate(jobs, first):
                 slot = number % _SLOTS
-                with lock:
+                while not lock.acquire(timeout=1.0):
+                    if os.getppid() != parent:
+                        return  # the parent died holding the lock (killed): nobody waits
+                try:
                     mine = claims[slot] == _FREE
                     if mine:
                         claims[slot] = _CHILD
+                finally:
+                    lock.release()
                 if not mine:
                     results.append(_STOLEN)
                     continue
