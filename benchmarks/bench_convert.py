@@ -30,7 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offroad_vla_training import build_orpo, build_sft, preference  # noqa: E402
+from offroad_vla_training import build_orpo, build_sft, forked, preference  # noqa: E402
 from offroad_vla_training.preference import hard_negatives  # noqa: E402
 from offroad_vla_training.refine import MotionPool  # noqa: E402
 from offroad_vla_training.synthetic import generate_world  # noqa: E402
@@ -147,8 +147,11 @@ def main() -> int:
     t_400 = timed(lambda: hard_negatives(seq, 1.0), repeat=3)
     print(f'\nnegative mining: 400-frame sequence {1e3 * t_400:.1f} ms; a 40,000-frame split as '
           f'100 x 400 frames: ~{100 * t_400:.1f} s')
-    print('one long sequence (a bag; drive-like paths: speed, curvature, grade vary):')
-    print(f'{"frames":>8s} {"all pairs s":>12s} {"pruned s":>9s} {"ratio":>6s}')
+    print('one long sequence (a bag; drive-like paths: speed, curvature, grade vary); pruned '
+          f'in one process, and split across {min(forked.cpus(), 4)} (what hard_negatives '
+          f'does from PARALLEL_MIN frames):')
+    print(f'{"frames":>8s} {"all pairs s":>12s} {"pruned s":>9s} {"ratio":>6s} '
+          f'{"split s":>8s} {"ratio":>6s}')
     for frames in (4000, 16000):
         t = np.arange(1, 9)[None, :] * 0.5
         s = rng.uniform(2, 8, (frames, 1)) * t
@@ -157,14 +160,21 @@ def main() -> int:
         cand = np.arange(frames)
         t_all = timed(lambda: preference._hard_negatives_complete(
             drive, drive, cand, 1.0, preference._CHUNK_BYTES), repeat=1)
-        t_pruned = timed(lambda: preference._hard_negatives_pruned(drive, cand, 1.0),
-                         repeat=1)
-        same = all(np.array_equal(a, b) for a, b in zip(
-            preference._hard_negatives_complete(drive, drive, cand, 1.0,
-                                                preference._CHUNK_BYTES),
-            preference._hard_negatives_pruned(drive, cand, 1.0))) if frames <= 4000 else None
-        print(f'{frames:8d} {t_all:12.2f} {t_pruned:9.2f} {t_all / t_pruned:6.1f}'
-              + ('' if same is None else f'  (same answer: {same})'))
+        split_min, preference.PARALLEL_MIN = preference.PARALLEL_MIN, frames + 1
+        start = time.perf_counter()
+        one = preference._hard_negatives_pruned(drive, cand, 1.0)
+        t_pruned = time.perf_counter() - start
+        preference.PARALLEL_MIN = split_min
+        start = time.perf_counter()
+        split = preference._hard_negatives_pruned(drive, cand, 1.0)
+        t_split = time.perf_counter() - start
+        same = all(np.array_equal(a, b) for a, b in zip(one, split))
+        if frames <= 4000:
+            same &= all(np.array_equal(a, b) for a, b in zip(
+                preference._hard_negatives_complete(drive, drive, cand, 1.0,
+                                                    preference._CHUNK_BYTES), one))
+        print(f'{frames:8d} {t_all:12.2f} {t_pruned:9.2f} {t_all / t_pruned:6.1f} '
+              f'{t_split:8.2f} {t_all / t_split:6.1f}  (same answer: {same})')
 
     # Stage 2 at the same scale: percentiles among 40,000 pooled drives in 100 sequences,
     # through the k-d tree (what the refiner uses above MotionPool.brute_force_max) and by

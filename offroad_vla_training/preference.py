@@ -14,14 +14,17 @@ sequences, ~400 frames each, the longest a few thousand) is ~1.6e7 pairs, well u
 on one core (see ``benchmarks/bench_convert.py``). A bag is one sequence, though: an hour at
 10 Hz is 36,000 frames, 1.3e9 pairs (~110 s here). From ``PRUNE_MIN`` complete candidates on,
 most pairs are ruled out by bounds instead (``_hard_negatives_pruned``, the same answer;
-measured on drive-like paths: 4x faster at 4,000 and 16,000 frames, 36,000 frames in 11 s).
-Memory: the waypoints of one sequence, and ~150 MB of temporaries for a 36,000-frame one.
+measured on drive-like paths: 4x faster at 4,000 and 16,000 frames, 36,000 frames in 11 s on
+one core), from ``PARALLEL_MIN`` frames in one process per CPU (up to 4). Memory: the
+waypoints of one sequence, and ~150 MB of temporaries per process for a 36,000-frame one.
 """
 from __future__ import annotations
 
 from typing import Optional, Tuple
 
 import numpy as np
+
+from offroad_vla_training.forked import cpus, map_parts
 
 DEFAULT_LAMBDA_GEO = 1.0  # the paper gives no value; assumed, keep it configurable
 _CHUNK_BYTES = 2 * 2 ** 20  # temporaries that stay in cache run fastest
@@ -30,6 +33,9 @@ _CHUNK_BYTES = 2 * 2 ** 20  # temporaries that stay in cache run fastest
 PRUNE_MIN = 2048
 _PIVOTS = 8
 SURVIVORS_MAX = 0.25  # of the pairs past the coarse bound, or the all-pairs search takes over
+# From this many frames the pruned search runs in one process per CPU (offroad_vla_training.
+# forked): forking costs a few ms against ~0.3 s for 4,000 frames.
+PARALLEL_MIN = 4096
 
 
 def score(tau, tau_plus, lambda_geo: float = DEFAULT_LAMBDA_GEO) -> float:
@@ -233,51 +239,78 @@ def _hard_negatives_pruned(w: np.ndarray, cand: np.ndarray, lambda_geo: float,
     key_b = np.ascontiguousarray(bp[by_key].T)
     key_a = np.ascontiguousarray(ap[by_key].T)
     queries = np.argsort(bp[:, 0], kind='stable')
-    seen = kept = 0
     rows = int(max(16, min(256, 2 ** 25 // (8 * m))))  # (rows x m) arrays of ~32 MB at most
-    for start in range(0, n, rows):
-        q = queries[start:start + rows]
-        r_count = len(q)
-        # A first bar to reach: the best exact score among the key neighbours.
-        at = np.searchsorted(key, bp[q[[0, -1]], 0])
-        near = by_key[max(0, at[0] - seeds // 2):min(m, at[1] + seeds // 2 + 1)]
-        qq, cc = np.repeat(q, len(near)), np.tile(near, r_count)
-        bar = np.where(qq == cc, -np.inf, _exact_scores(w, w, qq, cc, lambda_geo))
-        bar = bar.reshape(r_count, len(near)).max(axis=1)
-        # Blocks that some query may still need: lambda * (key gap) - (their best A) within
-        # the query's own A to 0 minus its bar.
-        slack = ap[q, 0] - bar + tol
-        kq = bp[q, 0][:, None]
-        gap = np.maximum(0.0, np.maximum(lo_key[None, :] - kq, kq - hi_key[None, :]))
-        need = np.flatnonzero((lambda_geo * gap - top_a[None, :] <= slack[:, None]).any(axis=0))
-        j = (need[:, None] * block + np.arange(block)[None, :]).reshape(-1)
-        j = j[j < m]
-        c = by_key[j]
-        # A coarse pass over the block's pairs with two pivots, then all pivots on what
-        # is left (most pairs fall at the first).
-        lower_b = np.abs(bp[q, None, 0] - key_b[0, j][None, :])
-        np.maximum(lower_b, np.abs(bp[q, None, 1] - key_b[1, j][None, :]), out=lower_b)
-        upper_a = ap[q, None, 0] + key_a[0, j][None, :]
-        np.minimum(upper_a, ap[q, None, 1] + key_a[1, j][None, :], out=upper_a)
-        r, col = np.nonzero(upper_a - lambda_geo * lower_b >= (bar - tol)[:, None])
-        seen += lower_b.size
-        kept += r.size
-        if kept > SURVIVORS_MAX * seen:  # the bounds do not bite on these paths
-            return _hard_negatives_complete(w, w[cand], cand, lambda_geo, chunk_bytes)
-        jj = j[col]
-        lower_b = np.max(np.abs(bp[q[r]] - key_b[:, jj].T), axis=1)
-        upper_a = np.min(ap[q[r]] + key_a[:, jj].T, axis=1)
-        fine = upper_a - lambda_geo * lower_b >= bar[r] - tol
-        r, col = r[fine], col[fine]
-        pair_q, pair_c = q[r], c[col]
-        keep = pair_q != pair_c  # never the frame itself
-        r, pair_q, pair_c = r[keep], pair_q[keep], pair_c[keep]
-        if not r.size:
-            continue
-        exact = _exact_scores(w, w, pair_q, pair_c, lambda_geo)
-        first = _best_of_each_row(r, pair_c, exact)
-        best[pair_q[first]] = pair_c[first]
-        best_score[pair_q[first]] = exact[first]
+
+    def search(starts, _first=True):
+        """(queries, their best, its score) for the query blocks at ``starts``; None when
+        the bounds do not bite."""
+        seen = kept = 0
+        found_q, found_c, found_s = [], [], []
+        for start in starts:
+            q = queries[start:start + rows]
+            r_count = len(q)
+            # A first bar to reach: the best exact score among the key neighbours.
+            at = np.searchsorted(key, bp[q[[0, -1]], 0])
+            near = by_key[max(0, at[0] - seeds // 2):min(m, at[1] + seeds // 2 + 1)]
+            qq, cc = np.repeat(q, len(near)), np.tile(near, r_count)
+            bar = np.where(qq == cc, -np.inf, _exact_scores(w, w, qq, cc, lambda_geo))
+            bar = bar.reshape(r_count, len(near)).max(axis=1)
+            # Blocks that some query may still need: lambda * (key gap) - (their best A)
+            # within the query's own A to 0 minus its bar.
+            slack = ap[q, 0] - bar + tol
+            kq = bp[q, 0][:, None]
+            gap = np.maximum(0.0, np.maximum(lo_key[None, :] - kq, kq - hi_key[None, :]))
+            need = np.flatnonzero((lambda_geo * gap - top_a[None, :]
+                                   <= slack[:, None]).any(axis=0))
+            j = (need[:, None] * block + np.arange(block)[None, :]).reshape(-1)
+            j = j[j < m]
+            c = by_key[j]
+            # A coarse pass over the block's pairs with two pivots, then all pivots on what
+            # is left (most pairs fall at the first).
+            lower_b = np.abs(bp[q, None, 0] - key_b[0, j][None, :])
+            np.maximum(lower_b, np.abs(bp[q, None, 1] - key_b[1, j][None, :]), out=lower_b)
+            upper_a = ap[q, None, 0] + key_a[0, j][None, :]
+            np.minimum(upper_a, ap[q, None, 1] + key_a[1, j][None, :], out=upper_a)
+            r, col = np.nonzero(upper_a - lambda_geo * lower_b >= (bar - tol)[:, None])
+            seen += lower_b.size
+            kept += r.size
+            if kept > SURVIVORS_MAX * seen:  # the bounds do not bite on these paths
+                return None
+            jj = j[col]
+            lower_b = np.max(np.abs(bp[q[r]] - key_b[:, jj].T), axis=1)
+            upper_a = np.min(ap[q[r]] + key_a[:, jj].T, axis=1)
+            fine = upper_a - lambda_geo * lower_b >= bar[r] - tol
+            r, col = r[fine], col[fine]
+            pair_q, pair_c = q[r], c[col]
+            keep = pair_q != pair_c  # never the frame itself
+            r, pair_q, pair_c = r[keep], pair_q[keep], pair_c[keep]
+            if not r.size:
+                continue
+            exact = _exact_scores(w, w, pair_q, pair_c, lambda_geo)
+            first_pair = _best_of_each_row(r, pair_c, exact)
+            found_q.append(pair_q[first_pair])
+            found_c.append(pair_c[first_pair])
+            found_s.append(exact[first_pair])
+        if not found_q:
+            return (np.zeros(0, dtype=np.int64),) * 2 + (np.zeros(0),)
+        return np.concatenate(found_q), np.concatenate(found_c), np.concatenate(found_s)
+
+    # Query blocks are independent: a long sequence's are shared out between processes
+    # (at most 4: each holds its own temporaries), interleaved (neighbouring blocks cost
+    # alike), each part counting its own survivors.
+    starts = list(range(0, n, rows))
+    workers = min(cpus(), 4)
+    if n >= PARALLEL_MIN and workers > 1:
+        starts = [s for k in range(workers) for s in starts[k::workers]]
+        parts = map_parts(search, starts, parts=workers,
+                          min_part=max(1, len(starts) // (2 * workers)))
+    else:
+        parts = [search(starts)]
+    if any(part is None for part in parts):
+        return _hard_negatives_complete(w, w[cand], cand, lambda_geo, chunk_bytes)
+    for pair_q, pair_c, exact in parts:
+        best[pair_q] = pair_c
+        best_score[pair_q] = exact
     return best, best_score
 
 

@@ -145,12 +145,22 @@ def _real_orad_paths():
     return np.array([r['gt_points'][:8] for r in rows if len(r['gt_points']) >= 8])
 
 
-@pytest.mark.parametrize('lam', [0.05, 1.0, 4.0])
-def test_pruned_search_gives_the_all_pairs_answer(monkeypatch, lam):
+@pytest.mark.parametrize('lam, split', [(0.05, False), (1.0, False), (4.0, False),
+                                        (1.0, True)])
+def test_pruned_search_gives_the_all_pairs_answer(monkeypatch, lam, split):
     """Long sequences (a bag is one) go through the bound-pruned search: the same indices and
     the same score bits as the all-pairs float32-screened search, on real ORAD-3D paths, on
-    drives with exact ties and duplicates, and with frames that may not be negatives."""
-    from offroad_vla_training import preference
+    drives with exact ties and duplicates, and with frames that may not be negatives; also
+    with the query blocks shared out between processes (``split``)."""
+    from offroad_vla_training import forked, preference
+
+    if split and not forked.can_fork():
+        pytest.skip('needs Linux and 2 CPUs')
+    split_calls = []
+    if split:
+        monkeypatch.setattr(preference, 'PARALLEL_MIN', 10)
+        monkeypatch.setattr(preference, 'map_parts', lambda *a, **k: split_calls.append(
+            k['parts']) or forked.map_parts(*a, **k))
 
     rng = np.random.default_rng(11)
     real = _real_orad_paths()
@@ -183,6 +193,7 @@ def test_pruned_search_gives_the_all_pairs_answer(monkeypatch, lam):
             if mask is not None:
                 assert mask[got[0]].all()
     assert len(pruned_calls) == 8
+    assert split_calls == ([min(forked.cpus(), 4)] * 8 if split else [])
     # lambda_geo 0 (z only) has no XY bound to prune with: the all-pairs search answers.
     hard_negatives(drives, 0.0)
     assert len(pruned_calls) == 8 and handed_over == [1]
