@@ -44,6 +44,8 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from offroad_vla_training.file_output import write_text_atomic
+
 STAGES = ('world', 'records', 'base', 'adapters', 'evaluate', 'node', 'report')
 
 # The generic pretraining task: a caption, not a plan.
@@ -173,10 +175,7 @@ def mark_done(layout: Layout, stage: str, scale: DemoScale, seconds: float,
 
 
 def atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f'.{path.name}.tmp{os.getpid()}')
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def say(message: str) -> None:

@@ -39,6 +39,7 @@ from typing import Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
+from offroad_vla_training.file_output import write_text_atomic
 from offroad_vla_training.frames import Frame, SkipReport
 
 PATH_TOPIC = '/planner/path'
@@ -488,9 +489,7 @@ def _jsonable(value):
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name('.' + path.name + '.tmp')
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction], out_dir,

@@ -12,6 +12,7 @@ the interpreter's switch interval (5 ms), so a writer thread made the conversion
 from __future__ import annotations
 
 import collections
+import contextlib
 import multiprocessing
 import os
 import sys
@@ -72,6 +73,40 @@ def write_atomic(path: Path, *buffers) -> None:
         os.replace(tmp, target)
     except BaseException:
         if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_text_atomic(path, text: str, encoding: str = 'utf-8') -> None:
+    """``write_atomic`` for text."""
+    write_atomic(path, text.encode(encoding))
+
+
+@contextlib.contextmanager
+def open_atomic(path, mode: str = 'w', fsync: bool = False, encoding: str = 'utf-8'):
+    """A file to stream into (``mode`` 'w' or 'wb') that appears under ``path`` only once the
+    block completes: written as a temp file in the same folder, then renamed over ``path``
+    (after an ``fsync`` when asked). On an error the temp file is removed and an older file
+    at ``path`` stays as it was. The file gets the permissions of any new file (0666 less the
+    umask; ``tempfile.mkstemp`` would make it 0600, unreadable to other users).
+    """
+    if mode not in ('w', 'wb'):
+        raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
+    target = os.fspath(path)
+    folder, name = os.path.split(target)
+    if folder:
+        os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, 'O_BINARY', 0), 0o666)
+    try:
+        with os.fdopen(fd, mode, **({'encoding': encoding} if mode == 'w' else {})) as handle:
+            yield handle
+            handle.flush()
+            if fsync:
+                os.fsync(handle.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
 

@@ -15,15 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Dict, List, Optional
 
 import numpy as np
 
 from offroad_vla_planner.trajectory import parse_trajectory_lenient
+from offroad_vla_training.file_output import write_text_atomic
 from offroad_vla_training.metrics import (DEFAULT_FAILURE_THRESHOLD_M, MetricsAccumulator,
                                           resample_by_index, to_jsonable)
 
@@ -109,17 +108,7 @@ def format_table(result: Dict[str, object]) -> str:
 
 def write_json_atomic(path: Path, data: object) -> None:
     """Write strict JSON (NaN as null) through a temporary file in the same folder."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as handle:
-            json.dump(to_jsonable(data), handle, indent=2, allow_nan=False)
-            handle.write('\n')
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_text_atomic(path, json.dumps(to_jsonable(data), indent=2, allow_nan=False) + '\n')
 
 
 def main(argv: Optional[List[str]] = None) -> int:

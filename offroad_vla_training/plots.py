@@ -9,12 +9,12 @@ the per-sample functions return the pixel positions of those dots in the saved P
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Dict, List, Sequence
 
 import numpy as np
+
+from offroad_vla_training.file_output import open_atomic, write_atomic
 
 GT_COLOR = (0, 160, 0)      # RGB
 PRED_COLOR = (220, 0, 0)
@@ -36,16 +36,8 @@ def _hex(rgb) -> str:
 
 def _save(fig, path: Path) -> None:
     """Write a figure atomically (temp file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix='.' + path.stem, suffix='.png')
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=DPI, format='png')
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with open_atomic(path, 'wb') as handle:
+        fig.savefig(handle, dpi=DPI, format='png')
 
 
 def _pixels(fig, ax, xs, ys) -> List[List[float]]:
@@ -178,12 +170,8 @@ def plot_on_image(image_path, calib, gt, pred, path) -> Dict[str, object]:
     ok, png = cv2.imencode('.png', np.ascontiguousarray(drawn['image'][..., ::-1]))
     if not ok:
         raise ValueError(f'PNG encoding failed for {path}')
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name('.' + path.name + '.tmp')
-    tmp.write_bytes(png.tobytes())
-    os.replace(tmp, path)
-    return {'path': str(path), 'pixels': drawn['pixels']}
+    write_atomic(path, png)
+    return {'path': str(Path(path)), 'pixels': drawn['pixels']}
 
 
 def _finite(values) -> np.ndarray:

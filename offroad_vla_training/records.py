@@ -19,12 +19,10 @@ path; nothing is decoded.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
@@ -308,26 +306,15 @@ def source_from_args(args: argparse.Namespace):
 # Output
 
 
-@contextlib.contextmanager
 def atomic_output(path):
-    """Write a text file via a temporary file in the same folder and ``os.replace``.
+    """A text file written via a temporary file in the same folder, fsync'd, then renamed.
 
     Readers never see a half-written file; on error the temporary file is removed and the old
-    file (if any) is left as it was.
+    file (if any) is left as it was (``file_output.open_atomic``).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as handle:
-            yield handle
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    from offroad_vla_training.file_output import open_atomic
+
+    return open_atomic(path, 'w', fsync=True)
 
 
 def dumps(record: dict) -> str:

@@ -27,7 +27,6 @@ import argparse
 import datetime as _dt
 import io
 import json
-import os
 import sys
 import time
 import zlib
@@ -41,6 +40,7 @@ from scipy.ndimage import gaussian_filter, gaussian_filter1d
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from offroad_vla_training.file_output import write_atomic
 from offroad_vla_training.synthetic_render import (KIND_LABEL, SOLID_KINDS, Obstacle, Palette,
                                                    Terrain, palette_for, render_view)
 
@@ -547,10 +547,7 @@ def caption(style: Mapping[str, str], rng: np.random.Generator) -> str:
 # ----------------------------------------------------------------------------------- writing
 
 def _write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f'.{path.name}.tmp')
-    with open(tmp, 'wb') as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    write_atomic(path, data)
 
 
 def _write_text(path: Path, text: str) -> None:

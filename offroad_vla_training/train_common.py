@@ -11,10 +11,10 @@ import logging
 import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
 
+from offroad_vla_training.file_output import write_text_atomic
 from offroad_vla_training.train_config import TrainConfig, parse_config
 
 LOG = logging.getLogger('offroad_vla_training')
@@ -200,11 +200,7 @@ def _checkpointing_kwargs(enabled: bool) -> Dict[str, Any]:
 
 
 def atomic_write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
-    with os.fdopen(fd, 'w', encoding='utf-8') as handle:
-        json.dump(data, handle, indent=1, default=str)
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1, default=str))
 
 
 def save_answer_format(trainer, cfg: TrainConfig, records: Sequence[dict]) -> None:

@@ -197,3 +197,34 @@ def test_a_conversion_stopped_early_stops_its_writer_process(tmp_path, monkeypat
     names = os.listdir(folder)
     assert all(f.image_path.is_file() for f in got)
     assert not [n for n in names if not n.endswith('.jpg')]  # no temporary files
+
+
+def test_streamed_and_text_outputs_are_atomic_and_get_the_usual_permissions(tmp_path):
+    """``open_atomic`` and ``write_text_atomic`` (records, metrics, plots, reports): the file
+    appears whole or not at all, an error keeps the older file, and new files get 0666 less
+    the umask like any other file (``tempfile.mkstemp`` made them 0600)."""
+    from offroad_vla_training import records
+
+    old_umask = os.umask(0o022)
+    try:
+        out = tmp_path / 'new' / 'records.jsonl'
+        with file_output.open_atomic(out) as handle:
+            handle.write('a\n')
+            assert not out.exists()  # nothing under the name before the block ends
+        assert out.read_text() == 'a\n'
+        with pytest.raises(RuntimeError):
+            with records.atomic_output(out) as handle:
+                handle.write('half')
+                raise RuntimeError('interrupted')
+        assert out.read_text() == 'a\n'
+        with file_output.open_atomic(tmp_path / 'plot.png', 'wb') as handle:
+            handle.write(b'\x89PNG')
+        file_output.write_text_atomic(tmp_path / 'm.json', '{"x": 1}\n')
+        for path in (out, tmp_path / 'plot.png', tmp_path / 'm.json'):
+            assert (path.stat().st_mode & 0o777) == 0o644, path
+        assert sorted(p.name for p in out.parent.iterdir()) == ['records.jsonl']
+        with pytest.raises(ValueError, match="mode must be 'w' or 'wb'"):
+            with file_output.open_atomic(tmp_path / 'x', 'a'):
+                pass
+    finally:
+        os.umask(old_umask)
