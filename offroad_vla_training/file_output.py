@@ -57,24 +57,8 @@ def write_atomic(path: Path, *buffers) -> None:
     views = [memoryview(b).cast('B') for b in buffers]
     if _ANONYMOUS_FILES[0] and _write_anonymous(target, views):
         return
-    folder, name = os.path.split(target)
-    tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
-    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, 'O_BINARY', 0)
-    try:
-        fd = os.open(tmp, flags, 0o666)
-    except FileNotFoundError:
-        os.makedirs(folder, exist_ok=True)
-        fd = os.open(tmp, flags, 0o666)
-    try:
-        try:
-            _write_all(fd, views)
-        finally:
-            os.close(fd)
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with _temp_beside(target) as fd:
+        _write_all(fd, views)
 
 
 def write_text_atomic(path, text: str, encoding: str = 'utf-8') -> None:
@@ -92,18 +76,34 @@ def open_atomic(path, mode: str = 'w', fsync: bool = False, encoding: str = 'utf
     """
     if mode not in ('w', 'wb'):
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
-    target = os.fspath(path)
-    folder, name = os.path.split(target)
-    if folder:
-        os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, 'O_BINARY', 0), 0o666)
-    try:
-        with os.fdopen(fd, mode, **({'encoding': encoding} if mode == 'w' else {})) as handle:
+    with _temp_beside(os.fspath(path)) as fd:
+        handle = os.fdopen(fd, mode, closefd=False,
+                           **({'encoding': encoding} if mode == 'w' else {}))
+        with handle:
             yield handle
             handle.flush()
             if fsync:
-                os.fsync(handle.fileno())
+                os.fsync(fd)
+
+
+@contextlib.contextmanager
+def _temp_beside(target: str):
+    """A descriptor of a new temp file in ``target``'s folder (made if missing; a name of
+    this process and thread, mode 0666 less the umask), renamed over ``target`` when the
+    block completes, removed if it fails."""
+    folder, name = os.path.split(target)
+    tmp = os.path.join(folder, f'.{name}.{os.getpid()}.{threading.get_ident()}.tmp')
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, 'O_BINARY', 0)
+    try:
+        fd = os.open(tmp, flags, 0o666)
+    except FileNotFoundError:
+        os.makedirs(folder, exist_ok=True)
+        fd = os.open(tmp, flags, 0o666)
+    try:
+        try:
+            yield fd
+        finally:
+            os.close(fd)
         os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -34,8 +34,6 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from offroad_vla_training.file_output import write_text_atomic
-
 SENT_TOPIC = '/replay/sent'
 SENT_TYPE = 'std_msgs/msg/Header'
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
@@ -306,6 +304,8 @@ def run(opts: argparse.Namespace) -> dict:
     summary['stopped_by_signal'] = stop.is_set()
     _say(opts, json.dumps(summary))
     if opts.stats:
+        from offroad_vla_training.file_output import write_text_atomic  # numpy: not at start-up
+
         write_text_atomic(opts.stats, json.dumps(summary, indent=1))
     return summary
 
