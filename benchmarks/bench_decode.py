@@ -6,7 +6,7 @@
 What it measures, all in one run:
 
 1. Token counts with the real Qwen3 tokenizer: an 8-point trajectory at 1 / 2 / 3 decimals,
-   the refined descriptions of the real ORAD-3D samples (``../shared/data/orad3d_real``), and
+   the refined descriptions of the real ORAD-3D samples (``test/data/orad3d_real``), and
    what a ``reason`` answer costs against a ``trajectory_only`` one.
 2. Seconds per plan on the tiny Qwen3-VL for paper-format text without constraints, the same
    with the trajectory grammar, and ``trajectory_only`` with the grammar. An untrained model
@@ -38,7 +38,7 @@ sys.path.insert(0, str(REPO))
 os.environ.setdefault('HF_HUB_OFFLINE', '1')
 os.environ.setdefault('TOKENIZERS_PARALLELISM', 'false')
 
-REAL_SAMPLES = REPO.parent / 'shared' / 'data' / 'orad3d_real' / 'refine_samples.jsonl'
+REAL_SAMPLES = REPO / 'test' / 'data' / 'orad3d_real' / 'refine_samples.jsonl'
 
 # Qwen/Qwen3-VL-2B-Instruct as published (text backbone = Qwen3-1.7B; vision tower of the
 # small Qwen3-VL models). Assumed from public configs; only the shapes matter here.

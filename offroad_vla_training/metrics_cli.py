@@ -7,7 +7,7 @@ target) and prints planar L2 under every convention, parse and failure rates (al
 the paper's own regex) and S_z. The real data has no occupancy, so S_trav is not computed.
 
     python -m offroad_vla_training.metrics_cli
-    python -m offroad_vla_training.metrics_cli --real-data ../shared/data/orad3d_real \\
+    python -m offroad_vla_training.metrics_cli --real-data test/data/orad3d_real \\
         --out metrics.json --gt-points 8
 """
 from __future__ import annotations
@@ -27,10 +27,9 @@ from offroad_vla_training.metrics import (DEFAULT_FAILURE_THRESHOLD_M, MetricsAc
                                           resample_by_index, to_jsonable)
 
 ANSWERS_FILE = 'test_frames_claude_haiku_outputs.jsonl'
-# <repo>/../shared/data/orad3d_real for a source checkout, else relative to the working folder.
-_REPO_REAL_DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'orad3d_real'
-DEFAULT_REAL_DATA = (_REPO_REAL_DATA if _REPO_REAL_DATA.is_dir()
-                     else Path('..') / 'shared' / 'data' / 'orad3d_real')
+# The copy in a source checkout's test data (test/data/orad3d_real/README.md says where it is
+# from); an installed package has none, so --real-data is needed there.
+DEFAULT_REAL_DATA = Path(__file__).resolve().parents[1] / 'test' / 'data' / 'orad3d_real'
 
 
 def score_answers(path: Path, gt_points: int = 0, dt: float = 0.5,

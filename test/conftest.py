@@ -19,7 +19,7 @@ os.environ.setdefault('TRANSFORMERS_OFFLINE', '1')
 os.environ.setdefault('TOKENIZERS_PARALLELISM', 'false')
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-REAL_DATA = REPO_ROOT.parent / 'shared' / 'data' / 'orad3d_real'
+REAL_DATA = REPO_ROOT / 'test' / 'data' / 'orad3d_real'
 
 
 @pytest.fixture(scope='session')
@@ -29,7 +29,7 @@ def repo_root() -> Path:
 
 @pytest.fixture(scope='session')
 def real_data_dir() -> Path:
-    """Real ORAD-3D samples shipped in ../shared (DESIGN.md section 4)."""
+    """Real ORAD-3D samples copied into test/data (provenance in its README)."""
     if not REAL_DATA.is_dir():
         pytest.fail(f'real ORAD-3D samples not found at {REAL_DATA}')
     return REAL_DATA

@@ -139,7 +139,7 @@ def test_complete_trajectories_take_the_float32_screen_with_the_same_answer():
 
 def _real_orad_paths():
     """The ground-truth paths of the real ORAD-3D test frames (first 8 points)."""
-    path = (Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'orad3d_real'
+    path = (Path(__file__).resolve().parent / 'data' / 'orad3d_real'
             / 'test_frames_claude_haiku_outputs.jsonl')
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     return np.array([r['gt_points'][:8] for r in rows if len(r['gt_points']) >= 8])
