@@ -1,0 +1,119 @@
+"""Image-blind floors: built from training ground truth only, scored on exactly the frames of an
+earlier run by the same metrics code (occupancy included), written as a run folder."""
+import json
+
+import numpy as np
+import pytest
+
+from offroad_vla_training import evaluate, floors
+from offroad_vla_training.metrics import MetricsAccumulator, load_occupancy
+
+
+def _lines(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+@pytest.fixture(scope='module')
+def world(synthetic_root, tmp_path_factory):
+    """Training records of the synthetic world and a scored run on its testing frames."""
+    from offroad_vla_training.orad3d import OradDataset
+    from offroad_vla_training.records import sft_record
+
+    tmp = tmp_path_factory.mktemp('floors')
+    dataset = OradDataset(synthetic_root)
+    train = list(dataset.iter_frames('training'))
+    records = tmp / 'sft_train.jsonl'
+    records.write_text(''.join(json.dumps(sft_record(f, 'a track')) + '\n' for f in train))
+    frames = evaluate.select_frames(list(dataset.iter_frames('testing')), 7)
+    # The run answers all but one frame (a parse failure must not change the floor's frames).
+    predictions = {f.key: evaluate.Prediction(f.waypoints + [0.5, 0.0, 0.0])
+                   for f in frames[1:]}
+    like = tmp / 'run'
+    evaluate.evaluate_frames(frames, predictions, like, name='run', num_plots=0,
+                             progress=False,
+                             run_info={'source': {'kind': 'orad3d', 'root': str(synthetic_root),
+                                                  'split': 'testing', 'target': 'poses'},
+                                       'num_waypoints': 8, 'dt': 0.5})
+    return {'records': records, 'like': like, 'frames': frames,
+            'train': np.stack([f.waypoints for f in train]), 'tmp': tmp}
+
+
+@pytest.mark.parametrize('kind', floors.KINDS)
+def test_floor_scores_the_same_frames_with_the_evaluate_metrics(world, kind):
+    out = world['tmp'] / f'floor_{kind}'
+    result = floors.run_floor(world['records'], world['like'], out, kind)
+    train = world['train']
+    if kind == 'mean':
+        expected = train.mean(axis=0)
+    else:
+        steps = np.diff(np.concatenate([np.zeros((len(train), 1, 3)), train], 1)[..., :2], axis=1)
+        length = np.linalg.norm(steps, axis=-1).sum(axis=1).mean()
+        expected = np.zeros((8, 3))
+        expected[:, 1] = length * np.arange(1, 9) / 8
+        assert result['run']['mean_training_speed_mps'] == pytest.approx(length / 4.0)
+        assert np.all(np.diff(expected[:, 1]) > 0) and not expected[:, [0, 2]].any()
+    assert np.allclose(result['run']['trajectory'], expected)
+
+    # Same frames, same order, same ground truth as the run it is like; every frame answered.
+    rows = _lines(out / 'predictions.jsonl')
+    like_rows = _lines(world['like'] / 'predictions.jsonl')
+    assert [r['key'] for r in rows] == [r['key'] for r in like_rows]
+    assert [r['gt'] for r in rows] == [r['gt'] for r in like_rows]
+    assert all(np.allclose(r['pred'], expected) for r in rows)
+
+    # The metrics are the accumulator's, with each frame's occupancy (S_trav defined).
+    acc = MetricsAccumulator(dt=0.5)
+    for frame in world['frames']:
+        acc.add(expected, frame.waypoints, occupancy=load_occupancy(frame.occupancy_path))
+    want = acc.result()
+    got = json.loads((out / 'metrics.json').read_text())
+    m = got['metrics']
+    assert m['num_frames'] == len(world['frames']) and m['num_parse_failures'] == 0
+    assert m['l2']['window']['avg'] == pytest.approx(want['l2']['window']['avg'])
+    assert m['failure_rate'] == pytest.approx(want['failure_rate'])
+    assert m['s_trav']['num_defined'] == len(world['frames'])
+    assert m['s_trav']['mean'] == pytest.approx(want['s_trav']['mean'])
+    assert m['s_z']['mean'] == pytest.approx(want['s_z']['mean'])
+    assert got['run']['image_blind'] and got['run']['floor'] == kind
+    assert got['run']['num_frames_without_occupancy_source'] == 0
+    assert got['name'] == floors.NAMES[kind]
+    assert (out / 'results.md').is_file() and (out / 'summary.png').is_file()
+
+
+def test_make_floors_reuses_current_folders_and_redoes_stale_ones(world, tmp_path):
+    made = floors.make_floors(world['records'], world['like'], tmp_path)
+    assert set(made) == {'mean', 'straight'}
+    assert made['mean'] == floors.floor_dir(tmp_path, 'mean')
+    assert floors.floor_is_current(made['mean'], world['records'], world['like'])
+    stamp = (made['mean'] / 'metrics.json').stat().st_mtime_ns
+    floors.make_floors(world['records'], world['like'], tmp_path, kinds=('mean',))
+    assert (made['mean'] / 'metrics.json').stat().st_mtime_ns == stamp
+    # Other frames: the floor no longer matches its run.
+    other = tmp_path / 'other'
+    other.mkdir()
+    (other / 'predictions.jsonl').write_text(
+        (world['like'] / 'predictions.jsonl').read_text().split('\n', 1)[1])
+    assert not floors.floor_is_current(made['mean'], world['records'], other)
+
+
+def test_floor_command_line_and_errors(world, tmp_path, capsys):
+    out = tmp_path / 'cli'
+    assert floors.main(['--records', str(world['records']), '--like', str(world['like']),
+                        '--out', str(out), '--kind', 'straight']) == 0
+    assert 'L2 avg' in capsys.readouterr().out
+    assert len(_lines(out / 'predictions.jsonl')) == len(world['frames'])
+    assert floors.main(['--records', str(world['records']), '--like', str(tmp_path / 'none'),
+                        '--out', str(out), '--kind', 'mean']) == 2
+    assert 'cannot read predictions.jsonl' in capsys.readouterr().err
+    short = tmp_path / 'short.jsonl'
+    short.write_text(json.dumps({'meta': {'waypoints': [[0, 1, 0]] * 4, 'dt': 0.5}}) + '\n')
+    with pytest.raises(ValueError, match='4 waypoints per frame'):
+        floors.run_floor(short, world['like'], out, 'mean')
+
+
+def test_bag_run_frames_are_rebuilt_from_rows_without_occupancy(world, tmp_path):
+    rows = _lines(world['like'] / 'predictions.jsonl')
+    frames, missing = floors.frames_like(rows, {'source': {'kind': 'bag'}, 'dt': 0.5})
+    assert missing == len(rows)
+    assert [f.key for f in frames] == [r['key'] for r in rows]
+    assert all(f.occupancy_path is None for f in frames)
