@@ -1,14 +1,20 @@
 """``demo_output/REPORT.md``: the demo's results, stated as measured.
 
-Reads what the stages wrote (``stages/*.json``, each run's ``metrics.json``, the trainers'
-``training_log.json``) and writes the report plus ``figures/training_curves.png``. Comparisons
-in the text are computed from the numbers, never written in advance.
+Reads what the stages wrote (``stages/*.json``, each run's ``metrics.json`` and
+``predictions.jsonl``, the trainers' ``training_log.json``) and writes the report plus
+``figures/training_curves.png``. Comparisons in the text are computed from the numbers, never
+written in advance: every run gets a 95 % bootstrap interval over test scenes
+(:mod:`~offroad_vla_training.intervals`), every trained arm a paired interval of its difference
+to the image-blind floors (:mod:`~offroad_vla_training.floors`), turn and slope agreement
+(:mod:`~offroad_vla_training.directions`) says whether the answers follow the image, and the
+paper's directions are stated as reproduced or not, with the numbers.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
@@ -95,6 +101,324 @@ def _compare(label_a: str, a: dict, label_b: str, b: dict) -> str:
             f'S_z {za:.3f} vs {zb:.3f} ({word(za, zb, True)}).')
 
 
+# --------------------------------------------------------------------------------------------
+# Honest measurement: floors, scene-bootstrap intervals, direction agreement
+
+FLOOR_RECORDS = ('sft_refined_train.jsonl', 'sft_raw_train.jsonl')
+ROLE_BLIND = 'image-blind floor'
+ROLE_MODEL_FLOOR = 'model floor (no adapter)'
+ROLE_ARM = 'trained arm'
+RESAMPLES = 2000
+
+
+@dataclass
+class MeasuredRun:
+    """One row of the measured tables: a run folder (or why there is none)."""
+
+    name: str
+    folder: Path
+    role: str
+    kind: Optional[str] = None      # sft / orpo for trained arms
+    language: Optional[str] = None  # raw / refined for SFT arms
+    rows: Optional[list] = None
+    metrics: Optional[dict] = None
+    missing: Optional[str] = None
+
+
+def _eval_folder(layout, name: str) -> Path:
+    from offroad_vla_training.demo import _eval_dir
+
+    return _eval_dir(layout, name)
+
+
+def _has_rows(folder: Path) -> bool:
+    return (folder / 'predictions.jsonl').is_file() and (folder / 'metrics.json').is_file()
+
+
+def ensure_floors(layout, eval_runs: Dict[str, tuple]) -> Optional[str]:
+    """Make (or reuse) the image-blind floors in ``eval/floor_<kind>`` on the frames of the
+    first in-process run; returns why they could not be made, or None."""
+    from offroad_vla_training import floors
+
+    records = next((layout.records / n for n in FLOOR_RECORDS
+                    if (layout.records / n).is_file()), None)
+    if records is None:
+        return f'no training SFT records in {layout.records}'
+    # The frames of a trained arm first (all in-process runs score the same frames).
+    names = sorted(eval_runs, key=lambda n: not _spec(eval_runs[n])[0])
+    like = next((_eval_folder(layout, n) for n in names if _has_rows(_eval_folder(layout, n))),
+                None)
+    if like is None:
+        return 'no in-process evaluation run to take the test frames from'
+    try:
+        floors.make_floors(records, like, layout.evals)
+    except (ValueError, OSError) as exc:
+        return f'{type(exc).__name__}: {exc}'
+    return None
+
+
+def _spec(value) -> Tuple[Optional[str], bool]:
+    """(adapter, in-context baseline) of an ``EVAL_RUNS`` entry (tuple or dict)."""
+    if isinstance(value, dict):
+        return value.get('adapter'), bool(value.get('baseline'))
+    value = tuple(value) + (None, False)
+    return value[0], bool(value[1])
+
+
+def _arm_kind(adapter: str, adapters: Dict[str, tuple]) -> Tuple[Optional[str], Optional[str]]:
+    """(sft|orpo, raw|refined) of an adapter from the demo's ``ADAPTERS`` table."""
+    spec = adapters.get(adapter)
+    if isinstance(spec, dict):
+        kind, records = spec.get('kind'), str(spec.get('records', ''))
+    elif spec:
+        kind, records = spec[0], str(spec[1]) if len(spec) > 1 else ''
+    else:
+        kind, records = ('orpo' if 'orpo' in adapter else 'sft'), adapter
+    text = f'{adapter} {records}'
+    language = 'raw' if 'raw' in text else 'refined'
+    return kind, language
+
+
+def _load_run(run: MeasuredRun) -> MeasuredRun:
+    from offroad_vla_training.intervals import read_rows
+
+    if not _has_rows(run.folder):
+        run.missing = f'no predictions.jsonl and metrics.json in {run.folder}'
+        return run
+    try:
+        content = json.loads((run.folder / 'metrics.json').read_text())
+        run.rows = read_rows(run.folder)
+        run.metrics = _restore(content['metrics'])
+    except (OSError, json.JSONDecodeError, KeyError) as exc:
+        run.rows = run.metrics = None
+        run.missing = f'unreadable run in {run.folder}: {exc}'
+        return run
+    if not run.rows:
+        run.missing, run.rows = f'no frames in {run.folder / "predictions.jsonl"}', None
+    return run
+
+
+def gather_runs(layout, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple],
+                floor_error: Optional[str] = None) -> Dict[str, object]:
+    """The runs of the measured tables: image-blind floors, other floor folders
+    (``eval/floor_*``, e.g. an untrained model), untrained in-process runs, trained arms."""
+    from offroad_vla_training import floors
+
+    runs: List[MeasuredRun] = []
+    for kind in floors.KINDS:
+        folder = floors.floor_dir(layout.evals, kind)
+        runs.append(_load_run(MeasuredRun(floors.NAMES[kind], folder, ROLE_BLIND)))
+    known = {floors.floor_dir(layout.evals, k).name for k in floors.KINDS}
+    for folder in sorted(layout.evals.glob('floor_*')) if layout.evals.is_dir() else []:
+        if folder.name in known or not folder.is_dir():
+            continue
+        content = _load(folder / 'metrics.json') or {}
+        blind = bool((content.get('run') or {}).get('image_blind'))
+        runs.append(_load_run(MeasuredRun(content.get('name') or folder.name, folder,
+                                          ROLE_BLIND if blind else ROLE_MODEL_FLOOR)))
+    for name, value in eval_runs.items():
+        adapter, _ = _spec(value)
+        run = MeasuredRun(name, _eval_folder(layout, name),
+                          ROLE_ARM if adapter else ROLE_MODEL_FLOOR)
+        if adapter:
+            run.kind, run.language = _arm_kind(adapter, adapters)
+        runs.append(_load_run(run))
+    return {'runs': runs, 'floor_error': floor_error}
+
+
+def _pct(value: float) -> str:
+    return 'n/a' if not math.isfinite(value) else f'{100 * value:.1f} %'
+
+
+def _diff_text(entry: dict, digits: int = 2, scale: float = 1.0, unit: str = '') -> str:
+    from offroad_vla_training.intervals import format_interval
+
+    return format_interval(entry, digits, scale) + unit
+
+
+def _paper_direction(label: str, metric: str, winner: MeasuredRun, loser: MeasuredRun,
+                     paper: str, resamples: int) -> str:
+    """One sentence: does ``winner`` (the paper's better method) beat ``loser`` on
+    ``metric`` here, with the paired scene-bootstrap interval of the difference."""
+    from offroad_vla_training.intervals import LOWER_IS_BETTER, paired_intervals, verdict
+
+    try:
+        diff = paired_intervals(winner.rows, loser.rows, resamples=resamples)[metric]
+    except ValueError as exc:
+        return f'- {label} ({paper}): not measured ({exc}).'
+    digits, scale, unit, diff_unit = {
+        'l2_avg': (2, 1.0, ' m', ' m'), 'failure_rate': (1, 100.0, ' %', ' pp'),
+        's_trav': (3, 1.0, '', ''), 's_z': (3, 1.0, '', '')}[metric]
+    a, b, d = diff['a'], diff['b'], diff['value']
+    lower = LOWER_IS_BETTER[metric]
+    what = {'l2_avg': 'L2 avg', 'failure_rate': 'failure rate', 's_trav': 'S_trav',
+            's_z': 'S_z'}[metric]
+    numbers = (f'{what} {scale * a:.{digits}f} vs {scale * b:.{digits}f}{unit}, difference '
+               f'{_diff_text(diff, digits, scale, diff_unit)} (paired, 95 % over test scenes)')
+    v = verdict(diff, metric)
+    if v == 'undefined' or not math.isfinite(d):
+        outcome = 'cannot be judged (the metric is undefined for one of the runs)'
+    elif v == 'better':
+        outcome = 'reproduces: the interval lies entirely on the paper\'s side of 0'
+    elif (d < 0) == lower and d != 0:
+        outcome = ('points the paper\'s way but is not shown: the interval includes 0')
+    else:
+        outcome = ('does not reproduce: ' + winner.name + ' is '
+                   + ('worse' if v == 'worse' else 'not better') + ' here')
+    return f'- {label} ({paper}): {numbers}; the direction {outcome}.'
+
+
+def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
+                      seed: int = 0) -> List[str]:
+    """Markdown lines: every run with scene-bootstrap intervals, each trained arm against the
+    image-blind floors (paired), turn and slope agreement, and the paper's directions."""
+    from offroad_vla_training import directions, floors, intervals
+
+    runs: List[MeasuredRun] = gathered['runs']
+    present = [r for r in runs if r.rows]
+    lines = ['', '## Against image-blind floors, with 95 % intervals over test scenes', '']
+    if gathered.get('floor_error'):
+        lines.append(f'- The image-blind floors could not be made: {gathered["floor_error"]}.')
+    lines.append(
+        f'Floors answer without the image: `{floors.NAMES["mean"]}` repeats the mean of the '
+        'training trajectories; `' + floors.NAMES['straight'] + '` drives straight ahead, flat, '
+        'at the mean training speed. Intervals: percentile bootstrap over test scenes '
+        f'(drives; their frames are near-copies), {resamples} draws, seed {seed}; the paired '
+        'intervals use the same draw for both runs on the same frames.')
+    for run in runs:
+        info = ((_load(run.folder / 'metrics.json') or {}).get('run') or {}
+                if run.role == ROLE_BLIND and run.metrics is not None else {})
+        if info.get('num_training_trajectories'):
+            speed = info.get('mean_training_speed_mps')
+            lines.append(f'- {run.name}: from {info["num_training_trajectories"]} training '
+                         'trajectories' + (f'; mean speed {speed:.2f} m/s (mean path length '
+                                           f'{info["mean_training_path_length_m"]:.2f} m)'
+                                           if info.get('floor') == 'straight' and speed
+                                           else '') + '.')
+    lines += ['', '| Run | Role | L2 avg (m) | Failure rate (%) | Parse failures | S_trav | S_z '
+              '| Frames / scenes |', '|---|---|---:|---:|---:|---:|---:|---:|']
+    boot: Dict[str, dict] = {}
+    for run in runs:
+        if not run.rows:
+            lines.append(f'| {run.name} | {run.role} | missing | | | | | |')
+            continue
+        b = boot[run.name] = intervals.run_intervals(run.rows, resamples=resamples, seed=seed)
+        m = run.metrics
+        lines.append(
+            f'| {run.name} | {run.role} | {intervals.format_interval(b["l2_avg"])} | '
+            f'{intervals.format_interval(b["failure_rate"], 1, 100.0)} | '
+            f'{m["num_parse_failures"]} ({_pct(m["parse_failure_rate"])}) | '
+            f'{intervals.format_interval(b["s_trav"], 3)} | '
+            f'{intervals.format_interval(b["s_z"], 3)} | {b["num_frames"]} / '
+            f'{b["num_scenes"]} |')
+    for run in runs:
+        if run.missing:
+            lines.append(f'- {run.name}: not measured ({run.missing}).')
+
+    blind = [r for r in present if r.role == ROLE_BLIND]
+    arms = [r for r in present if r.role == ROLE_ARM]
+    lines += ['', '### Each trained arm against the image-blind floors (paired)', '']
+    if not blind or not arms:
+        lines.append('Not computed: ' + ('no image-blind floor run' if not blind
+                                         else 'no trained arm run') + ' was found.')
+    else:
+        best_l2 = min(blind, key=lambda r: _finite(boot[r.name]['l2_avg']['value']))
+        best_fail = min(blind, key=lambda r: _finite(boot[r.name]['failure_rate']['value']))
+        lines.append(f'Best image-blind floor: on L2 avg `{best_l2.name}`, on failure rate '
+                     f'`{best_fail.name}`. Differences are arm minus floor (negative: the arm '
+                     'is better); "beats" means the whole 95 % interval is below 0.')
+        lines += ['', '| Arm | Floor | L2 avg difference (m) | Failure rate difference (pp) '
+                  '| Beats it on both |', '|---|---|---:|---:|---|']
+        ratios: Dict[str, float] = {}
+        beats: Dict[str, bool] = {}
+        for arm in arms:
+            beaten = []
+            for floor in blind:
+                try:
+                    d = intervals.paired_intervals(arm.rows, floor.rows, resamples=resamples,
+                                                   seed=seed)
+                except ValueError as exc:  # no shared frame: say so, do not pair
+                    lines.append(f'| {arm.name} | {floor.name} | {exc} | | no |')
+                    beaten.append(False)
+                    continue
+                both = (intervals.verdict(d['l2_avg'], 'l2_avg') == 'better'
+                        and intervals.verdict(d['failure_rate'], 'failure_rate') == 'better')
+                beaten.append(both)
+                tags = [t for t, r in (('best on L2', best_l2), ('best on failure', best_fail))
+                        if r is floor]
+                lines.append(
+                    f'| {arm.name} | {floor.name}' + (f' ({", ".join(tags)})' if tags else '')
+                    + f' | {intervals.format_interval(d["l2_avg"])} | '
+                    f'{intervals.format_interval(d["failure_rate"], 1, 100.0)} | '
+                    f'{"yes" if both else "no"} |')
+            floor_l2 = boot[best_l2.name]['l2_avg']['value']
+            ratios[arm.name] = (boot[arm.name]['l2_avg']['value'] / floor_l2 if floor_l2
+                                else math.nan)
+            beats[arm.name] = all(beaten)
+        lines.append('')
+        best = boot[best_l2.name]['l2_avg']['value']
+        for arm in arms:
+            m = arm.metrics
+            lines.append(f'- {arm.name}: beats every image-blind floor on L2 avg and failure rate '
+                         f'(paired intervals below 0): **{"yes" if beats[arm.name] else "no"}**; '
+                         f'L2 avg {_ratio_text(ratios[arm.name])} the best floor\'s '
+                         f'({best:.2f} m; goal: at most 0.6x), failure rate '
+                         f'{_pct(m["failure_rate"])} (goal: under 20 %), parse failures '
+                         f'{_pct(m["parse_failure_rate"])}.')
+
+    lines += ['', '### Does the answer follow the image? Turn side and slope sign', '',
+              f'On the test frames whose final ground-truth waypoint lies more than '
+              f'{directions.TURN_M:g} m to one side (turn) or more than {directions.SLOPE_M:g} m '
+              'up or down (slope): balanced accuracy (mean of the per-class recalls; always '
+              'answering one side scores 50 %) of the trajectory (sign of the final predicted '
+              'waypoint) and of the generated description (its direction words; none, or both '
+              'sides named, is no answer). No answer counts as wrong. Correct / frames per '
+              'class in brackets.', '',
+              '| Run | Turn: trajectory | Turn: description | Slope: trajectory | Slope: '
+              'description |', '|---|---:|---:|---:|---:|']
+    for run in present:
+        agree = directions.direction_agreement(run.rows)
+        lines.append(f'| {run.name} | '
+                     + ' | '.join(directions.format_agreement(agree[k][s])
+                                  for k in ('turn', 'slope')
+                                  for s in ('trajectory', 'description')) + ' |')
+    if not present:
+        lines.append('| (no run found) | | | | |')
+
+    lines += ['', '### The paper\'s directions, as measured here', '']
+    sft = {r.language: r for r in arms if r.kind == 'sft'}
+    orpos = [r for r in arms if r.kind == 'orpo']
+    if 'refined' in sft and 'raw' in sft:
+        lines.append(_paper_direction('Refined vs raw language (SFT) on L2 avg', 'l2_avg',
+                                      sft['refined'], sft['raw'],
+                                      'paper: 0.97 vs 1.01 m', resamples))
+    else:
+        lines.append('- Refined vs raw language: not measured (an SFT run is missing).')
+    if orpos and 'refined' in sft:
+        for orpo in orpos:
+            lines.append(_paper_direction(f'{orpo.name} vs {sft["refined"].name} on S_z',
+                                          's_z', orpo, sft['refined'],
+                                          'paper: 0.322 vs 0.428, lower is better',
+                                          resamples))
+            lines.append(_paper_direction(f'{orpo.name} vs {sft["refined"].name} on S_trav',
+                                          's_trav', orpo, sft['refined'],
+                                          'paper: 0.644 vs 0.621, higher is better',
+                                          resamples))
+    else:
+        lines.append('- ORPO vs SFT: not measured (' + ('no ORPO run' if not orpos
+                                                        else 'the refined SFT run is missing')
+                     + ').')
+    return lines
+
+
+def _finite(value: float) -> float:
+    return value if math.isfinite(value) else math.inf
+
+
+def _ratio_text(ratio: float) -> str:
+    return 'n/a x' if not math.isfinite(ratio) else f'{ratio:.2f}x'
+
+
 def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple]) -> Path:
     from offroad_vla_training.demo import _eval_dir, atomic_write
     from offroad_vla_training.evaluate import results_markdown
@@ -169,6 +493,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         lines += table.split('\n', 2)[2].replace('## ', '### ').splitlines()
     else:
         lines.append('No evaluation results were found.')
+    lines += measured_sections(gather_runs(layout, eval_runs, adapters,
+                                           ensure_floors(layout, eval_runs)))
     lines += ['', '## Through planner_node (bags replayed over DDS)', '']
     if node_runs:
         lines += results_markdown([(n, m) for n, m, _, _ in node_runs]).split(

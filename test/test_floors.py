@@ -117,3 +117,108 @@ def test_bag_run_frames_are_rebuilt_from_rows_without_occupancy(world, tmp_path)
     assert missing == len(rows)
     assert [f.key for f in frames] == [r['key'] for r in rows]
     assert all(f.occupancy_path is None for f in frames)
+
+
+# --------------------------------------------------------------------------------------------
+# The demo report: floors, intervals, paired differences, directions, missing runs
+
+EVAL_RUNS = {'Base model (no adapter)': (None, False),
+             'SFT, raw language': ('sft_raw', False),
+             'SFT, refined language': ('sft_refined', False),
+             'Terrain-aware ORPO': ('orpo', False)}
+ADAPTERS = {'sft_raw': ('sft', 'sft_raw_train.jsonl'),
+            'sft_refined': ('sft', 'sft_refined_train.jsonl'),
+            'orpo': ('orpo', 'orpo_train.jsonl')}
+
+
+def _side(frame):
+    return 'left' if frame.waypoints[-1, 0] < 0 else 'right'
+
+
+def test_report_has_floors_intervals_paired_differences_and_directions(world, tmp_path):
+    import shutil
+
+    from offroad_vla_training import demo
+    from offroad_vla_training.demo_report import write_report
+
+    layout = demo.Layout(tmp_path / 'demo')
+    layout.records.mkdir(parents=True)
+    shutil.copy(world['records'], layout.records / 'sft_refined_train.jsonl')
+    frames = world['frames']
+    run_info = json.loads((world['like'] / 'metrics.json').read_text())['run']
+    rng = np.random.default_rng(0)
+    answers = {
+        # refined: close to the truth, and says the side; raw: farther off, says nothing
+        'SFT, refined language': {f.key: evaluate.Prediction(
+            f.waypoints + rng.normal(0, 0.05, (8, 3)),
+            description=f'The path curves to the {_side(f)}.') for f in frames},
+        'SFT, raw language': {f.key: evaluate.Prediction(f.waypoints + [0.6, 0.6, 0.0])
+                              for f in frames},
+        'Base model (no adapter)': {},  # no trajectory at all
+    }
+    for name, predictions in answers.items():
+        evaluate.evaluate_frames(frames, predictions, demo._eval_dir(layout, name), name=name,
+                                 run_info=run_info, num_plots=0, progress=False)
+    # An extra floor folder the demo may provide (a model, not image-blind).
+    evaluate.evaluate_frames(frames, {}, layout.evals / 'floor_untrained',
+                             name='Untrained model', num_plots=0, progress=False)
+
+    text = write_report(layout, demo.SCALES['tiny'], EVAL_RUNS, ADAPTERS).read_text()
+    # The report made the floors itself, on the arms' frames.
+    for kind in floors.KINDS:
+        assert floors.floor_is_current(floors.floor_dir(layout.evals, kind),
+                                       layout.records / 'sft_refined_train.jsonl',
+                                       demo._eval_dir(layout, 'SFT, raw language'))
+        row = next(line for line in text.splitlines()
+                   if line.startswith(f'| {floors.NAMES[kind]} | image-blind floor |'))
+        assert row.count('[') >= 3 and f'| {len(frames)} / 2 |' in row
+    assert '| Untrained model | model floor (no adapter) |' in text
+    assert '| Base model (no adapter) | model floor (no adapter) | n/a |' in text
+    # A missing run is named, and so are the comparisons it would have made.
+    assert '| Terrain-aware ORPO | trained arm | missing |' in text
+    assert 'Terrain-aware ORPO: not measured (no predictions.jsonl' in text
+    assert 'ORPO vs SFT: not measured (no ORPO run)' in text
+
+    # Paired differences: the refined arm is far below both floors on L2.
+    pairs = [line for line in text.splitlines()
+             if line.startswith('| SFT, refined language | Floor:')]
+    assert len(pairs) == 2
+    for line in pairs:
+        l2_cell = line.split(' | ')[2]
+        value, low, high = (float(v) for v in l2_cell.replace('[', '').replace(']', '')
+                            .replace(',', '').split())
+        assert low <= value <= high < 0
+    assert 'SFT, refined language: beats every image-blind floor' in text
+    # The refined arm is better than raw on every frame: the paper's direction reproduces.
+    line = next(s for s in text.splitlines() if s.startswith('- Refined vs raw language'))
+    assert 'reproduces: the interval lies entirely' in line and 'paper: 0.97 vs 1.01 m' in line
+
+    # Directions: the refined arm's descriptions name the side; the raw arm says nothing.
+    def cells(name):
+        row = next(s for s in text.splitlines() if s.startswith(f'| {name} | ')
+                   and '(left ' in s)
+        return [c.strip() for c in row.strip('|').split('|')][1:]
+
+    turn_m = [f.waypoints[-1, 0] for f in frames if abs(f.waypoints[-1, 0]) > 1.5]
+    left = sum(x < 0 for x in turn_m)
+    refined, raw_cells = cells('SFT, refined language'), cells('SFT, raw language')
+    assert refined[1] == (f'100.0 % (left {left}/{left}, right {len(turn_m) - left}/'
+                          f'{len(turn_m) - left})')
+    assert raw_cells[1].startswith('0.0 % (left 0/') and refined[0].startswith('100.0 %')
+    assert cells(floors.NAMES['straight'])[0].startswith('0.0 %')  # x = 0: no side
+    # The earlier report content is still there.
+    assert '## Results on the held-out testing drives (in-process)' in text
+    assert '| SFT, refined language |' in text
+
+
+def test_report_renders_without_any_run(tmp_path):
+    from offroad_vla_training import demo
+    from offroad_vla_training.demo_report import write_report
+
+    layout = demo.Layout(tmp_path / 'empty')
+    layout.out.mkdir(parents=True)
+    text = write_report(layout, demo.SCALES['tiny'], EVAL_RUNS, ADAPTERS).read_text()
+    assert 'The image-blind floors could not be made: no training SFT records' in text
+    assert 'Not computed: no image-blind floor run was found.' in text
+    assert 'Refined vs raw language: not measured' in text
+    assert '| (no run found) |' in text
