@@ -13,9 +13,12 @@ planner_node:
     adapter: ''
     device: auto            # auto | cpu | cuda | cuda:N | mps
     dtype: auto             # auto | float32 | float16 | bfloat16
-    mode: reason            # reason (description, then trajectory) | trajectory_only
-    num_waypoints: 8        # 0.5 s apart: t+0.5 ... t+4.0 s
-    decimals: -1            # -1 = as the adapter was trained (its answer_format.json), else 2
+    # The trajectory and image settings default to the adapter's train/serve contract
+    # (answer_format.json beside it); a value set here that contradicts it is refused.
+    mode: ''                # '' = from the adapter (else reason) | reason | trajectory_only
+    num_waypoints: 0        # 0 = from the adapter (else 8, 0.5 s apart)
+    decimals: -1            # -1 = from the adapter (else 2)
+    image_max_pixels: 0     # 0 = from the adapter (else 65536)
     max_new_tokens: 0       # 0 = the planner's own budget for the mode and waypoint count
     image_topic: /camera/image_raw
     compressed: false       # true: sensor_msgs/CompressedImage on <image_topic>/compressed

@@ -40,7 +40,7 @@ from std_msgs.msg import Header, String
 from offroad_vla_planner import messages
 from offroad_vla_planner.plan import Plan, Planner
 from offroad_vla_planner.prompting import MODES
-from offroad_vla_planner.trajectory import model_to_ros
+from offroad_vla_planner.trajectory import DEFAULT_NUM_WAYPOINTS, model_to_ros
 
 NODE_NAME = 'planner_node'
 
@@ -50,9 +50,10 @@ PARAMETER_DEFAULTS: Dict[str, object] = {
     'adapter': '',
     'device': 'auto',
     'dtype': 'auto',
-    'mode': 'reason',
-    'num_waypoints': 8,
+    'mode': '',
+    'num_waypoints': 0,
     'decimals': -1,
+    'image_max_pixels': 0,
     'max_new_tokens': 0,
     'image_topic': '/camera/image_raw',
     'compressed': False,
@@ -73,10 +74,14 @@ PARAMETER_DESCRIPTIONS = {
     'adapter': 'LoRA adapter folder; empty = base model only (read at start-up)',
     'device': "torch device: auto, cpu, cuda, cuda:N or mps (read at start-up)",
     'dtype': 'auto, float32, float16 or bfloat16 (read at start-up)',
-    'mode': 'reason (description, then trajectory) or trajectory_only (read at start-up)',
-    'num_waypoints': 'waypoints per trajectory, 0.5 s apart (read at start-up)',
-    'decimals': 'decimals of the trajectory text; -1 = as the adapter was trained '
-                '(answer_format.json), else 2 (read at start-up)',
+    'mode': "reason (description, then trajectory) or trajectory_only; '' = as the adapter "
+            'was trained (its answer_format.json), else reason (read at start-up)',
+    'num_waypoints': 'waypoints per trajectory; 0 = as the adapter was trained, else 8 '
+                     '(read at start-up)',
+    'decimals': 'decimals of the trajectory text; -1 = as the adapter was trained, else 2 '
+                '(read at start-up)',
+    'image_max_pixels': 'image budget in pixels; 0 = as the adapter was trained, else 65536 '
+                        '(read at start-up)',
     'max_new_tokens': 'generation budget; 0 = the planner picks one (read at start-up)',
     'image_topic': 'camera topic; with compressed:=true, <image_topic>/compressed is used',
     'compressed': 'subscribe to sensor_msgs/CompressedImage (JPEG/PNG) instead of Image',
@@ -111,14 +116,16 @@ class PlannerLoadError(RuntimeError):
 
 def validate_parameter(name: str, value) -> Optional[str]:
     """Why ``value`` is not acceptable for parameter ``name``, or None when it is."""
-    if name == 'mode' and value not in MODES:
-        return f'mode must be one of {MODES}, got {value!r}'
+    if name == 'mode' and value not in ('',) + MODES:
+        return f"mode must be one of {MODES} or '' (from the adapter), got {value!r}"
     if name == 'device' and not (value in DEVICES or _is_cuda_index(value)):
         return f'device must be one of {DEVICES} or cuda:N, got {value!r}'
     if name == 'dtype' and value not in DTYPES:
         return f'dtype must be one of {DTYPES}, got {value!r}'
-    if name == 'num_waypoints' and not 1 <= value <= MAX_WAYPOINTS:
-        return f'num_waypoints must be in 1..{MAX_WAYPOINTS}, got {value}'
+    if name == 'num_waypoints' and not 0 <= value <= MAX_WAYPOINTS:
+        return f'num_waypoints must be in 0..{MAX_WAYPOINTS} (0 = from the adapter), got {value}'
+    if name == 'image_max_pixels' and value != 0 and value < 32 * 32:
+        return f'image_max_pixels must be 0 (from the adapter) or >= 1024, got {value}'
     if name == 'decimals' and not -1 <= value <= 6:
         return f'decimals must be in -1..6 (-1 = from the adapter), got {value}'
     if name == 'max_new_tokens' and value < 0:
@@ -252,7 +259,6 @@ class PlannerNode(Node):
                 raise ValueError(f'invalid parameter: {problem}')
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._params = params
-        self._num_waypoints = int(params['num_waypoints'])
         self._frame_id = str(params['frame_id'])
         self._min_period_s = float(params['min_period_s'])
         self._camera_xyz = list(params['camera_xyz'])
@@ -260,6 +266,9 @@ class PlannerNode(Node):
 
         self._loaded_model = planner is None
         self._planner = planner if planner is not None else self._load_planner(params)
+        # The loaded planner knows its waypoint count (from the adapter's contract).
+        self._num_waypoints = int(getattr(self._planner, 'num_waypoints', 0)
+                                  or params['num_waypoints'] or DEFAULT_NUM_WAYPOINTS)
 
         self._stats = _Stats()
         self._slot = LatestSlot()
@@ -298,12 +307,20 @@ class PlannerNode(Node):
             # with a test double must not need them at all.
             from offroad_vla_planner.policy import VlaPlanner
 
-            return VlaPlanner(model, adapter=adapter or None, device=params['device'],
-                              dtype=params['dtype'], num_waypoints=int(params['num_waypoints']),
-                              mode=params['mode'],
-                              decimals=None if int(params['decimals']) < 0
-                              else int(params['decimals']),
-                              max_new_tokens=int(params['max_new_tokens']) or None)
+            # Unset values ('', 0, -1) come from the adapter's train/serve contract.
+            planner = VlaPlanner(
+                model, adapter=adapter or None, device=params['device'], dtype=params['dtype'],
+                num_waypoints=int(params['num_waypoints']) or None,
+                mode=params['mode'] or None,
+                decimals=None if int(params['decimals']) < 0 else int(params['decimals']),
+                max_pixels=int(params['image_max_pixels']) or None,
+                max_new_tokens=int(params['max_new_tokens']) or None)
+            settings = planner.settings
+            self.get_logger().info(
+                f'contract {planner.contract_source}: mode {settings["mode"]}, '
+                f'{settings["num_waypoints"]} waypoints at {settings["dt"]:g} s, '
+                f'{settings["decimals"]} decimals, {settings["image_max_pixels"]} pixels')
+            return planner
         except Exception as exc:  # noqa: BLE001 - any failure means "cannot load"
             reason = ' '.join(f'{type(exc).__name__}: {exc}'.split())
             if len(reason) > 1000:

@@ -12,9 +12,9 @@ the paper evaluated base models.
 """
 from __future__ import annotations
 
+import math
 import os
 import time
-import warnings
 from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -22,9 +22,8 @@ import numpy as np
 from offroad_vla_planner import answer_format, model_io
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.prompting import check_mode, prompt_messages
-from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_DT,
-                                            DEFAULT_NUM_WAYPOINTS, parse_trajectory,
-                                            parse_trajectory_lenient, split_completion)
+from offroad_vla_planner.trajectory import (parse_trajectory, parse_trajectory_lenient,
+                                            split_completion)
 
 Demo = Tuple[object, str]
 
@@ -57,16 +56,23 @@ def _to_pil(source, max_pixels: Optional[int]):
 class VlaPlanner:
     """The onboard planner (implements ``plan.Planner``).
 
+    Every setting of the train/serve contract (``answer_format``: mode, num_waypoints, dt,
+    decimals, target, max_pixels / min_pixels, and the prompt text) defaults to unset (None)
+    and is then taken from the adapter's ``answer_format.json`` (fields it lacks from the
+    model folder's), else from ``answer_format.DEFAULTS``. A value given explicitly that
+    contradicts the contract raises ``answer_format.ContractMismatch`` naming both values,
+    unless ``allow_contract_mismatch`` (then a loud warning).
+
     Args:
         model: Hugging Face id or local folder of the base model (or an already loaded model;
             then pass ``processor`` too).
         adapter: optional LoRA adapter folder (peft).
         device, dtype: where and in which precision to run ('auto': GPU + bf16 when possible).
-        num_waypoints, dt, decimals: the trajectory asked for (must match training);
-            ``decimals=None`` takes the adapter's ``answer_format.json`` (else 2).
-        mode: 'reason' (description then trajectory) or 'trajectory_only'.
+        num_waypoints, dt, decimals, mode, target: the trajectory asked for (see above).
+            ``mode``: 'reason' (description then trajectory) or 'trajectory_only'.
         max_new_tokens: generation budget; default covers the longest legal answer.
-        max_pixels: images with more pixels are shrunk (aspect kept) before the processor.
+        max_pixels, min_pixels: the image budget: images with more pixels are shrunk (aspect
+            kept) before the processor, which resizes into [min_pixels, max_pixels].
         constrained: constrain the trajectory to the grammar (every plan parses).
         baseline_demos: in-context demonstrations ``[(image, answer_text), ...]`` (see
             ``baseline.select_demos``) or a path to SFT records to pick them from; enables
@@ -74,34 +80,42 @@ class VlaPlanner:
         merge_adapter: fold the adapter into the weights after loading.
         int_digits: magnitude bound of the constrained grammar (|value| < 10 ** int_digits).
         processor: a processor to use instead of loading one.
+        allow_contract_mismatch: accept explicit settings that contradict the contract.
 
     Raises:
         model_io.ModelNotFoundError: model or adapter not found (the message says how to
             provide it).
+        answer_format.ContractMismatch: an explicit setting contradicts the contract.
     """
 
     def __init__(self, model, adapter: Optional[Union[str, os.PathLike]] = None,
-                 device: str = 'auto', dtype='auto', num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
-                 mode: str = 'reason', max_new_tokens: Optional[int] = None,
-                 decimals: Optional[int] = None, dt: float = DEFAULT_DT,
-                 max_pixels: Optional[int] = 65536, constrained: bool = True,
+                 device: str = 'auto', dtype='auto', num_waypoints: Optional[int] = None,
+                 mode: Optional[str] = None, max_new_tokens: Optional[int] = None,
+                 decimals: Optional[int] = None, dt: Optional[float] = None,
+                 max_pixels: Optional[int] = None, constrained: bool = True,
                  baseline_demos: Optional[Union[Sequence[Demo], str, os.PathLike]] = None,
-                 merge_adapter: bool = False, int_digits: int = 2, processor=None):
+                 merge_adapter: bool = False, int_digits: int = 2, processor=None,
+                 min_pixels: Optional[int] = None, target: Optional[str] = None,
+                 allow_contract_mismatch: bool = False):
         from offroad_vla_planner import decoding
 
-        self.mode = check_mode(mode)
-        if num_waypoints < 1:
-            raise ValueError(f'num_waypoints must be >= 1, got {num_waypoints}')
-        self.num_waypoints = int(num_waypoints)
-        self.answer_format = (answer_format.read_format(adapter)
-                              or answer_format.read_format(model if isinstance(
-                                  model, (str, os.PathLike)) else None))
-        self.decimals = int(self._from_format('decimals', decimals, DEFAULT_DECIMALS))
-        self._from_format('mode', self.mode, None)
-        self._from_format('num_waypoints', self.num_waypoints, None)
-        self._from_format('dt', float(dt), None)
-        self.dt = float(dt)
-        self.max_pixels = None if max_pixels is None else int(max_pixels)
+        self.contract, self.contract_source = answer_format.find_contract(adapter, model)
+        settings = answer_format.resolve(
+            self.contract, {'mode': mode, 'num_waypoints': num_waypoints, 'dt': dt,
+                            'decimals': decimals, 'target': target,
+                            'image_max_pixels': max_pixels, 'image_min_pixels': min_pixels},
+            source=self.contract_source, allow_mismatch=allow_contract_mismatch)
+        self.settings = settings
+        self.mode = check_mode(settings['mode'])
+        self.num_waypoints = int(settings['num_waypoints'])
+        if self.num_waypoints < 1:
+            raise ValueError(f'num_waypoints must be >= 1, got {self.num_waypoints}')
+        self.decimals = int(settings['decimals'])
+        self.dt = float(settings['dt'])
+        self.target = settings['target']
+        self.max_pixels = int(settings['image_max_pixels'])
+        self.min_pixels = (None if settings['image_min_pixels'] is None
+                           else int(settings['image_min_pixels']))
         self.constrained = bool(constrained)
         if isinstance(model, (str, os.PathLike)):
             self.model_name = os.fspath(model)
@@ -109,7 +123,8 @@ class VlaPlanner:
             model_io.resolve_model_path(model, 'model')
             if adapter is not None:
                 model_io.check_adapter(adapter)
-            self.processor = processor or model_io.load_processor(model, max_pixels=max_pixels)
+            self.processor = processor or model_io.load_processor(
+                model, min_pixels=self.min_pixels, max_pixels=self.max_pixels)
             self.model = model_io.load_model(model, dtype=dtype, device=device, adapter=adapter,
                                              merge=merge_adapter)
         else:
@@ -150,27 +165,41 @@ class VlaPlanner:
             self._logits_processor()
         self.prompt_text = model_io.render_prompt(self.processor, self.messages())
 
-    def _from_format(self, name: str, given, default):
-        """``given`` if set, else the trained answer format's value, else ``default``.
-
-        A given value that differs from what the adapter was trained on is allowed (e.g. for
-        experiments) but warned about: the prompt and grammar then differ from training.
-        """
-        trained = getattr(self.answer_format, name) if self.answer_format else None
-        if given is None:
-            return trained if trained is not None else default
-        if trained is not None and given != trained:
-            warnings.warn(f'{name}={given!r} differs from the {trained!r} the model was '
-                          f'trained with ({answer_format.FORMAT_FILE}); plans will suffer',
-                          stacklevel=3)
-        return given
+    def contract_info(self) -> dict:
+        """Which contract this planner follows and the settings it resolved (for reports)."""
+        return {'source': self.contract_source,
+                'contract': None if self.contract is None else self.contract.to_dict(),
+                'settings': dict(self.settings)}
 
     # ----- prompt -----
 
     def messages(self) -> List[dict]:
-        """The chat messages of one query (demos first in baseline mode)."""
+        """The chat messages of one query (demos first in baseline mode).
+
+        With the contract's own settings, its saved prompt texts are used verbatim: the text
+        the adapter was trained on, even if this version would word the prompt differently.
+        """
+        system = instruction = None
+        contract = self.contract
+        if contract is not None and contract.plans and all(
+                self.settings[k] == getattr(contract, k)
+                for k in ('mode', 'num_waypoints', 'decimals')) and math.isclose(
+                    self.dt, contract.dt or self.dt):
+            system, instruction = contract.system_prompt, contract.user_prompt
         return prompt_messages(self.mode, self.num_waypoints, self.dt, self.decimals,
-                               demos=self.demos or None)
+                               demos=self.demos or None, system=system,
+                               instruction=instruction)
+
+    def model_inputs(self, images: Sequence[np.ndarray]):
+        """The processor's batch for these images (left-padded), as ``plan_batch`` feeds it
+        to the model: the images at the contract's budget, the prompt of ``messages``."""
+        images = [check_image(img, i) for i, img in enumerate(images)]
+        pil = [_to_pil(img, self.max_pixels) for img in images]
+        per_row = [self._demo_images + [img] for img in pil]
+        self.tokenizer.padding_side = 'left'
+        return self.processor(text=[self.prompt_text] * len(images),
+                              images=per_row if self.demos else pil, padding=True,
+                              return_tensors='pt')
 
     def _logits_processor(self):
         from offroad_vla_planner.decoding import TrajectoryLogitsProcessor
@@ -191,17 +220,10 @@ class VlaPlanner:
         """
         import torch
 
-        images = [check_image(img, i) for i, img in enumerate(images)]
         if not images:
             return []
         t0 = time.perf_counter()
-        pil = [_to_pil(img, self.max_pixels) for img in images]
-        per_row = [self._demo_images + [img] for img in pil]
-        self.tokenizer.padding_side = 'left'
-        inputs = self.processor(text=[self.prompt_text] * len(images),
-                                images=per_row if self.demos else pil, padding=True,
-                                return_tensors='pt')
-        inputs = inputs.to(self.device)
+        inputs = self.model_inputs(images).to(self.device)
         if 'pixel_values' in inputs:
             inputs['pixel_values'] = inputs['pixel_values'].to(self.model.dtype)
         t1 = time.perf_counter()

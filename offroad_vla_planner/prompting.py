@@ -56,16 +56,21 @@ def _text(text: str) -> dict:
 
 def prompt_messages(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.5,
                     decimals: int = 2,
-                    demos: Optional[Sequence[Tuple[object, str]]] = None) -> List[dict]:
+                    demos: Optional[Sequence[Tuple[object, str]]] = None,
+                    system: Optional[str] = None,
+                    instruction: Optional[str] = None) -> List[dict]:
     """System + user messages with one image placeholder per image, in image order.
 
     ``demos`` are in-context examples ``(image, answer_text)`` for base models (the paper's
     baseline protocol): each becomes a user turn with its image and the instruction followed by
     an assistant turn with its answer, before the final user turn. The caller passes images in
-    the same order (demos first, then the query image).
+    the same order (demos first, then the query image). ``system`` and ``instruction`` replace
+    the texts built here (a planner passes the very texts its adapter's contract saved).
     """
-    instruction = user_prompt(mode, num_waypoints, dt, decimals)
-    messages = [{'role': 'system', 'content': [_text(SYSTEM_PROMPT)]}]
+    if instruction is None:
+        instruction = user_prompt(mode, num_waypoints, dt, decimals)
+    system = SYSTEM_PROMPT if system is None else system
+    messages = [{'role': 'system', 'content': [_text(system)]}]
     for _, answer in demos or ():
         messages.append({'role': 'user', 'content': [{'type': 'image'}, _text(instruction)]})
         messages.append({'role': 'assistant', 'content': [_text(answer)]})

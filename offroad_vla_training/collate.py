@@ -90,7 +90,8 @@ def check_record(record: Any, kind: str, base_dir: Optional[Path] = None) -> Tup
         Optional[dict], Optional[str]]:
     """Validate one JSON record; return (record with absolute image paths, None) or (None, why).
 
-    ``kind`` is 'sft' or 'orpo'. Relative image paths are resolved against ``base_dir``.
+    ``kind`` is 'sft' or 'orpo'. Relative image paths are resolved against ``base_dir``. The
+    record's ``meta`` (trajectory format, ground truth) is kept when present.
     """
     keys = SFT_KEYS if kind == 'sft' else ORPO_KEYS
     if not isinstance(record, dict):
@@ -118,6 +119,9 @@ def check_record(record: Any, kind: str, base_dir: Optional[Path] = None) -> Tup
         resolved.append(str(p))
     out = {k: record[k] for k in keys}
     out['images'] = resolved
+    if isinstance(record.get('meta'), dict):
+        # Not for the model: the trainers write the train/serve contract from it.
+        out['meta'] = record['meta']
     return out, None
 
 

@@ -76,7 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_argument_group('frames')
     src.add_argument('--dataset', help='ORAD-3D root (with --split)')
     src.add_argument('--split', default='testing')
-    src.add_argument('--target', default='poses', choices=('poses', 'local_path'))
+    src.add_argument('--target', default=None, choices=('poses', 'local_path'),
+                     help='ground truth: timed poses or the local_path polyline (default: the '
+                     "adapter's contract, else poses)")
     src.add_argument('--bag', help='rosbag2 directory, .db3 or .mcap file')
     src.add_argument('--image-topic', default=None)
     src.add_argument('--pose-topic', default=None)
@@ -85,17 +87,27 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument('--camera-rpy', type=float, nargs=3, default=(0.0, 0.0, 0.0))
     src.add_argument('--max-frames', type=int, default=None,
                      help='evaluate this many frames, evenly spread over the set')
-    src.add_argument('--num-waypoints', type=int, default=8)
-    src.add_argument('--dt', type=float, default=0.5)
+    src.add_argument('--num-waypoints', type=int, default=None,
+                     help="default: the adapter's contract (answer_format.json), else 8")
+    src.add_argument('--dt', type=float, default=None,
+                     help="seconds between waypoints (default: the contract's, else 0.5)")
     model = p.add_argument_group('planner')
     model.add_argument('--model', help='base model: Hugging Face id or local folder')
     model.add_argument('--adapter', default=None, help='LoRA adapter folder')
     model.add_argument('--baseline', default=None, metavar='RECORDS',
                        help='SFT records to pick in-context demos from; lenient parsing')
-    model.add_argument('--mode', default='reason', choices=('reason', 'trajectory_only'))
+    model.add_argument('--mode', default=None, choices=('reason', 'trajectory_only'),
+                       help="default: the adapter's contract, else reason")
     model.add_argument('--decimals', type=int, default=None,
                        help="decimals of the trajectory text (default: the adapter's "
-                            'answer_format.json, else 2)')
+                            'contract, else 2)')
+    model.add_argument('--image-max-pixels', type=int, default=None,
+                       help="image budget (default: the contract's, else 65536)")
+    model.add_argument('--image-min-pixels', type=int, default=None,
+                       help="least pixels the processor resizes to (default: the contract's)")
+    model.add_argument('--allow-contract-mismatch', action='store_true',
+                       help='accept settings that contradict the adapter\'s contract '
+                       '(warned loudly; plans will suffer)')
     model.add_argument('--decoding', default='auto', choices=('auto', 'constrained', 'free'),
                        help='constrained trajectory grammar or free text; auto: free with '
                             '--baseline (the paper\'s protocol), constrained otherwise')
@@ -210,14 +222,39 @@ def read_rgb(path) -> np.ndarray:
 # Predictions: in-process
 # --------------------------------------------------------------------------------------------
 
+def resolve_contract(args: argparse.Namespace) -> dict:
+    """Fill the unset contract settings of ``args`` from the adapter's (or model's)
+    ``answer_format.json``; returns what the report records (source, contract, settings,
+    and which settings were given).
+
+    Raises:
+        ValueError (answer_format.ContractMismatch): a given setting contradicts the contract.
+    """
+    from offroad_vla_planner import answer_format
+
+    contract, where = answer_format.find_contract(args.adapter, args.model)
+    # Each setting of the contract (answer_format.SETTINGS) is an option of the same name.
+    given = {name: getattr(args, name) for name in answer_format.SETTINGS}
+    settings = answer_format.resolve(contract, given, source=where,
+                                     allow_mismatch=args.allow_contract_mismatch)
+    args.given_settings = {k: v for k, v in given.items() if v is not None}
+    for name, value in settings.items():
+        setattr(args, name, value)
+    return {'source': where, 'contract': None if contract is None else contract.to_dict(),
+            'settings': settings, 'given': args.given_settings}
+
+
 def make_planner(args: argparse.Namespace):
     from offroad_vla_planner.policy import VlaPlanner
 
+    # Settings resolved from the contract are passed as given: they equal the contract's.
     return VlaPlanner(args.model, adapter=args.adapter, device=args.device, dtype=args.dtype,
                       num_waypoints=args.num_waypoints, mode=args.mode, dt=args.dt,
-                      decimals=args.decimals,
+                      decimals=args.decimals, target=args.target,
+                      max_pixels=args.image_max_pixels, min_pixels=args.image_min_pixels,
                       max_new_tokens=args.max_new_tokens, baseline_demos=args.baseline,
-                      constrained=constrained_decoding(args))
+                      constrained=constrained_decoding(args),
+                      allow_contract_mismatch=args.allow_contract_mismatch)
 
 
 def constrained_decoding(args: argparse.Namespace) -> bool:
@@ -367,14 +404,16 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
         image_topic, image_type = NODE_INPUT_TOPIC, 'sensor_msgs/msg/Image'
     settings = node_topic_settings(image_topic, image_type)
     params = {'model': str(args.model), 'device': args.device, 'dtype': args.dtype,
-              'mode': args.mode, 'num_waypoints': str(args.num_waypoints),
               'path_topic': PATH_TOPIC, 'reasoning_topic': REASONING_TOPIC, **settings}
+    # Only what the user gave: the node reads the same contract for everything else.
+    given = getattr(args, 'given_settings', {})
+    for name in ('mode', 'num_waypoints', 'decimals', 'image_max_pixels'):
+        if name in given:
+            params[name] = str(given[name])
     if args.adapter:
         params['adapter'] = str(args.adapter)
     if args.max_new_tokens:
         params['max_new_tokens'] = str(args.max_new_tokens)
-    if args.decimals is not None:
-        params['decimals'] = str(args.decimals)
     node_cmd = [sys.executable, '-m', 'offroad_vla_planner.planner_node', '--ros-args']
     for key, value in params.items():
         node_cmd += ['-p', f'{key}:={value}']
@@ -696,6 +735,7 @@ def run_evaluation(args: Union[argparse.Namespace, Sequence[str], None] = None) 
     if args.compare:
         return {'comparison': compare_runs(args.compare, args.out)}
     out = Path(args.out)
+    contract = resolve_contract(args)
     out.mkdir(parents=True, exist_ok=True)
     report = SkipReport()
     frames, source = load_frames(args, out, report)
@@ -706,7 +746,7 @@ def run_evaluation(args: Union[argparse.Namespace, Sequence[str], None] = None) 
                 'mode': args.mode, 'constrained_decoding': constrained_decoding(args),
                 'through_node': bool(args.through_node), 'source': source,
                 'num_frames_available': len(frames), 'num_frames_evaluated': len(selected),
-                'num_waypoints': args.num_waypoints, 'dt': args.dt}
+                'num_waypoints': args.num_waypoints, 'dt': args.dt, 'contract': contract}
     t0 = time.perf_counter()
     if args.through_node:
         predictions, node_info = predict_through_node(args, selected, source, out)

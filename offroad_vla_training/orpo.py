@@ -225,7 +225,7 @@ def run_orpo(cfg: OrpoConfig) -> dict:
     if resume:
         LOG.info('resuming from %s', resume)
     trainer.train(resume_from_checkpoint=resume)
-    save_answer_format(trainer, cfg, records)
+    save_answer_format(trainer, cfg, records, processor)
     return finish(trainer, cfg, 'orpo', report, resume)
 
 

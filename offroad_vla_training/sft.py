@@ -74,7 +74,7 @@ def run_sft(cfg: SftConfig) -> dict:
     if resume:
         LOG.info('resuming from %s', resume)
     trainer.train(resume_from_checkpoint=resume)
-    save_answer_format(trainer, cfg, records)
+    save_answer_format(trainer, cfg, records, processor)
     return finish(trainer, cfg, 'sft', report, resume)
 
 

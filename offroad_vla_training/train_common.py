@@ -122,7 +122,8 @@ def records_dataset(records: List[dict]):
 
     if not records:
         raise ValueError('no usable training records (see the skip summary above)')
-    return Dataset.from_list(records)
+    # meta is for the contract, not the collator (and its mixed types would trouble Arrow).
+    return Dataset.from_list([{k: v for k, v in r.items() if k != 'meta'} for r in records])
 
 
 def resolve_resume(cfg: TrainConfig) -> Optional[str]:
@@ -203,17 +204,28 @@ def atomic_write_json(path: Path, data: Any) -> None:
     write_text_atomic(path, json.dumps(data, indent=1, default=str))
 
 
-def save_answer_format(trainer, cfg: TrainConfig, records: Sequence[dict]) -> None:
-    """Write ``answer_format.json`` (trajectory format of the records) beside the adapter.
+def save_answer_format(trainer, cfg: TrainConfig, records: Sequence[dict], processor) -> None:
+    """Write the train/serve contract (``answer_format.json``) beside the adapter or model.
 
-    The planner reads it, so it asks for exactly the trajectory the adapter learnt. Records
-    without planner meta (generic caption pretraining) write nothing.
+    It holds the trajectory format and prompt text of the records and the image budget the
+    collator and the processor applied; the planner, ``evaluate`` and the node read it back,
+    so they ask for exactly what was learnt, at the same image size. Records without planner
+    meta (generic caption pretraining) still write the image budget. Main process only.
     """
-    from offroad_vla_planner.answer_format import format_from_records, write_format
+    from dataclasses import replace
 
-    fmt = format_from_records(records)
-    if fmt is not None and trainer.is_world_process_zero():
-        write_format(cfg.output_dir, fmt)
+    from offroad_vla_planner.answer_format import (AnswerFormat, format_from_records,
+                                                   write_format)
+
+    fmt = format_from_records(records) or AnswerFormat()
+    size = processor.image_processor.size
+    fmt = replace(fmt, image_max_pixels=int(cfg.image_max_pixels),
+                  image_min_pixels=int(size['shortest_edge']) if size.get('shortest_edge')
+                  else None)
+    if trainer.is_world_process_zero():
+        path = write_format(cfg.output_dir, fmt)
+        LOG.info('train/serve contract: %s (mode %s, %s waypoints, %s decimals, %s pixels)',
+                 path, fmt.mode, fmt.num_waypoints, fmt.decimals, fmt.image_max_pixels)
 
 
 def finish(trainer, cfg: TrainConfig, kind: str, report, resumed_from: Optional[str]) -> dict:

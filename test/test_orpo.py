@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from offroad_vla_training.train_config import OrpoConfig, SftConfig, parse_config
-from training_records import write_records
+from offroad_vla_planner.answer_format import read_format
+from offroad_vla_planner.prompting import user_prompt
+from training_records import DECIMALS, NUM_WAYPOINTS, write_records
 
 
 @pytest.fixture(scope='module')
@@ -141,6 +143,13 @@ def test_orpo_raises_the_log_odds_margin(tiny_byte_model_dir, records, tmp_path)
     log = json.loads((out / 'training_log.json').read_text())
     assert log['kind'] == 'orpo' and log['config']['orpo_lambda'] == 0.1
     assert (out / 'adapter_model.safetensors').is_file()
+    # The train/serve contract of the pairs' prompt and trajectory format, and the budget.
+    contract = read_format(out)
+    assert contract is not None, 'no answer_format.json beside the ORPO adapter'
+    assert (contract.mode, contract.num_waypoints, contract.decimals, contract.dt) == (
+        'reason', NUM_WAYPOINTS, DECIMALS, 0.5)
+    assert contract.image_max_pixels == log['config']['image_max_pixels']
+    assert contract.user_prompt == user_prompt('reason', NUM_WAYPOINTS, 0.5, DECIMALS)
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from offroad_vla_training.train_config import (OrpoConfig, SftConfig, build_config,
                                                parse_config)
@@ -77,8 +78,10 @@ def test_saved_adapter_loads_into_vla_planner(trained, tiny_byte_model_dir):
 
     out, _ = trained
     image = _track_image(1.0, 0.0)
+    # No trajectory settings: waypoints and decimals come from the adapter's contract.
     tuned = VlaPlanner(str(tiny_byte_model_dir), adapter=str(out), device='cpu',
-                       num_waypoints=NUM_WAYPOINTS, decimals=DECIMALS, max_new_tokens=120)
+                       max_new_tokens=120)
+    assert (tuned.num_waypoints, tuned.decimals) == (NUM_WAYPOINTS, DECIMALS)
     plan = tuned.plan(image)
     assert plan.waypoints.shape == (NUM_WAYPOINTS, 3)
     assert np.all(np.isfinite(plan.waypoints))
@@ -289,3 +292,94 @@ def test_main_reports_missing_inputs_in_one_line(capsys, tmp_path):
     assert 'is not a file' in capsys.readouterr().err
     with pytest.raises(ValueError, match="init_adapter needs train_modules='lora'"):
         build_config(OrpoConfig, {'init_adapter': '/x', 'train_modules': 'full'})
+
+
+# ----- the train/serve contract -----
+
+BUDGET = 2048  # pixels: well below the 96x64 (6,144-pixel) training images
+
+
+@pytest.fixture(scope='module')
+def budget_adapter(tiny_byte_model_dir, records, tmp_path_factory):
+    """One SFT step at a small image budget: enough to leave an adapter and its contract."""
+    out = tmp_path_factory.mktemp('sft_budget')
+    run(sft_args(tiny_byte_model_dir, records, out, '--max_steps', '1', '--lora_r', '4',
+                 '--lora_alpha', '8', '--image_max_pixels', str(BUDGET)))
+    return out
+
+
+@pytest.mark.slow
+def test_sft_leaves_a_contract_that_matches_its_records(budget_adapter, records):
+    from offroad_vla_planner.answer_format import SCHEMA_VERSION, read_format
+    from offroad_vla_planner.prompting import SYSTEM_PROMPT, user_prompt
+
+    contract = read_format(budget_adapter)
+    assert contract is not None, 'no answer_format.json beside the adapter'
+    assert contract.schema_version == SCHEMA_VERSION
+    assert (contract.mode, contract.num_waypoints, contract.decimals, contract.dt,
+            contract.target) == ('reason', NUM_WAYPOINTS, DECIMALS, 0.5, 'poses')
+    assert contract.image_max_pixels == BUDGET
+    # The tiny model's processor minimum (4,096) is capped by the smaller budget.
+    assert contract.image_min_pixels == BUDGET
+    record = json.loads(records['sft'].read_text().splitlines()[0])
+    texts = [part['text'] for m in record['prompt'] for part in m['content']
+             if part.get('type') == 'text']
+    assert [contract.system_prompt, contract.user_prompt] == texts
+    assert texts == [SYSTEM_PROMPT, user_prompt('reason', NUM_WAYPOINTS, 0.5, DECIMALS)]
+
+
+@pytest.mark.slow
+def test_planner_and_evaluate_serve_at_the_training_budget(budget_adapter, records,
+                                                           tiny_byte_model_dir, tmp_path):
+    """Images larger than the training budget reach the model with the same image grid in
+    training, in VlaPlanner and in evaluate, with no setting given: the contract carries it."""
+    from offroad_vla_planner.model_io import load_processor
+    from offroad_vla_planner.policy import VlaPlanner
+    from offroad_vla_training import evaluate
+    from offroad_vla_training.collate import VlmCollator, read_records
+
+    examples, _ = read_records(str(records['sft']), 'sft')
+    processor = load_processor(str(tiny_byte_model_dir), max_pixels=BUDGET)  # as training does
+    trained = VlmCollator(processor, image_max_pixels=BUDGET)(examples[:1])['image_grid_thw']
+    planner = VlaPlanner(str(tiny_byte_model_dir), adapter=str(budget_adapter), device='cpu')
+    assert (planner.num_waypoints, planner.decimals, planner.max_pixels) == (
+        NUM_WAYPOINTS, DECIMALS, BUDGET)
+    image = np.asarray(Image.open(examples[0]['images'][0]).convert('RGB'))
+    served = planner.model_inputs([image])['image_grid_thw']
+    assert served.tolist() == trained.tolist()
+    unbudgeted = VlmCollator(load_processor(str(tiny_byte_model_dir)))(examples[:1])
+    assert unbudgeted['image_grid_thw'].tolist() != trained.tolist()  # the budget matters
+
+    args = evaluate.build_parser().parse_args([
+        '--dataset', str(tmp_path), '--model', str(tiny_byte_model_dir), '--adapter',
+        str(budget_adapter), '--out', str(tmp_path / 'eval'), '--device', 'cpu'])
+    info = evaluate.resolve_contract(args)
+    assert info['settings']['image_max_pixels'] == BUDGET and info['given'] == {}
+    assert (args.num_waypoints, args.decimals, args.mode) == (NUM_WAYPOINTS, DECIMALS, 'reason')
+    assert evaluate.make_planner(args).model_inputs([image])['image_grid_thw'].tolist() == \
+        trained.tolist()
+
+
+@pytest.mark.slow
+def test_a_setting_that_contradicts_the_contract_is_refused(budget_adapter, tiny_byte_model_dir,
+                                                            tmp_path, capsys):
+    from offroad_vla_planner.answer_format import ContractMismatch
+    from offroad_vla_planner.policy import VlaPlanner
+    from offroad_vla_training import evaluate
+
+    with pytest.raises(ContractMismatch, match=r'decimals=2 .*decimals=1'):
+        VlaPlanner(str(tiny_byte_model_dir), adapter=str(budget_adapter), device='cpu',
+                   decimals=2)
+    with pytest.warns(UserWarning, match='CONTRACT MISMATCH'):
+        planner = VlaPlanner(str(tiny_byte_model_dir), adapter=str(budget_adapter),
+                             device='cpu', max_pixels=4096, allow_contract_mismatch=True)
+    assert planner.max_pixels == 4096
+    # The same value as the contract is fine.
+    assert VlaPlanner(str(tiny_byte_model_dir), adapter=str(budget_adapter), device='cpu',
+                      decimals=DECIMALS).decimals == DECIMALS
+    code = evaluate.main(['--dataset', str(tmp_path), '--model', str(tiny_byte_model_dir),
+                          '--adapter', str(budget_adapter), '--out', str(tmp_path / 'e'),
+                          '--num-waypoints', '8'])
+    assert code == 2
+    assert f'num_waypoints=8 was asked for, but the model was trained with num_waypoints=' \
+        f'{NUM_WAYPOINTS}' in capsys.readouterr().err

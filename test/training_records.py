@@ -58,8 +58,10 @@ def write_records(folder: Path) -> dict:
         # The paper's hard negative keeps the text and swaps in a geometrically wrong path;
         # here the elevation is flipped and the bend mirrored.
         negative = points * np.array([-1.0, 1.0, -1.0]) + np.array([0.5, 0.0, 0.4])
+        # As records.frame_meta writes it: the trainers take the contract from these keys.
         meta = {'dataset': 'fixture', 'split': 'training', 'sequence': 'fixture_seq',
-                'timestamp': 1700000000000 + 100 * i, 'waypoints': points.tolist(), 'dt': 0.5}
+                'timestamp': 1700000000000 + 100 * i, 'waypoints': points.tolist(), 'dt': 0.5,
+                'target': 'poses', 'mode': 'reason', 'decimals': DECIMALS}
         chosen = completion_messages(format_completion(text, points, DECIMALS))
         sft.append({'prompt': prompt, 'completion': chosen, 'images': [str(path)],
                     'meta': meta})
