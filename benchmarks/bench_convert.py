@@ -10,8 +10,8 @@ in one run on the same files with a warm page cache:
 and prints frames/s and the ratio of each builder's per-frame cost to ``read`` (target < 2).
 Peak memory (VmHWM of a child process, minus the same child that only imports) is measured
 for two world sizes to show it does not grow with the frame count. Finally the negative
-mining cost for a 40,000-frame split, and for one long sequence (a bag) by the all-pairs and
-the bound-pruned search, is measured on synthetic trajectories.
+mining cost for a 40,000-frame split, and for one long sequence (a bag, an hour at 10 Hz), is
+measured on synthetic trajectories.
 
 Usage: python benchmarks/bench_convert.py [--frames 200] [--scenes 2] [--width 640 --height 360]
 """
@@ -30,8 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offroad_vla_training import build_orpo, build_sft, forked, preference  # noqa: E402
-from offroad_vla_training.preference import hard_negatives  # noqa: E402
+from offroad_vla_training import build_orpo, build_sft, preference  # noqa: E402
 from offroad_vla_training.refine import MotionPool  # noqa: E402
 from offroad_vla_training.synthetic import generate_world  # noqa: E402
 
@@ -139,42 +138,27 @@ def main() -> int:
                 row.append(peak_rss_mb(argv) - base)
             print(f'{name:22s}' + ''.join(f'{v:14.1f}' for v in row))
 
-    # Negative mining at the scale of ORAD-3D training (39,489 frames, 100 sequences), and
-    # for a bag, which is one long sequence: the all-pairs search against the bound-pruned
-    # one (what hard_negatives uses from PRUNE_MIN candidates), side by side, same answer.
+    # Negative mining at the scale of ORAD-3D training (39,489 frames, 100 sequences) and for
+    # a bag, one long sequence cut into scene windows (preference.SCENE_WINDOW_S): the one
+    # search, whose cost per frame must not grow with the drive's length.
     rng = np.random.default_rng(0)
-    seq = rng.normal(size=(400, 8, 3))
-    t_400 = timed(lambda: hard_negatives(seq, 1.0), repeat=3)
-    print(f'\nnegative mining: 400-frame sequence {1e3 * t_400:.1f} ms; a 40,000-frame split as '
-          f'100 x 400 frames: ~{100 * t_400:.1f} s')
-    print('one long sequence (a bag; drive-like paths: speed, curvature, grade vary); pruned '
-          f'in one process, and split across {min(forked.cpus(), 4)} (what hard_negatives '
-          f'does from PARALLEL_MIN frames):')
-    print(f'{"frames":>8s} {"all pairs s":>12s} {"pruned s":>9s} {"ratio":>6s} '
-          f'{"split s":>8s} {"ratio":>6s}')
-    for frames in (4000, 16000):
+
+    def drive(frames: int) -> tuple:
         t = np.arange(1, 9)[None, :] * 0.5
         s = rng.uniform(2, 8, (frames, 1)) * t
-        drive = np.stack([0.5 * rng.normal(0, 0.05, (frames, 1)) * s ** 2, s,
+        paths = np.stack([0.5 * rng.normal(0, 0.05, (frames, 1)) * s ** 2, s,
                           rng.normal(0, 0.05, (frames, 1)) * s], axis=2)
-        cand = np.arange(frames)
-        t_all = timed(lambda: preference._hard_negatives_complete(
-            drive, drive, cand, 1.0, preference._CHUNK_BYTES), repeat=1)
-        split_min, preference.PARALLEL_MIN = preference.PARALLEL_MIN, frames + 1
-        start = time.perf_counter()
-        one = preference._hard_negatives_pruned(drive, cand, 1.0)
-        t_pruned = time.perf_counter() - start
-        preference.PARALLEL_MIN = split_min
-        start = time.perf_counter()
-        split = preference._hard_negatives_pruned(drive, cand, 1.0)
-        t_split = time.perf_counter() - start
-        same = all(np.array_equal(a, b) for a, b in zip(one, split))
-        if frames <= 4000:
-            same &= all(np.array_equal(a, b) for a, b in zip(
-                preference._hard_negatives_complete(drive, drive, cand, 1.0,
-                                                    preference._CHUNK_BYTES), one))
-        print(f'{frames:8d} {t_all:12.2f} {t_pruned:9.2f} {t_all / t_pruned:6.1f} '
-              f'{t_split:8.2f} {t_all / t_split:6.1f}  (same answer: {same})')
+        return paths, np.arange(frames) * 0.1  # 10 Hz
+
+    seq, times = drive(400)
+    t_400 = timed(lambda: preference.negatives(seq, times), repeat=3)
+    print(f'\nnegative mining: 400-frame sequence {1e3 * t_400:.1f} ms; a 40,000-frame split as '
+          f'100 x 400 frames: ~{100 * t_400:.1f} s')
+    print(f'{"bag frames":>10s} {"s":>7s} {"us/frame":>9s}')
+    for frames in (6000, 36000):
+        paths, times = drive(frames)
+        t = timed(lambda: preference.negatives(paths, times), repeat=1)
+        print(f'{frames:10d} {t:7.2f} {1e6 * t / frames:9.0f}')
 
     # Stage 2 at the same scale: percentiles among 40,000 pooled drives in 100 sequences,
     # through the k-d tree (what the refiner uses above MotionPool.brute_force_max) and by
