@@ -475,3 +475,44 @@ def test_min_period_limits_plan_starts_and_the_rest_is_dropped():
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.slow
+def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
+                                                              tiny_byte_model_dir):
+    """A trained adapter and nothing else: the node takes the waypoint count, decimals, mode
+    and image budget from the adapter's answer_format.json and plans exactly what VlaPlanner
+    plans from the same contract."""
+    from helpers.camera import frame
+    from offroad_vla_planner.policy import VlaPlanner
+    from offroad_vla_training.sft import run_sft
+    from offroad_vla_training.train_config import SftConfig, parse_config
+    from training_records import NUM_WAYPOINTS, write_records
+
+    records = write_records(tmp_path / 'records')
+    adapter = tmp_path / 'adapter'
+    cfg = parse_config(SftConfig, [
+        '--model_name_or_path', str(tiny_byte_model_dir), '--train_file', str(records['sft']),
+        '--output_dir', str(adapter), '--max_steps', '1', '--per_device_train_batch_size', '2',
+        '--lora_r', '4', '--lora_alpha', '8', '--image_max_pixels', '2048',
+        '--gradient_checkpointing', 'false', '--device', 'cpu', '--bf16', 'false',
+        '--dataloader_num_workers', '0', '--save_steps', '1000'])
+    cfg.check_ready()
+    run_sft(cfg)
+    rec = _start_pipeline(procs, tmp_path, [
+        PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
+        '-p', f'model:={tiny_byte_model_dir}', '-p', f'adapter:={adapter}',
+        '-p', 'device:=cpu'])
+    reference = VlaPlanner(str(tiny_byte_model_dir), adapter=str(adapter),
+                           device='cpu').plan(frame(96, 64, 40))
+    assert reference.valid and reference.waypoints.shape == (NUM_WAYPOINTS, 3)
+    procs.wait_until(lambda: _last_diag(rec).get('model'), 90, 'the node to load the model')
+    _run_camera(procs, tmp_path, rec, '--width', '96', '--height', '64', '--rate', '2',
+                '--count', '3', timeout=120)
+    procs.wait_until(lambda: _records(rec, 'path'), 90, 'a Path from the node')
+    poses = np.asarray(_records(rec, 'path')[0]['poses'])
+    assert poses.shape == (NUM_WAYPOINTS, 7)  # not the default 8: the contract's count
+    np.testing.assert_allclose(poses[:, :3], model_to_ros(reference.waypoints), atol=1e-9)
+    log = procs.output('node')
+    assert f'{NUM_WAYPOINTS} waypoints' in log and '2048 pixels' in log, log
+    _assert_stops(procs, signal.SIGTERM, limit=10.0)
