@@ -379,16 +379,21 @@ class TrajectoryLogitsProcessor(LogitsProcessor):
             is forced at once).
         max_new_tokens: the generate budget; in 'reason' mode the marker is forced when only
             the longest trajectory still fits.
+        after_description: 'reason' mode with the description already in the prompt
+            (teacher-forced): the marker is forced at once, then the trajectory follows.
 
     Rows are tracked by position, so beam search (which reorders rows) is not supported.
     """
 
     def __init__(self, grammar: TrajectoryGrammar, mode: str = 'reason',
-                 max_new_tokens: Optional[int] = None):
+                 max_new_tokens: Optional[int] = None, after_description: bool = False):
         if mode not in ('reason', 'trajectory_only'):
             raise ValueError(f"mode must be 'reason' or 'trajectory_only', got {mode!r}")
+        if after_description and mode != 'reason':
+            raise ValueError("after_description needs mode 'reason'")
         self.grammar = grammar
         self.mode = mode
+        self.after_description = bool(after_description)
         self.max_new_tokens = max_new_tokens
         need = grammar.max_trajectory_tokens + len(
             grammar.force_start if mode == 'trajectory_only' else grammar.force_reason)
@@ -404,7 +409,8 @@ class TrajectoryLogitsProcessor(LogitsProcessor):
         self._last_len = length
         self._generated = 0
         self._states = [0] * batch
-        forced = self.grammar.force_start if self.mode == 'trajectory_only' else []
+        forced = self.grammar.force_start if self.mode == 'trajectory_only' else (
+            self.grammar.force_reason if self.after_description else [])
         self._forced = [list(forced) for _ in range(batch)]
 
     def states(self) -> List[int]:

@@ -190,22 +190,29 @@ class VlaPlanner:
                                demos=self.demos or None, system=system,
                                instruction=instruction)
 
-    def model_inputs(self, images: Sequence[np.ndarray]):
+    def model_inputs(self, images: Sequence[np.ndarray],
+                     descriptions: Optional[Sequence[str]] = None):
         """The processor's batch for these images (left-padded), as ``plan_batch`` feeds it
-        to the model: the images at the contract's budget, the prompt of ``messages``."""
+        to the model: the images at the contract's budget, the prompt of ``messages``, and
+        each row's forced description after it when ``descriptions`` are given."""
         images = [check_image(img, i) for i, img in enumerate(images)]
         pil = [_to_pil(img, self.max_pixels) for img in images]
         per_row = [self._demo_images + [img] for img in pil]
+        texts = [self.prompt_text] * len(images)
+        if descriptions is not None:
+            if len(descriptions) != len(images):
+                raise ValueError(f'{len(descriptions)} descriptions for {len(images)} images')
+            texts = [self.prompt_text + ' '.join(d.split()) for d in descriptions]
         self.tokenizer.padding_side = 'left'
-        return self.processor(text=[self.prompt_text] * len(images),
-                              images=per_row if self.demos else pil, padding=True,
+        return self.processor(text=texts, images=per_row if self.demos else pil, padding=True,
                               return_tensors='pt')
 
-    def _logits_processor(self):
+    def _logits_processor(self, after_description: bool = False):
         from offroad_vla_planner.decoding import TrajectoryLogitsProcessor
 
         return TrajectoryLogitsProcessor(self.grammar, mode=self.mode,
-                                         max_new_tokens=self.max_new_tokens)
+                                         max_new_tokens=self.max_new_tokens,
+                                         after_description=after_description)
 
     # ----- planning -----
 
@@ -213,24 +220,32 @@ class VlaPlanner:
         """Plan from one RGB image (H, W, 3) uint8."""
         return self.plan_batch([image_rgb])[0]
 
-    def plan_batch(self, images: Sequence[np.ndarray]) -> List[Plan]:
+    def plan_batch(self, images: Sequence[np.ndarray],
+                   descriptions: Optional[Sequence[str]] = None) -> List[Plan]:
         """Plan for several images in one batched, left-padded generate call.
 
+        ``descriptions`` (reason mode, constrained): teacher-forced descriptions, one per
+        image (e.g. the ground truth's refined language); the model then writes only the
+        trajectory after each, so language and trajectory decoding can be told apart.
         Timings of each plan are the batch's, divided evenly over its plans.
         """
         import torch
 
         if not images:
             return []
+        forced = descriptions is not None
+        if forced and (self.mode != 'reason' or self.grammar is None or self.baseline):
+            raise ValueError('forced descriptions need reason mode with constrained decoding '
+                             'and no in-context demos')
         t0 = time.perf_counter()
-        inputs = self.model_inputs(images).to(self.device)
+        inputs = self.model_inputs(images, descriptions).to(self.device)
         if 'pixel_values' in inputs:
             inputs['pixel_values'] = inputs['pixel_values'].to(self.model.dtype)
         t1 = time.perf_counter()
         kwargs = dict(max_new_tokens=self.max_new_tokens, do_sample=False,
                       pad_token_id=self.tokenizer.pad_token_id)
         if self.grammar is not None:
-            kwargs['logits_processor'] = [self._logits_processor()]
+            kwargs['logits_processor'] = [self._logits_processor(after_description=forced)]
         with torch.inference_mode():
             out = self.model.generate(**inputs, **kwargs)
         if self.device.type == 'cuda':
@@ -240,6 +255,8 @@ class VlaPlanner:
         counts = self._count_generated(new)
         texts = self.tokenizer.batch_decode(new, skip_special_tokens=True,
                                             clean_up_tokenization_spaces=False)
+        if forced:
+            texts = [' '.join(d.split()) + text for d, text in zip(descriptions, texts)]
         plans = [self._parse(text, count) for text, count in zip(texts, counts)]
         t3 = time.perf_counter()
         n = len(plans)

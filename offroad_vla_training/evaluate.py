@@ -105,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="image budget (default: the contract's, else 65536)")
     model.add_argument('--image-min-pixels', type=int, default=None,
                        help="least pixels the processor resizes to (default: the contract's)")
+    model.add_argument('--force-descriptions', default=None, metavar='RECORDS',
+                       help='SFT records of the evaluated frames (reason mode): their '
+                       'descriptions are forced in and only the trajectory is decoded '
+                       '(teacher-forced language; frames without a record are left out)')
     model.add_argument('--allow-contract-mismatch', action='store_true',
                        help='accept settings that contradict the adapter\'s contract '
                        '(warned loudly; plans will suffer)')
@@ -264,9 +268,31 @@ def constrained_decoding(args: argparse.Namespace) -> bool:
     return args.decoding == 'constrained'
 
 
+def record_descriptions(path: Union[str, Path]) -> Dict[tuple, str]:
+    """{(sequence, timestamp): description} of SFT records (the text before the marker)."""
+    from offroad_vla_planner.trajectory import split_completion
+    from offroad_vla_training.jsonl import read_jsonl
+
+    out = {}
+    for record in read_jsonl(path):
+        meta = record.get('meta') or {}
+        text = ''.join(part.get('text', '') for message in record.get('completion') or ()
+                       for part in message.get('content') or () if isinstance(part, dict))
+        description, body = split_completion(text)
+        if body is not None and description and 'sequence' in meta:
+            out[(str(meta['sequence']), str(meta['timestamp']))] = description
+    return out
+
+
 def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
-                       progress: bool = True) -> Dict[str, Prediction]:
-    """Batched ``plan_batch`` over the frames' images; {frame key: Prediction}."""
+                       progress: bool = True,
+                       descriptions: Optional[Dict[tuple, str]] = None
+                       ) -> Dict[str, Prediction]:
+    """Batched ``plan_batch`` over the frames' images; {frame key: Prediction}.
+
+    ``descriptions`` ({(sequence, timestamp): text}, every frame's) are forced in before the
+    trajectory (``VlaPlanner.plan_batch``).
+    """
     out: Dict[str, Prediction] = {}
     batches = [frames[i:i + batch_size] for i in range(0, len(frames), batch_size)]
     if progress:
@@ -284,7 +310,11 @@ def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
         if not images:
             continue
         try:
-            plans = planner.plan_batch(images)
+            if descriptions is None:
+                plans = planner.plan_batch(images)
+            else:
+                plans = planner.plan_batch(images, [
+                    descriptions[(f.sequence, str(f.timestamp))] for f in ok])
         except Exception as exc:  # a failing batch fails its frames, not the run
             for frame in ok:
                 out[frame.key] = Prediction(None, error=f'planner raised {type(exc).__name__}: '
@@ -736,17 +766,29 @@ def run_evaluation(args: Union[argparse.Namespace, Sequence[str], None] = None) 
         return {'comparison': compare_runs(args.compare, args.out)}
     out = Path(args.out)
     contract = resolve_contract(args)
+    if args.force_descriptions and (args.mode != 'reason' or args.baseline
+                                    or not constrained_decoding(args)):
+        raise ValueError('--force-descriptions needs reason mode with constrained decoding '
+                         f'and no --baseline (mode is {args.mode!r})')
     out.mkdir(parents=True, exist_ok=True)
     report = SkipReport()
     frames, source = load_frames(args, out, report)
     selected = select_frames(frames, args.max_frames)
+    descriptions = None
+    if args.force_descriptions:
+        descriptions = record_descriptions(args.force_descriptions)
+        described = [f for f in selected if (f.sequence, str(f.timestamp)) in descriptions]
+        print(f'forced descriptions from {args.force_descriptions}: {len(described)} of '
+              f'{len(selected)} frames have one', file=sys.stderr)
+        selected = described
     if not selected:
         raise ValueError(f'no usable frames to evaluate:\n{report.summary()}')
     run_info = {'model': args.model, 'adapter': args.adapter, 'baseline': args.baseline,
                 'mode': args.mode, 'constrained_decoding': constrained_decoding(args),
                 'through_node': bool(args.through_node), 'source': source,
                 'num_frames_available': len(frames), 'num_frames_evaluated': len(selected),
-                'num_waypoints': args.num_waypoints, 'dt': args.dt, 'contract': contract}
+                'num_waypoints': args.num_waypoints, 'dt': args.dt, 'contract': contract,
+                'forced_descriptions': args.force_descriptions}
     t0 = time.perf_counter()
     if args.through_node:
         predictions, node_info = predict_through_node(args, selected, source, out)
@@ -754,7 +796,8 @@ def run_evaluation(args: Union[argparse.Namespace, Sequence[str], None] = None) 
     else:
         planner = make_planner(args)
         predictions = predict_in_process(planner, selected, args.batch_size,
-                                         progress=not args.no_progress)
+                                         progress=not args.no_progress,
+                                         descriptions=descriptions)
     run_info['planning_s'] = time.perf_counter() - t0
     return evaluate_frames(selected, predictions, out, name=run_name(args), run_info=run_info,
                            report=report, num_plots=args.plots,

@@ -30,6 +30,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from offroad_vla_training.jsonl import read_jsonl
+
 KINDS = ('mean', 'straight')
 NAMES = {'mean': 'Floor: mean training trajectory',
          'straight': 'Floor: straight line at the mean training speed'}
@@ -42,11 +44,6 @@ def floor_dir(evals_dir, kind: str) -> Path:
 
 # --------------------------------------------------------------------------------------------
 # Training statistics
-
-
-def read_jsonl(path) -> List[dict]:
-    with open(path) as handle:
-        return [json.loads(line) for line in handle if line.strip()]
 
 
 def training_waypoints(records_path) -> Tuple[np.ndarray, Optional[float]]:

@@ -18,12 +18,13 @@ intervals (2.5 %, 97.5 %) of the draws where the statistic is defined; the seed 
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+
+from offroad_vla_training.jsonl import read_jsonl
 
 METRICS = ('l2_avg', 'failure_rate', 's_trav', 's_z')
 LOWER_IS_BETTER = {'l2_avg': True, 'failure_rate': True, 's_trav': False, 's_z': True}
@@ -38,8 +39,7 @@ def read_rows(run) -> List[dict]:
     path = Path(run)
     if path.is_dir():
         path = path / 'predictions.jsonl'
-    with open(path) as handle:
-        return [json.loads(line) for line in handle if line.strip()]
+    return read_jsonl(path)
 
 
 def _value(v) -> float:

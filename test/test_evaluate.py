@@ -216,3 +216,35 @@ def test_baselines_decode_freely_and_our_models_with_the_grammar():
     assert constrained_decoding(parse(['--out', 'o', '--model', 'm', '--baseline', 'r',
                                        '--decoding', 'constrained']))
     assert not constrained_decoding(parse(['--out', 'o', '--model', 'm', '--decoding', 'free']))
+
+
+@pytest.mark.slow
+def test_forced_descriptions_decode_only_the_trajectory(synthetic_root, tiny_model_dir,
+                                                        tmp_path):
+    """--force-descriptions: each frame's record description goes into the prompt and the
+    model writes only the marker and the trajectory after it (teacher-forced language)."""
+    from offroad_vla_training import build_sft
+
+    records = tmp_path / 'sft_test.jsonl'
+    assert build_sft.main(['--dataset', str(synthetic_root), '--split', 'testing',
+                           '--language', 'refined', '--out', str(records),
+                           '--no-progress']) == 0
+    wanted = evaluate.record_descriptions(records)
+    assert wanted and all(wanted.values())
+    out = tmp_path / 'eval'
+    result = evaluate.run_evaluation([
+        '--dataset', str(synthetic_root), '--split', 'testing', '--model', str(tiny_model_dir),
+        '--device', 'cpu', '--max-frames', '3', '--plots', '0', '--out', str(out),
+        '--no-progress', '--force-descriptions', str(records)])
+    rows = [json.loads(line) for line in (out / 'predictions.jsonl').read_text().splitlines()]
+    assert len(rows) == 3 and result['run']['forced_descriptions'] == str(records)
+    for row in rows:
+        frame = (row['sequence'], str(row['timestamp']))
+        assert row['description'] == wanted[frame]
+        assert row['pred'] is not None and len(row['pred']) == 8, row
+    with pytest.raises(ValueError, match='reason mode'):
+        evaluate.run_evaluation([
+            '--dataset', str(synthetic_root), '--split', 'testing', '--model',
+            str(tiny_model_dir), '--device', 'cpu', '--max-frames', '1', '--plots', '0',
+            '--out', str(tmp_path / 'e2'), '--no-progress', '--mode', 'trajectory_only',
+            '--force-descriptions', str(records)])
