@@ -419,6 +419,28 @@ def _ratio_text(ratio: float) -> str:
     return 'n/a x' if not math.isfinite(ratio) else f'{ratio:.2f}x'
 
 
+def contract_section(contents: Dict[str, dict]) -> List[str]:
+    """Which train/serve contract (answer_format.json) each evaluated run followed."""
+    lines = ['', '### The train/serve contract each run followed', '',
+             'Settings not given to `evaluate` come from the adapter\'s `answer_format.json` '
+             '(gaps from the base model\'s); a given one that contradicted it would have been '
+             'refused.', '',
+             '| Run | Contract | Mode | Waypoints | Decimals | Image pixels | Given |',
+             '|---|---|---|---:|---:|---:|---|']
+    for name, content in contents.items():
+        info = (content.get('run') or {}).get('contract') or {}
+        settings = info.get('settings') or {}
+        source = str(info.get('source', 'not recorded'))
+        if source not in ('none', 'not recorded'):
+            source = ' + '.join(f'`{Path(part.strip(" ()+")).parent.name}`'
+                                for part in source.split('(+'))
+        given = ', '.join(f'{k}={v}' for k, v in (info.get('given') or {}).items()) or '-'
+        lines.append(f'| {name} | {source} | {settings.get("mode", "?")} | '
+                     f'{settings.get("num_waypoints", "?")} | {settings.get("decimals", "?")} | '
+                     f'{settings.get("image_max_pixels", "?")} | {given} |')
+    return lines
+
+
 def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple]) -> Path:
     from offroad_vla_training.demo import _eval_dir, atomic_write
     from offroad_vla_training.evaluate import results_markdown
@@ -495,6 +517,7 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         lines.append('No evaluation results were found.')
     lines += measured_sections(gather_runs(layout, eval_runs, adapters,
                                            ensure_floors(layout, eval_runs)))
+    lines += contract_section(contents)
     lines += ['', '## Through planner_node (bags replayed over DDS)', '']
     if node_runs:
         lines += results_markdown([(n, m) for n, m, _, _ in node_runs]).split(

@@ -156,9 +156,13 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
                               for f in frames},
         'Base model (no adapter)': {},  # no trajectory at all
     }
+    contract = {'source': '/m/models/sft_refined/answer_format.json', 'given': {},
+                'settings': {'mode': 'reason', 'num_waypoints': 8, 'decimals': 1,
+                             'image_max_pixels': 12288}}
     for name, predictions in answers.items():
         evaluate.evaluate_frames(frames, predictions, demo._eval_dir(layout, name), name=name,
-                                 run_info=run_info, num_plots=0, progress=False)
+                                 run_info={**run_info, 'contract': contract}, num_plots=0,
+                                 progress=False)
     # An extra floor folder the demo may provide (a model, not image-blind).
     evaluate.evaluate_frames(frames, {}, layout.evals / 'floor_untrained',
                              name='Untrained model', num_plots=0, progress=False)
@@ -178,6 +182,8 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
     assert '| Terrain-aware ORPO | trained arm | missing |' in text
     assert 'Terrain-aware ORPO: not measured (no predictions.jsonl' in text
     assert 'ORPO vs SFT: not measured (no ORPO run)' in text
+    # The contract each run followed (evaluate records it in metrics.json).
+    assert '| SFT, raw language | `sft_refined` | reason | 8 | 1 | 12288 | - |' in text
 
     # Paired differences: the refined arm is far below both floors on L2.
     pairs = [line for line in text.splitlines()
