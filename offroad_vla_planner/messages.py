@@ -1,13 +1,18 @@
 """ROS messages <-> numpy for the planner node (message classes only, no rclpy).
 
-Camera input: ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8, mono16) and
-``sensor_msgs/CompressedImage`` (JPEG, PNG) become an (H, W, 3) uint8 RGB array, after checks
-that the header fields agree with the data; anything else raises :class:`InvalidImageError`
-naming the field and value, so the node can count it and go on.
+Camera input: ``sensor_msgs/Image`` and ``sensor_msgs/CompressedImage`` (JPEG, PNG) become an
+(H, W, 3) uint8 RGB array by the project's one pixel conversion (``offroad_vla_planner.pixels``,
+which the bag reader shares), after checks that the header fields agree with the data; anything
+else raises :class:`InvalidImageError` naming the field and value, so the node can count it and
+go on. ``check_image`` / ``check_compressed_image`` are the cheap checks (no pixel decoded) a
+callback runs; ``image_to_rgb`` / ``compressed_to_rgb`` check and convert.
 
 Output: a :class:`~offroad_vla_planner.plan.Plan` becomes a REP-103 ``nav_msgs/Path`` (DESIGN.md
 section 2: model frame -> base_link, poses oriented along the path, pitch from the slope, stamp
-of the source image) and a ``std_msgs/String``; node statistics become a
+of the source image, each pose stamped with its own time), optionally transformed into a fixed
+frame (``odom``) with the vehicle's pose at the image stamp; "no plan" is an empty Path with the
+image stamp. The reasoning becomes a ``std_msgs/String`` and a ``visualization_msgs/MarkerArray``
+(line strip coloured by elevation, text); node statistics become a
 ``diagnostic_msgs/DiagnosticArray``; the debug view draws the path into the camera frame with
 the ``CameraInfo`` intrinsics and a configurable camera pose.
 """
@@ -21,37 +26,27 @@ import cv2
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from std_msgs.msg import Header, String
+from std_msgs.msg import ColorRGBA, Header, String
+from visualization_msgs.msg import Marker, MarkerArray
 
+from offroad_vla_planner import pixels
+from offroad_vla_planner.pixels import (COMPRESSED_FORMATS, MAX_IMAGE_SIDE,  # noqa: F401
+                                        RAW_ENCODINGS, InvalidImageError)
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.trajectory import model_to_ros, path_orientations, validate_waypoints
 
-# encoding -> (channels, numpy dtype of one channel)
-RAW_ENCODINGS = {
-    'rgb8': (3, np.uint8),
-    'bgr8': (3, np.uint8),
-    'rgba8': (4, np.uint8),
-    'bgra8': (4, np.uint8),
-    'mono8': (1, np.uint8),
-    'mono16': (1, np.uint16),
-}
-COMPRESSED_FORMATS = ('jpeg', 'png')
-
-_JPEG_MAGIC = b'\xff\xd8\xff'
-_JPEG_EOI = b'\xff\xd9'
-_PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
-# Largest side accepted; beyond it a header is corrupt rather than a camera.
-MAX_IMAGE_SIDE = 16384
-
-
-class InvalidImageError(ValueError):
-    """A camera message that cannot be turned into an RGB image (the message says why)."""
-
 
 # ---------------------------------------------------------------------------- camera input
+
+def check_image(msg: Image) -> pixels.RawLayout:
+    """The cheap checks of a raw ``sensor_msgs/Image`` (header fields against the data size);
+    no pixel is read. Raises :class:`InvalidImageError` (see ``pixels.check_raw``)."""
+    return pixels.check_raw(msg.height, msg.width, msg.encoding, msg.step, len(msg.data),
+                            bool(msg.is_bigendian))
+
 
 def image_to_rgb(msg: Image) -> np.ndarray:
     """Convert a raw ``sensor_msgs/Image`` to a contiguous (H, W, 3) uint8 RGB array.
@@ -64,40 +59,15 @@ def image_to_rgb(msg: Image) -> np.ndarray:
             ``step`` smaller than a row or not a whole number of pixels' channel size; ``data``
             size different from ``step * height``.
     """
-    encoding = msg.encoding
-    if encoding not in RAW_ENCODINGS:
-        raise InvalidImageError(f'unsupported encoding {encoding!r}; supported: '
-                                f'{sorted(RAW_ENCODINGS)}')
-    channels, dtype = RAW_ENCODINGS[encoding]
-    height, width, step = int(msg.height), int(msg.width), int(msg.step)
-    _check_size(width, height)
-    itemsize = np.dtype(dtype).itemsize
-    row_bytes = width * channels * itemsize
-    if step < row_bytes:
-        raise InvalidImageError(f'step {step} is smaller than one row of {width} {encoding} '
-                                f'pixels ({row_bytes} bytes)')
-    if step % itemsize:
-        raise InvalidImageError(f'step {step} is not a multiple of the {itemsize}-byte channel '
-                                f'size of {encoding}')
-    size = len(msg.data)
-    if size != step * height:
-        raise InvalidImageError(f'data has {size} bytes, but step {step} x height {height} = '
-                                f'{step * height}')
-    buf = np.frombuffer(msg.data, dtype=np.uint8)
-    rows = buf.reshape(height, step)[:, :row_bytes]
-    if itemsize == 2:
-        order = '>' if msg.is_bigendian else '<'
-        pixels = np.ascontiguousarray(rows).view(np.dtype(order + 'u2'))
-        gray = ((pixels.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
-        return np.ascontiguousarray(np.repeat(gray.reshape(height, width, 1), 3, axis=2))
-    pixels = rows.reshape(height, width, channels)
-    if encoding == 'rgb8':
-        return np.ascontiguousarray(pixels)
-    if encoding == 'bgr8' or encoding == 'bgra8':
-        return np.ascontiguousarray(pixels[:, :, 2::-1])
-    if encoding == 'rgba8':
-        return np.ascontiguousarray(pixels[:, :, :3])
-    return np.ascontiguousarray(np.repeat(pixels, 3, axis=2))  # mono8
+    return pixels.raw_to_rgb(check_image(msg), msg.data)
+
+
+def check_compressed_image(msg: CompressedImage) -> Tuple[bytes, pixels.CompressedHeader]:
+    """The cheap checks of a ``sensor_msgs/CompressedImage``: container signature, JPEG
+    end-of-image marker and the dimensions in the header; returns (data, header) for
+    ``compressed_to_rgb``. Raises :class:`InvalidImageError` (``pixels.check_compressed``)."""
+    data = bytes(msg.data)
+    return data, pixels.check_compressed(data, msg.format)
 
 
 def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
@@ -110,31 +80,11 @@ def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
 
     Raises:
         InvalidImageError: empty data, a container other than JPEG/PNG (e.g.
-            ``compressedDepth``), truncated or undecodable data.
+            ``compressedDepth``), truncated or undecodable data, a header claiming more
+            pixels than the data can hold.
     """
-    data = bytes(msg.data)
-    fmt = msg.format
-    if not data:
-        raise InvalidImageError(f'compressed image (format {fmt!r}) has no data')
-    if data.startswith(_JPEG_MAGIC):
-        if not data.rstrip(b'\x00').endswith(_JPEG_EOI):
-            raise InvalidImageError(f'JPEG data ({len(data)} bytes) is truncated: no '
-                                    f'end-of-image marker')
-    elif not data.startswith(_PNG_MAGIC):
-        raise InvalidImageError(f'compressed data (format {fmt!r}) is neither JPEG nor PNG; '
-                                f'supported: {COMPRESSED_FORMATS}')
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
-        raise InvalidImageError(f'could not decode {len(data)} bytes of {fmt!r} data')
-    _check_size(bgr.shape[1], bgr.shape[0])
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
-def _check_size(width: int, height: int) -> None:
-    if width <= 0 or height <= 0:
-        raise InvalidImageError(f'empty image: width {width}, height {height}')
-    if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
-        raise InvalidImageError(f'image size {width}x{height} exceeds {MAX_IMAGE_SIDE} pixels')
+    data, header = check_compressed_image(msg)
+    return pixels.decode_compressed(data, msg.format, header)
 
 
 def rgb_to_image(rgb: np.ndarray, header: Optional[Header] = None,
@@ -185,10 +135,26 @@ def _check_rgb(rgb: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- planner output
 
-def waypoints_to_path(waypoints_model, stamp: Time, frame_id: str) -> Path:
+def add_seconds(stamp: Time, seconds: float) -> Time:
+    """``stamp`` + ``seconds`` as a ``builtin_interfaces/Time``."""
+    ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec) + int(round(seconds * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def stamp_ns(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def waypoints_to_path(waypoints_model, stamp: Time, frame_id: str, dt: Optional[float] = None,
+                      transform=None) -> Path:
     """REP-103 ``nav_msgs/Path`` from (N, 3) model-frame waypoints.
 
-    Every pose shares the path header: ``stamp`` (the source image's) and ``frame_id``.
+    The header carries ``stamp`` (the source image's) and ``frame_id``. Pose i is stamped with
+    its own time, ``stamp + (i + 1) * dt`` (the waypoints are ``dt`` apart), or with ``stamp``
+    when ``dt`` is None (distance-spaced targets). ``transform``
+    (``poses.RigidTransform``): the vehicle's pose in ``frame_id`` at the image stamp; the
+    base_link waypoints are moved into ``frame_id`` with it. Without it ``frame_id`` is the
+    vehicle frame itself.
 
     Raises:
         ValueError: if the waypoints are not a finite (N, 3) array or ``frame_id`` is empty.
@@ -197,13 +163,16 @@ def waypoints_to_path(waypoints_model, stamp: Time, frame_id: str) -> Path:
         raise ValueError('frame_id must be a non-empty string')
     points = model_to_ros(validate_waypoints(waypoints_model, name='waypoints'))
     quats = path_orientations(points)
+    if transform is not None:
+        points = transform.apply(points)
+        quats = transform.rotate(quats)
     path = Path()
     path.header.stamp = stamp
     path.header.frame_id = frame_id
     poses = []
-    for (x, y, z), (qx, qy, qz, qw) in zip(points.tolist(), quats.tolist()):
+    for i, ((x, y, z), (qx, qy, qz, qw)) in enumerate(zip(points.tolist(), quats.tolist())):
         pose = PoseStamped()
-        pose.header.stamp = stamp
+        pose.header.stamp = stamp if dt is None else add_seconds(stamp, (i + 1) * dt)
         pose.header.frame_id = frame_id
         pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = x, y, z
         o = pose.pose.orientation
@@ -211,6 +180,69 @@ def waypoints_to_path(waypoints_model, stamp: Time, frame_id: str) -> Path:
         poses.append(pose)
     path.poses = poses
     return path
+
+
+def empty_path(stamp: Time, frame_id: str) -> Path:
+    """The documented "no plan": a Path without poses, stamped with the image (Nav2's
+    controllers and most others stop on it)."""
+    path = Path()
+    path.header.stamp = stamp
+    path.header.frame_id = frame_id
+    return path
+
+
+def path_points(path: Path) -> np.ndarray:
+    """(N, 3) positions of a Path's poses."""
+    return np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
+                     for p in path.poses], dtype=np.float64).reshape(-1, 3)
+
+
+# Marker namespaces and ids (one of each, replaced on every plan).
+MARKER_PATH_NS = 'planner_path'
+MARKER_TEXT_NS = 'planner_text'
+# Elevation colour scale: |dz| of this many metres from the start saturates blue/red.
+ELEVATION_COLOUR_RANGE_M = 1.0
+
+
+def elevation_colour(dz: float, scale: float = ELEVATION_COLOUR_RANGE_M) -> ColorRGBA:
+    """Blue (down) -> green (level) -> red (up) for a height ``dz`` relative to the start."""
+    u = max(-1.0, min(1.0, dz / scale)) if scale > 0 else 0.0
+    if u >= 0:
+        return ColorRGBA(r=float(u), g=float(1.0 - u), b=0.0, a=1.0)
+    return ColorRGBA(r=0.0, g=float(1.0 + u), b=float(-u), a=1.0)
+
+
+def plan_markers(path: Path, origin, text: str, ok: bool = True,
+                 line_width: float = 0.15, text_height: float = 0.5) -> MarkerArray:
+    """RViz/Foxglove markers of one plan, in the Path's frame and stamped with its stamp.
+
+    A LINE_STRIP from ``origin`` (the vehicle's position at the image time, (3,)) through the
+    waypoints, each point coloured by its elevation relative to the start (blue down, green
+    level, red up), and a TEXT_VIEW_FACING marker with ``text`` above the vehicle. With
+    ``ok`` False (no plan) the line strip is deleted and the text (the reason) is red.
+    """
+    header = Header(stamp=path.header.stamp, frame_id=path.header.frame_id)
+    origin = np.asarray(origin, dtype=np.float64).reshape(3)
+    line = Marker(header=header, ns=MARKER_PATH_NS, id=0)
+    line.pose.orientation.w = 1.0
+    if ok and path.poses:
+        line.type, line.action = Marker.LINE_STRIP, Marker.ADD
+        line.scale.x = float(line_width)
+        points = np.vstack([origin, path_points(path)])
+        line.points = [Point(x=x, y=y, z=z) for x, y, z in points.tolist()]
+        line.colors = [elevation_colour(z - origin[2]) for z in points[:, 2].tolist()]
+        line.color = ColorRGBA(r=0.0, g=1.0, b=0.0, a=1.0)
+    else:
+        line.action = Marker.DELETE
+    label = Marker(header=header, ns=MARKER_TEXT_NS, id=0, type=Marker.TEXT_VIEW_FACING,
+                   action=Marker.ADD, text=text or ' ')
+    label.pose.position.x, label.pose.position.y = float(origin[0]), float(origin[1])
+    label.pose.position.z = float(origin[2]) + 2.0
+    label.pose.orientation.w = 1.0
+    label.scale.z = float(text_height)
+    label.color = (ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0) if ok
+                   else ColorRGBA(r=1.0, g=0.2, b=0.2, a=1.0))
+    return MarkerArray(markers=[line, label])
 
 
 def check_plan(plan: Plan, num_waypoints: Optional[int] = None) -> Optional[str]:

@@ -16,7 +16,6 @@ planner both use it, so training and inference see the same tokens.
 from __future__ import annotations
 
 import importlib.util
-import math
 import os
 from pathlib import Path
 from typing import Optional, Sequence, Union
@@ -24,6 +23,9 @@ from typing import Optional, Sequence, Union
 from transformers import AutoProcessor, AutoTokenizer, Qwen3VLConfig
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 from transformers.models.qwen3_vl.processing_qwen3_vl import Qwen3VLProcessor
+
+# The one resize rule lives with the pixel conversion (training, planner and node share it).
+from offroad_vla_planner.pixels import fit_pixel_budget  # noqa: F401
 
 HOW_TO_PROVIDE = (
     'Pass a local folder written by save_pretrained (a test model comes from '
@@ -154,27 +156,6 @@ def load_processor(name_or_path: PathLike, min_pixels: Optional[int] = None,
                          f'{size["longest_edge"]}')
     processor.image_processor.size = size
     return processor
-
-
-def fit_pixel_budget(image, max_pixels: Optional[int]):
-    """Shrink a PIL image (aspect ratio kept, bicubic) so width * height <= ``max_pixels``.
-
-    The same rule as the training collator's, so the planner sees images at the size the model
-    was trained on (the paper used 65,536 pixels). Smaller images and ``max_pixels=None`` are
-    returned unchanged.
-    """
-    from PIL import Image
-
-    if max_pixels is None:
-        return image
-    if max_pixels <= 0:
-        raise ValueError(f'max_pixels must be > 0, got {max_pixels}')
-    width, height = image.size
-    if width * height <= max_pixels:
-        return image
-    scale = math.sqrt(max_pixels / float(width * height))
-    return image.resize((max(1, int(width * scale)), max(1, int(height * scale))),
-                        Image.BICUBIC)
 
 
 def load_tokenizer(name_or_path: PathLike):

@@ -1026,50 +1026,15 @@ def ms_timestamp(stamp_ns: int) -> str:
 
 
 def image_to_rgb(msg) -> np.ndarray:
-    """``sensor_msgs/Image`` -> (H, W, 3) uint8 RGB (copy).
+    """``sensor_msgs/Image`` -> (H, W, 3) uint8 RGB (copy), by the pixel conversion the planner
+    node uses (``offroad_vla_planner.pixels.image_to_rgb``); trailing data bytes are allowed.
 
     Raises:
-        ValueError: for an unsupported ``encoding`` or a ``data`` size that does not match
-            ``height``, ``step``.
+        ValueError: for an unsupported ``encoding`` or header fields that do not fit ``data``.
     """
-    import cv2
+    from offroad_vla_planner.pixels import image_to_rgb as convert
 
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    enc = str(msg.encoding).lower()
-    data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data,
-                         dtype=np.uint8)
-    if h <= 0 or w <= 0 or step <= 0 or data.size < h * step:
-        raise ValueError(f'image data has {data.size} bytes, expected height*step = '
-                         f'{h}*{step} (width {w}, encoding {enc!r})')
-    rows = data[:h * step].reshape(h, step)
-    channels = {'rgb8': 3, 'bgr8': 3, 'rgba8': 4, 'bgra8': 4, 'mono8': 1, '8uc1': 1,
-                '8uc3': 3, 'mono16': 2, '16uc1': 2, 'bayer_rggb8': 1, 'bayer_bggr8': 1,
-                'bayer_gbrg8': 1, 'bayer_grbg8': 1, 'yuv422': 2, 'uyvy': 2, 'yuv422_yuy2': 2,
-                'yuyv': 2}
-    if enc not in channels:
-        raise ValueError(f'unsupported image encoding {enc!r}')
-    px = rows[:, :w * channels[enc]].reshape(h, w, channels[enc])
-    if enc in ('rgb8', '8uc3'):
-        return px.copy()
-    if enc == 'bgr8':
-        return px[..., ::-1].copy()
-    if enc == 'rgba8':
-        return px[..., :3].copy()
-    if enc == 'bgra8':
-        return px[..., 2::-1].copy()
-    if enc in ('mono8', '8uc1'):
-        return np.repeat(px, 3, axis=2)
-    if enc in ('mono16', '16uc1'):
-        big = bool(getattr(msg, 'is_bigendian', 0))
-        mono = px.reshape(h, w * 2).copy().view('>u2' if big else '<u2')
-        return np.repeat((mono >> 8).astype(np.uint8)[..., None], 3, axis=2)
-    # cv_bridge's naming: ROS bayer_rggb8 is OpenCV's BayerBG, and so on.
-    codes = {'bayer_rggb8': cv2.COLOR_BayerBG2RGB, 'bayer_bggr8': cv2.COLOR_BayerRG2RGB,
-             'bayer_gbrg8': cv2.COLOR_BayerGR2RGB, 'bayer_grbg8': cv2.COLOR_BayerGB2RGB,
-             'yuv422': cv2.COLOR_YUV2RGB_UYVY, 'uyvy': cv2.COLOR_YUV2RGB_UYVY,
-             'yuv422_yuy2': cv2.COLOR_YUV2RGB_YUY2, 'yuyv': cv2.COLOR_YUV2RGB_YUY2}
-    src = np.ascontiguousarray(px[..., 0] if channels[enc] == 1 else px)
-    return cv2.cvtColor(src, codes[enc])
+    return convert(msg, exact_size=False)
 
 
 def compressed_kind(data: bytes) -> Optional[str]:

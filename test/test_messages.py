@@ -67,8 +67,8 @@ def test_mono16_is_scaled_to_eight_bits_in_either_byte_order(bigendian):
 
 def test_unsupported_encoding_is_named():
     msg = _raw(_rgb(), 'rgb8')
-    msg.encoding = 'yuv422'
-    with pytest.raises(InvalidImageError, match=r"unsupported encoding 'yuv422'"):
+    msg.encoding = '32FC1'
+    with pytest.raises(InvalidImageError, match=r"unsupported encoding '32FC1'"):
         messages.image_to_rgb(msg)
 
 
@@ -79,10 +79,14 @@ def test_step_smaller_than_a_row_is_rejected():
         messages.image_to_rgb(msg)
 
 
-def test_odd_step_for_sixteen_bit_data_is_rejected():
-    msg = _raw(np.zeros((2, 3, 2), np.uint8), 'mono16', pad=1)
-    with pytest.raises(InvalidImageError, match='step 7 is not a multiple'):
-        messages.image_to_rgb(msg)
+def test_odd_step_of_sixteen_bit_rows_is_read_row_by_row():
+    """The bag reader always accepted padded 16-bit rows of odd length; the shared
+    conversion does too (each row is copied before it is read as 16-bit values)."""
+    values = np.array([[0, 65535, 257], [32896, 514, 65535]], dtype='<u2')
+    msg = _raw(values.view(np.uint8).reshape(2, 3, 2), 'mono16', pad=1)
+    assert msg.step == 7
+    np.testing.assert_array_equal(messages.image_to_rgb(msg)[..., 1],
+                                  [[0, 255, 1], [128, 2, 255]])
 
 
 @pytest.mark.parametrize('delta', [-1, 1, -15])
