@@ -24,6 +24,7 @@ ignore it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import io
 import json
@@ -36,8 +37,8 @@ from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Uni
 
 import cv2
 import numpy as np
-from scipy.ndimage import gaussian_filter, gaussian_filter1d
-from scipy.spatial import cKDTree
+from scipy.ndimage import (distance_transform_edt, gaussian_filter, gaussian_filter1d,
+                           maximum_filter1d)
 from scipy.spatial.transform import Rotation
 
 from offroad_vla_training.file_output import write_atomic
@@ -70,6 +71,11 @@ SURFACES = ('dirt', 'gravel', 'concrete', 'mud')
 VEGETATIONS = ('grassland', 'crops', 'trees and bushes', 'dry grass')
 
 _DS = 0.1   # centreline sample spacing (m)
+
+# The driver's speed (m/s) on each surface before slowing for bends, grades and bumps.
+SURFACE_SPEED = {'dirt': 5.4, 'gravel': 5.0, 'concrete': 5.4, 'mud': 4.5}
+SPEED_RANGE = (2.4, 5.4)
+WANDER_M = 0.05
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -117,6 +123,32 @@ def _segments(rng: np.random.Generator, n: int, lo: float, hi: float, draw) -> n
     return out
 
 
+def _ahead_max(values: np.ndarray, start: float, end: float) -> np.ndarray:
+    """max(values[s + start .. s + end]) at every sample s (clamped at the far end)."""
+    lo, hi = int(round(start / _DS)), int(round(end / _DS))
+    width = hi - lo + 1
+    padded = np.concatenate([values, np.full(hi + 1, values[-1])])
+    centred = maximum_filter1d(padded, size=width, mode='nearest')
+    return centred[np.arange(len(values)) + lo + width // 2]
+
+
+def speed_profile(kappa: np.ndarray, grade: np.ndarray, surface: str,
+                  bumps: float) -> np.ndarray:
+    """Speed (m/s) at every centreline sample from what lies ahead of it.
+
+    The surface sets the top speed (``SURFACE_SPEED``); the sharpest bend within 1-13 m ahead
+    takes up to 32 % off it (full at curvature 0.08 /m), the steepest grade within 10 m ahead
+    up to 30 % (full at 10 %), bumpy ground (undulation amplitude up to 0.18 m) up to 11 %;
+    smoothed over 2 m and kept within ``SPEED_RANGE``. Everything it uses is visible ahead of
+    the vehicle, so a single image determines the speed.
+    """
+    bend = _ahead_max(np.abs(kappa), 1.0, 13.0)
+    steep = _ahead_max(np.abs(grade), 0.0, 10.0)
+    v = (SURFACE_SPEED[surface] * (1.0 - 0.32 * np.clip(bend / 0.08, 0.0, 1.0))
+         * (1.0 - 0.3 * np.clip(steep / 0.1, 0.0, 1.0)) * (1.0 - 0.6 * float(bumps)))
+    return np.clip(gaussian_filter1d(v, 2.0 / _DS), *SPEED_RANGE)
+
+
 # --------------------------------------------------------------------------------- the drive
 
 @dataclass
@@ -137,6 +169,19 @@ class Drive:
     rng_seed: int
     s_of_t: Tuple[np.ndarray, np.ndarray] = field(repr=False, default=None)
     path_s: Dict[str, np.ndarray] = field(repr=False, default=None)
+    # Frames with an image: the first ``images`` timestamps (the rest are poses only).
+    images: Optional[int] = None
+
+    @property
+    def image_count(self) -> int:
+        return len(self.timestamps) if self.images is None else int(self.images)
+
+    def future_ends(self, seconds: float = 4.0) -> np.ndarray:
+        """(images, 3) position ``seconds`` after each image frame, in that frame."""
+        t = (np.asarray(self.timestamps[:self.image_count]) - self.timestamps[0]) / 1000.0
+        ahead = self.pose_at_time(t + seconds)
+        inv = np.linalg.inv(self.poses_world[:self.image_count])
+        return np.einsum('nab,nb->na', inv, ahead[:, :, 3])[:, :3]
 
     def pose_at_time(self, t: np.ndarray) -> np.ndarray:
         """Vehicle->world poses (N, 4, 4) at times t (s since the first frame)."""
@@ -168,10 +213,24 @@ def _sequence_name(rng: np.random.Generator, taken: set) -> Tuple[str, _dt.datet
 
 
 def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed: int,
-               width: int, height: int) -> Drive:
-    """Generate the world and motion of one drive (deterministic in ``seed``)."""
+               width: int, height: int, pose_tail_s: float = 0.0, mirror: bool = False,
+               flip_grade: bool = False, plan_only: bool = False,
+               frame_ms: int = FRAME_MS) -> Drive:
+    """Generate the world and motion of one drive (deterministic in its arguments).
+
+    ``frames`` frames, ``frame_ms`` apart, get an image; ``pose_tail_s`` seconds of poses
+    follow the last image (the pose logger runs on after the camera stops), so every image
+    frame can have its future trajectory. ``mirror`` turns every bend the other way and
+    ``flip_grade`` every climb into a descent, the rest of the drive (look, obstacles, timing)
+    unchanged: ``generate_world`` uses them to balance the splits. ``plan_only`` returns the
+    motion alone (no terrain, heights from the track profile), cheaply, for that choice.
+    """
     if frames < 2:
         raise ValueError(f'frames must be >= 2, got {frames}')
+    if not pose_tail_s >= 0:
+        raise ValueError(f'pose_tail_s must be >= 0, got {pose_tail_s}')
+    if not 20 <= frame_ms <= 2000:
+        raise ValueError(f'frame_ms must be within 20..2000, got {frame_ms}')
     rng = np.random.default_rng(seed)
     style = {'weather': str(rng.choice(WEATHERS, p=[0.3, 0.3, 0.15, 0.1, 0.15])),
              'surface': str(rng.choice(SURFACES, p=[0.45, 0.25, 0.15, 0.15])),
@@ -181,8 +240,9 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
     palette = palette_for(style['weather'], style['surface'], style['vegetation'], rng)
     half_width = float(rng.uniform(1.7, 2.4))
 
-    # Timing: 10 Hz with a few ms of jitter, like a real logger.
-    steps = FRAME_MS + rng.integers(-3, 4, size=frames - 1)
+    # Timing: 10 Hz (by default) with a few ms of jitter, like a real logger.
+    poses = frames + int(round(pose_tail_s * 1000.0 / frame_ms))
+    steps = int(frame_ms) + rng.integers(-3, 4, size=poses - 1)
     t0_ms = int(start.replace(tzinfo=_dt.timezone(_dt.timedelta(hours=8))).timestamp() * 1000)
     t0_ms += int(rng.integers(0, 60_000))
     stamps = np.concatenate([[t0_ms], t0_ms + np.cumsum(steps)]).astype(np.int64)
@@ -207,6 +267,8 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
         return sign * mag
 
     kappa = gaussian_filter1d(_segments(rng, n, 10.0, 32.0, draw_kappa), 3.0 / _DS)
+    if mirror:
+        kappa = -kappa
     heading = np.cumsum(kappa) * _DS
     heading -= np.interp(0.0, s, heading)
     cx = np.cumsum(-np.sin(heading)) * _DS
@@ -223,36 +285,37 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
         return rng.choice([-1.0, 1.0]) * mag
 
     grade = gaussian_filter1d(_segments(rng, n, 12.0, 35.0, draw_grade), 5.0 / _DS)
-    undul = rng.uniform(0.0, 0.18) * np.sin(2 * np.pi * s / rng.uniform(9.0, 22.0)
-                                            + rng.uniform(0, 2 * np.pi))
+    bumps = rng.uniform(0.0, 0.18)
+    undul = bumps * np.sin(2 * np.pi * s / rng.uniform(9.0, 22.0) + rng.uniform(0, 2 * np.pi))
+    if flip_grade:
+        grade, undul = -grade, -undul
     elev = np.cumsum(grade) * _DS + undul
     elev -= np.interp(0.0, s, elev)
     bank = gaussian_filter1d(rng.normal(size=n), 10.0 / _DS)
     bank *= 0.02 / max(float(np.std(bank)), 1e-9)
 
-    # Speed: slower in sharp bends, a slow wobble; time along the track by integration.
-    v = rng.uniform(3.6, 5.0) * (1.0 - 0.28 * np.clip(np.abs(kappa) / 0.08, 0.0, 1.0))
-    wobble = np.sin(2 * np.pi * s / rng.uniform(30, 80) + rng.uniform(0, 2 * np.pi))
-    v *= 1.0 + rng.uniform(0.0, 0.1) * wobble
-    v = np.clip(v, 2.6, 5.2)
+    # Speed: set by what the driver sees, as real drivers drive, so one image tells it (no
+    # hidden per-drive speed): slower on rough surfaces (gravel, mud), on bumpy ground, and
+    # before and in bends and on steep climbs and descents in the next metres of track.
+    v = speed_profile(kappa, grade, style['surface'], bumps)
     t_of_s = np.concatenate([[0.0], np.cumsum(_DS / v[:-1])])
     t_of_s -= np.interp(0.0, s, t_of_s)
     s_end = float(np.interp(duration, t_of_s, s))
 
-    # Lateral offset of the drive from the centre: a slow wander, replaced by a swerve around
-    # every obstacle on the track.
+    # Lateral offset of the drive from the centre: a slight wander (5 cm, the one thing an
+    # image cannot tell), replaced by a swerve around every obstacle on the track.
     wander = gaussian_filter1d(rng.normal(size=n), 8.0 / _DS)
-    offset = wander * 0.18 / max(float(np.std(wander)), 1e-9)
+    offset = wander * WANDER_M / max(float(np.std(wander)), 1e-9)
     obstacles: List[Obstacle] = []
     on_track_s: List[float] = []
-    pos = 10.0 + rng.uniform(0.0, 8.0)
+    pos = 6.0 + rng.uniform(0.0, 8.0)
 
     def place(s_at: float, lat: float) -> Tuple[float, float, float]:
         i = int(np.clip(round((s_at + s_back) / _DS), 0, n - 1))
         return (cx[i] + lat * right[i, 0], cy[i] + lat * right[i, 1], heading[i])
 
     while pos < s_end + 35.0:
-        if rng.random() < 0.75:
+        if rng.random() < 0.8:
             kind = 'rock' if rng.random() < 0.65 else 'water'
             side = rng.choice([-1.0, 1.0])
             lat = side * rng.uniform(0.2, 0.9)
@@ -275,7 +338,26 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
             w = np.clip((hold + ramp - dist) / ramp, 0.0, 1.0)
             w = w * w * w * (10.0 + w * (6.0 * w - 15.0))
             offset = offset * (1 - w) + need * w
-        pos += rng.uniform(28.0, 45.0)
+        pos += rng.uniform(18.0, 32.0)
+
+    K, RT = camera_calibration(width, height)
+    times = (stamps - stamps[0]) / 1000.0
+
+    def finish(terrain: Optional[Terrain], path_s: Dict[str, np.ndarray]) -> Drive:
+        drive = Drive(split=split, sequence=sequence, timestamps=[int(v) for v in stamps],
+                      poses_world=np.zeros((poses, 4, 4)), terrain=terrain, palette=palette,
+                      style=style, K=K, RT=RT, width=width, height=height, rng_seed=seed,
+                      s_of_t=(t_of_s, s), path_s=path_s, images=frames)
+        drive.poses_world = drive.pose_at_time(times)
+        return drive
+
+    px = cx + offset * right[:, 0]
+    py = cy + offset * right[:, 1]
+    if plan_only:
+        # The motion alone, heights from the track profile (no terrain is built): enough to
+        # tell which way the drive turns and climbs.
+        pz = gaussian_filter1d(elev + bank * offset, 0.8 / _DS)
+        return finish(None, _path_profile(s, px, py, pz, None))
 
     # Beside the track: rocks, puddles, a parked car, people, snow patches.
     pos = -s_back
@@ -306,7 +388,11 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
             col = (236.0, 238.0, 242.0)
         else:
             continue
-        gap = rng.uniform(0.4, 7.0) if kind != 'car' else rng.uniform(0.6, 2.5)
+        # Half the rocks lie close to the track edge, where a path off the track meets them.
+        if kind == 'rock' and rng.random() < 0.5:
+            gap = rng.uniform(0.1, 1.0)
+        else:
+            gap = rng.uniform(0.4, 7.0) if kind != 'car' else rng.uniform(0.6, 2.5)
         lat = side * (half_width + gap + max(a, b))
         x, y, hd = place(pos, lat)
         obstacles.append(Obstacle(kind, x, y, hd + np.pi / 2 + hd_off, a, b, h,
@@ -316,26 +402,59 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
     terrain = _build_terrain(rng, s, cx, cy, heading, right, elev, bank, half_width, obstacles)
 
     # The drive's own path: centre + offset; height from the terrain, attitude from its slope.
-    px = cx + offset * right[:, 0]
-    py = cy + offset * right[:, 1]
     pz = gaussian_filter1d(terrain.ground(px, py).astype(np.float64), 0.8 / _DS)
+    return finish(terrain, _path_profile(s, px, py, pz, terrain))
+
+
+def _path_profile(s: np.ndarray, px: np.ndarray, py: np.ndarray, pz: np.ndarray,
+                  terrain: Optional[Terrain]) -> Dict[str, np.ndarray]:
+    """Position and attitude along the path: heading from the track, pitch from the height
+    profile, roll from the terrain's cross slope (none without a terrain)."""
     hv = np.unwrap(np.arctan2(-np.gradient(px), np.gradient(py)))
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(px), np.diff(py)))])
     pitch = np.arctan(gaussian_filter1d(np.gradient(pz, arc), 1.4 / _DS))
-    rx, ry = np.cos(hv), np.sin(hv)
-    cross = (terrain.ground(px + 0.8 * rx, py + 0.8 * ry)
-             - terrain.ground(px - 0.8 * rx, py - 0.8 * ry)) / 1.6
-    roll_bank = gaussian_filter1d(cross.astype(np.float64), 1.0 / _DS)
-    path_s = {'s': s, 'x': px, 'y': py, 'z': pz, 'heading': hv, 'pitch': pitch,
-              'bank': roll_bank}
+    if terrain is None:
+        roll_bank = np.zeros_like(pz)
+    else:
+        rx, ry = np.cos(hv), np.sin(hv)
+        cross = (terrain.ground(px + 0.8 * rx, py + 0.8 * ry)
+                 - terrain.ground(px - 0.8 * rx, py - 0.8 * ry)) / 1.6
+        roll_bank = gaussian_filter1d(cross.astype(np.float64), 1.0 / _DS)
+    return {'s': s, 'x': px, 'y': py, 'z': pz, 'heading': hv, 'pitch': pitch,
+            'bank': roll_bank}
 
-    K, RT = camera_calibration(width, height)
-    drive = Drive(split=split, sequence=sequence, timestamps=[int(v) for v in stamps],
-                  poses_world=np.zeros((frames, 4, 4)), terrain=terrain, palette=palette,
-                  style=style, K=K, RT=RT, width=width, height=height, rng_seed=seed,
-                  s_of_t=(t_of_s, s), path_s=path_s)
-    drive.poses_world = drive.pose_at_time((stamps - stamps[0]) / 1000.0)
-    return drive
+
+def _nearest_sample(cx: np.ndarray, cy: np.ndarray, lo: np.ndarray, res: float, shape,
+                    X: np.ndarray, Y: np.ndarray, reach: int = 24) -> np.ndarray:
+    """Index of the centreline sample nearest to every grid point (same shape as X).
+
+    A distance transform of the centreline's cells gives each grid point a sample near its
+    nearest one in linear time (a k-d tree is slow for points far from a line of samples);
+    the samples within ``reach`` either side of it are then compared exactly (every second
+    one, then the neighbours of the best). Lateral offsets are exact by projection on the
+    normal of the chosen sample.
+    """
+    gi = np.clip(np.rint((cx - lo[0]) / res).astype(np.int64), 0, shape[0] - 1)
+    gj = np.clip(np.rint((cy - lo[1]) / res).astype(np.int64), 0, shape[1] - 1)
+    owner = np.full(shape, -1, dtype=np.int64)
+    owner[gi, gj] = np.arange(len(cx))
+    _, (ii, jj) = distance_transform_edt(owner < 0, return_indices=True)
+    start = owner[ii, jj]
+    best = start.copy()
+    best_d = (X - cx[start]) ** 2 + (Y - cy[start]) ** 2
+
+    def consider(centre: np.ndarray, offsets) -> None:
+        nonlocal best, best_d
+        for k in offsets:
+            cand = np.clip(centre + k, 0, len(cx) - 1)
+            d = (X - cx[cand]) ** 2 + (Y - cy[cand]) ** 2
+            better = d < best_d
+            best = np.where(better, cand, best)
+            best_d = np.where(better, d, best_d)
+
+    consider(start, [k for k in range(-reach, reach + 1, 2) if k])
+    consider(best.copy(), (-1, 1))
+    return best
 
 
 def _build_terrain(rng, s, cx, cy, heading, right, elev, bank, half_width,
@@ -349,10 +468,7 @@ def _build_terrain(rng, s, cx, cy, heading, right, elev, bank, half_width,
     gx = lo[0] + np.arange(nx) * res
     gy = lo[1] + np.arange(ny) * res
     X, Y = np.meshgrid(gx, gy, indexing='ij')
-    step = 3   # 0.3 m between tree points; lateral is exact by projection on the normal
-    tree = cKDTree(np.stack([cx[::step], cy[::step]], axis=1))
-    _, nearest = tree.query(np.stack([X.ravel(), Y.ravel()], axis=1), workers=1)
-    i = (nearest * step).reshape(X.shape)
+    i = _nearest_sample(cx, cy, lo, res, (nx, ny), X, Y)
     lat = (X - cx[i]) * right[i, 0] + (Y - cy[i]) * right[i, 1]
     d = np.abs(lat) - half_width
     h_track = elev[i] + bank[i] * np.clip(lat, -half_width - 0.5, half_width + 0.5)
@@ -612,7 +728,7 @@ def write_drive(drive: Drive, root: Path, bags_dir: Optional[Path] = None,
         odom = _odometry(drive, T0_inv, odom_ns, t0_ns)
     next_odom = 0
     try:
-        for k, ts in enumerate(drive.timestamps):
+        for k, ts in enumerate(drive.timestamps[:drive.image_count]):
             T_w = drive.poses_world[k]
             R_cw = T_w[:3, :3] @ R_vc.T
             cam_pos = T_w[:3, :3] @ cam_centre + T_w[:3, 3]
@@ -702,17 +818,105 @@ def _scene_counts(scenes: Union[int, Mapping[str, int], Sequence[int]],
     return counts
 
 
+# Clear turns and slopes as the evaluation counts them: the final waypoint (4 s ahead) more
+# than 1.5 m to one side, or more than 0.4 m up or down.
+BALANCE_HORIZON_S = 4.0
+CLEAR_TURN_M = 1.5
+CLEAR_SLOPE_M = 0.4
+
+
+def turn_and_slope_counts(drive: Drive) -> Tuple[int, int]:
+    """(right minus left clear turns, climbs minus descents) over the drive's image frames."""
+    end = drive.future_ends(BALANCE_HORIZON_S)
+    x, z = end[:, 0], end[:, 2]
+    return (int(np.sum(x > CLEAR_TURN_M) - np.sum(x < -CLEAR_TURN_M)),
+            int(np.sum(z > CLEAR_SLOPE_M) - np.sum(z < -CLEAR_SLOPE_M)))
+
+
+@dataclass(frozen=True)
+class DrivePlan:
+    """Everything ``make_drive`` needs for one drive of a world."""
+
+    split: str
+    sequence: str
+    start: _dt.datetime
+    frames: int
+    seed: int
+    width: int
+    height: int
+    pose_tail_s: float = 0.0
+    frame_ms: int = FRAME_MS
+    mirror: bool = False
+    flip_grade: bool = False
+
+
+def plan_world(scenes, frames, seed: int = 0, splits: Sequence[str] = SPLITS,
+               width: int = 256, height: int = 144, pose_tail_s: float = 0.0,
+               balance: bool = True, frame_ms: int = FRAME_MS) -> List[DrivePlan]:
+    """The drives of a world, in order. With ``balance`` each drive is mirrored and/or its
+    grades flipped when that brings its split's count of clear right vs left turns (and of
+    climbs vs descents) closer to even (greedy, drive by drive, from the cheap motion-only
+    plan of each drive)."""
+    counts = _scene_counts(scenes, splits)
+    per_split = _frame_counts(frames, splits)
+    taken: set = set()
+    names_rng = np.random.default_rng([int(seed), 7919])
+    plans = []
+    for split in splits:
+        salt = _SPLIT_SALT.get(split, zlib.crc32(split.encode()) & 0xFFFF)
+        lr = ud = 0
+        for scene in range(counts[split]):
+            sequence, day = _sequence_name(names_rng, taken)
+            drive_seed = int(np.random.default_rng([int(seed), salt, scene]).integers(2 ** 62))
+            plan = DrivePlan(split, sequence, day, per_split[split], drive_seed, int(width),
+                             int(height), float(pose_tail_s), int(frame_ms))
+            if balance:
+                d_lr, d_ud = turn_and_slope_counts(_make(plan, plan_only=True))
+                mirror, flip = lr * d_lr > 0, ud * d_ud > 0
+                if mirror or flip:
+                    plan = dataclasses.replace(plan, mirror=mirror, flip_grade=flip)
+                    # Mirrored swerves and thresholds make it not quite the negation.
+                    d_lr, d_ud = turn_and_slope_counts(_make(plan, plan_only=True))
+                lr += d_lr
+                ud += d_ud
+            plans.append(plan)
+    return plans
+
+
+def _make(plan: DrivePlan, plan_only: bool = False) -> Drive:
+    return make_drive(plan.split, plan.sequence, plan.start, plan.frames, plan.seed, plan.width,
+                      plan.height, pose_tail_s=plan.pose_tail_s, mirror=plan.mirror,
+                      flip_grade=plan.flip_grade, plan_only=plan_only, frame_ms=plan.frame_ms)
+
+
+def _frame_counts(frames, splits: Sequence[str]) -> Dict[str, int]:
+    if isinstance(frames, Mapping):
+        missing = [sp for sp in splits if sp not in frames]
+        if missing:
+            raise ValueError(f'frames has no count for split(s) {missing}')
+        out = {sp: int(frames[sp]) for sp in splits}
+    else:
+        out = {sp: int(frames) for sp in splits}
+    for sp, n in out.items():
+        if n < 2:
+            raise ValueError(f'frames must be >= 2, got {n} for split {sp!r}')
+    return out
+
+
 def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2,
-                   frames: int = 70, seed: int = 0, width: int = 256, height: int = 144,
-                   bags_dir=None, splits: Sequence[str] = SPLITS, bag_image: str = 'raw',
-                   progress: bool = False, supersample: Optional[int] = None) -> Path:
+                   frames: Union[int, Mapping[str, int]] = 70, seed: int = 0, width: int = 256,
+                   height: int = 144, bags_dir=None, splits: Sequence[str] = SPLITS,
+                   bag_image: str = 'raw', progress: bool = False,
+                   supersample: Optional[int] = None, pose_tail_s: float = 0.0,
+                   balance: bool = True, bag_splits: Optional[Sequence[str]] = None,
+                   workers: int = 1, frame_ms: int = FRAME_MS) -> Path:
     """Generate a synthetic ORAD-3D root at ``out`` (``out/<split>/<sequence>/...``).
 
     Args:
         out: the dataset root to write (created; existing drives of the same name are
             overwritten).
         scenes: drives per split (an int for all, or a mapping / sequence per split).
-        frames: frames per drive (10 Hz).
+        frames: image frames per drive, an int or a mapping per split.
         seed: everything is a deterministic function of it (and of the other arguments).
         width, height: image size; the calibration scales with it.
         bags_dir: when given, each drive is also written as a rosbag2 MCAP folder at
@@ -722,6 +926,13 @@ def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2
         progress: print one line per drive.
         supersample: render at this factor and downsample (default: 2 for images up to
             160x120, else 1).
+        pose_tail_s: seconds of poses (and odometry) after each drive's last image, so that
+            every image frame has its future trajectory (0: one pose per image, as ORAD-3D).
+        balance: mirror drives / flip their grades so that each split holds about as many
+            clear left as right turns and climbs as descents (see ``plan_world``).
+        bag_splits: the splits written as bags (default: all, when ``bags_dir`` is given).
+        workers: processes writing drives (Linux; the world is the same for any number).
+        frame_ms: time between frames (and poses), ms: 100 is ORAD-3D's 10 Hz.
 
     Returns:
         The root path.
@@ -731,28 +942,41 @@ def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2
     """
     if bag_image not in ('raw', 'compressed'):
         raise ValueError(f"bag_image must be 'raw' or 'compressed', got {bag_image!r}")
-    if int(frames) < 2:
-        raise ValueError(f'frames must be >= 2, got {frames}')
     camera_calibration(int(width), int(height))   # validates the size
+    plans = plan_world(scenes, frames, seed, splits, int(width), int(height),
+                       float(pose_tail_s), balance, int(frame_ms))
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    counts = _scene_counts(scenes, splits)
-    taken: set = set()
-    names_rng = np.random.default_rng([int(seed), 7919])
     for split in splits:
-        salt = _SPLIT_SALT.get(split, zlib.crc32(split.encode()) & 0xFFFF)
         (root / split).mkdir(exist_ok=True)
-        for scene in range(counts[split]):
+    bag_for = set(splits if bag_splits is None else bag_splits)
+
+    def write(part: Sequence[DrivePlan], first: bool) -> List[str]:
+        lines = []
+        for plan in part:
             start = time.perf_counter()
-            sequence, day = _sequence_name(names_rng, taken)
-            drive_seed = int(np.random.default_rng([int(seed), salt, scene]).integers(2 ** 62))
-            drive = make_drive(split, sequence, day, int(frames), drive_seed, int(width),
-                               int(height))
-            write_drive(drive, root, None if bags_dir is None else Path(bags_dir), bag_image,
-                        supersample=supersample)
-            if progress:
-                print(f'{split}/{sequence}: {frames} frames in '
-                      f'{time.perf_counter() - start:.1f} s', file=sys.stderr, flush=True)
+            drive = _make(plan)
+            bags = Path(bags_dir) if bags_dir is not None and plan.split in bag_for else None
+            write_drive(drive, root, bags, bag_image, supersample=supersample)
+            lines.append(f'{plan.split}/{plan.sequence}: {plan.frames} frames in '
+                         f'{time.perf_counter() - start:.1f} s')
+            if progress and first:
+                print(lines[-1], file=sys.stderr, flush=True)
+        return lines
+
+    from offroad_vla_training.forked import can_fork, map_parts
+
+    if int(workers) > 1 and len(plans) > 1 and can_fork():
+        # Interleaved, so every process gets drives of every split.
+        order = [plans[i::int(workers)] for i in range(int(workers))]
+        flat = [p for group in order for p in group]
+        results = map_parts(write, flat, parts=int(workers), min_part=1)
+        if progress:
+            for lines in results[1:]:
+                for line in lines:
+                    print(line, file=sys.stderr, flush=True)
+    else:
+        write(plans, True)
     return root
 
 
@@ -771,12 +995,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--bags', type=Path, default=None,
                         help='also write each drive as a rosbag2 MCAP folder under this dir')
     parser.add_argument('--bag-image', choices=('raw', 'compressed'), default='raw')
+    parser.add_argument('--pose-tail', type=float, default=0.0, metavar='SECONDS',
+                        help='poses logged this long after the last image of each drive, so '
+                             'every image has its future (default: 0, one pose per image)')
+    parser.add_argument('--no-balance', action='store_true',
+                        help='do not mirror drives to balance left/right turns and slopes')
+    parser.add_argument('--workers', type=int, default=1, help='processes writing drives')
+    parser.add_argument('--frame-ms', type=int, default=FRAME_MS,
+                        help='time between frames in ms (default: %(default)s, 10 Hz)')
     parser.add_argument('--quiet', action='store_true')
     args = parser.parse_args(argv)
     try:
         generate_world(args.out, scenes=args.scenes, frames=args.frames, seed=args.seed,
                        width=args.width, height=args.height, bags_dir=args.bags,
-                       splits=args.splits, bag_image=args.bag_image, progress=not args.quiet)
+                       splits=args.splits, bag_image=args.bag_image, progress=not args.quiet,
+                       pose_tail_s=args.pose_tail, balance=not args.no_balance,
+                       workers=args.workers, frame_ms=args.frame_ms)
     except ValueError as exc:
         parser.error(str(exc))
     return 0

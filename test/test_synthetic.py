@@ -65,6 +65,7 @@ def future_at(T, stamps, i, seconds):
 
 def test_layout_and_formats(synthetic_root):
     names = []
+    with_path = 0
     for split in SPLITS:
         seqs = sequences(synthetic_root, split)
         assert len(seqs) == 2
@@ -85,7 +86,8 @@ def test_layout_and_formats(synthetic_root):
                 have = {p.name for p in (seq / folder).iterdir()}
                 assert have == {pattern.format(s) for s in stamps}, folder
             lp = {p.stem for p in (seq / 'local_path').glob('*.json')}
-            assert lp and lp <= set(stamps)
+            assert lp <= set(stamps)
+            with_path += bool(lp)
 
             ts = stamps[len(stamps) // 3]
             img = cv2.imread(str(seq / 'image_data' / f'{ts}.png'), cv2.IMREAD_UNCHANGED)
@@ -115,6 +117,8 @@ def test_layout_and_formats(synthetic_root):
                     assert pts.ndim == 2 and pts.shape[1] == 3, key
                 assert len(rec['trajectory_ins']) >= 10 and len(rec['trajectory_ins_past']) >= 2
     assert len(set(names)) == len(names)
+    # local_path needs 20 m of future: a slow 7 s drive (mud, bends) may have none.
+    assert with_path >= 4
 
 
 def test_camera_looks_forward_and_down(synthetic_root):
@@ -484,3 +488,82 @@ def test_bag_readable_with_mcap_ros2(synthetic_root):
     got = np.array([msg.pose.pose.position.x, msg.pose.pose.position.y,
                     msg.pose.pose.position.z])
     assert np.linalg.norm(got - want) < 0.12       # within one 20 ms odometry step
+
+
+# ------------------------------------------------------------------ the demo's world options
+
+def test_pose_tail_gives_every_image_its_future(tmp_path):
+    from offroad_vla_training.orad3d import OradDataset
+
+    root = generate_world(tmp_path / 'w', scenes={'training': 2, 'testing': 1},
+                          frames={'training': 6, 'testing': 3}, width=64, height=48,
+                          splits=('training', 'testing'), pose_tail_s=8.6, frame_ms=200,
+                          bags_dir=tmp_path / 'b', bag_splits=('testing',))
+    for split, n in (('training', 6), ('testing', 3)):
+        for seq in sequences(root, split):
+            stamps, T = parse_poses(seq / 'poses.txt')
+            images = sorted(p.stem for p in (seq / 'image_data').glob('*.png'))
+            assert images == stamps[:n]                     # images first, poses run on
+            assert (int(stamps[-1]) - int(stamps[n - 1])) / 1000.0 >= 8.0
+            steps = np.diff([int(s) for s in stamps])
+            assert steps.min() >= 190 and steps.max() <= 210   # 5 Hz
+            # local_path only for image frames (once there are 2 m of past).
+            lp = {p.stem for p in (seq / 'local_path').glob('*.json')}
+            assert lp <= set(images) and (images[-1] in lp or n < 6)
+            assert {p.stem for p in (seq / 'occupancy').iterdir()} == set(images)
+    frames = list(OradDataset(root).iter_frames('training'))
+    assert len(frames) == 2 * 6                              # every image has 4 s of future
+    assert [p.name for p in (tmp_path / 'b').iterdir()] == ['testing']
+
+
+def test_splits_are_balanced_between_left_and_right_turns(tmp_path):
+    from offroad_vla_training.synthetic import (CLEAR_TURN_M, _make, plan_world,
+                                                turn_and_slope_counts)
+
+    plans = plan_world({'testing': 12}, 3, seed=5, splits=('testing',), width=64, height=48,
+                       pose_tail_s=8.6, frame_ms=200)
+    assert any(p.mirror for p in plans) and not all(p.mirror for p in plans)
+    lr = ud = clear = 0
+    for plan in plans:
+        drive = _make(plan, plan_only=True)
+        d_lr, d_ud = turn_and_slope_counts(drive)
+        lr, ud = lr + d_lr, ud + d_ud
+        clear += int(np.sum(np.abs(drive.future_ends()[:, 0]) > CLEAR_TURN_M))
+    assert clear >= 10 and abs(lr) <= 3 and abs(ud) <= 3
+    # Mirroring turns the other way and keeps everything else.
+    plan = plans[0]
+    import dataclasses
+    a = _make(dataclasses.replace(plan, mirror=False))
+    b = _make(dataclasses.replace(plan, mirror=True))
+    ea, eb = a.future_ends(), b.future_ends()
+    np.testing.assert_allclose(eb[:, 0], -ea[:, 0], atol=0.15)
+    np.testing.assert_allclose(eb[:, 1], ea[:, 1], atol=0.05)
+    assert a.style == b.style and a.timestamps == b.timestamps
+
+
+def test_speed_is_set_by_what_the_driver_sees():
+    from offroad_vla_training.synthetic import SPEED_RANGE, SURFACE_SPEED, speed_profile
+
+    n = 2000
+    flat = speed_profile(np.zeros(n), np.zeros(n), 'dirt', 0.0)
+    np.testing.assert_allclose(flat, SURFACE_SPEED['dirt'])
+    assert speed_profile(np.zeros(n), np.zeros(n), 'mud', 0.0)[0] < flat[0]
+    assert speed_profile(np.zeros(n), np.zeros(n), 'dirt', 0.15)[0] < flat[0]
+    # A bend 8 m ahead slows the vehicle before it reaches it; so does a steep grade.
+    kappa = np.zeros(n)
+    kappa[1080:1300] = 0.08
+    v = speed_profile(kappa, np.zeros(n), 'dirt', 0.0)
+    assert v[1000] < flat[0] - 1.0 and v[500] == pytest.approx(flat[0])
+    grade = np.zeros(n)
+    grade[1050:1400] = 0.1
+    assert speed_profile(np.zeros(n), grade, 'dirt', 0.0)[1000] < flat[0] - 1.0
+    worst = speed_profile(np.full(n, 0.1), np.full(n, 0.12), 'mud', 0.18)
+    assert worst.min() >= SPEED_RANGE[0]
+
+
+def test_parallel_writers_write_the_same_world(tmp_path):
+    kw = dict(scenes={'training': 3}, frames=4, width=48, height=32, splits=('training',),
+              pose_tail_s=5.0, frame_ms=200, seed=2)
+    one = generate_world(tmp_path / 'one', workers=1, **kw)
+    two = generate_world(tmp_path / 'two', workers=2, **kw)
+    assert _digest(one) == _digest(two)
