@@ -1,22 +1,45 @@
-"""The onboard rclpy node: camera image in, 3D ``nav_msgs/Path`` and reasoning text out.
+"""The onboard rclpy node: camera image in, 3D ``nav_msgs/Path``, reasoning and markers out.
 
-Run it as ``ros2 run offroad_vla_planner planner_node --ros-args -p model:=... -p adapter:=...``
-(parameters: ``config/planner.yaml``). The node takes its planner as a constructor argument, so
-tests and benchmarks run it with a test double; only when none is given does it load the VLM
-(``offroad_vla_planner.policy.VlaPlanner``, imported lazily so a double needs no torch).
+Run it as ``ros2 run offroad_vla_planner planner_node --ros-args -p adapter:=...`` (parameters:
+``config/planner.yaml``), or as a managed (lifecycle) node with ``planner_lifecycle_node`` /
+``planner_node --lifecycle``. The node takes its planner (or a factory for one) as a
+constructor argument, so tests and benchmarks run it with a test double; only when none is
+given does it load the VLM (``offroad_vla_planner.policy.VlaPlanner``, imported lazily so a
+double needs no torch).
 
-Scheduling (freshest frame): the camera callback converts and validates each message and keeps
-only the newest frame in a one-slot buffer; one worker thread plans whenever it is idle, always
-on the newest frame. Nothing queues up whatever the camera rate; frames replaced before the
-worker took them, and frames that never reached the callback (gaps in the publisher's sequence
-numbers: the depth-1 reader history was overwritten or the transport lost them), are counted as
-dropped. A bad message or a planner failure is logged
-(throttled), counted and skipped; an invalid trajectory is never published as a Path.
+Start-up: the node comes up at once (parameters, diagnostics, signal handling); the model loads
+in the background (plain mode; diagnostics say "loading", a failed load exits 1 with one
+message) or in ``configure`` (lifecycle mode, while the other services keep answering). The
+planning publishers and the camera subscription exist once a planner is loaded.
+
+Scheduling (freshest frame): the camera callback only runs cheap checks (message structure,
+JPEG/PNG dimensions from the header, zero stamps) and keeps the newest frame that passed in a
+one-slot buffer; a message that fails is counted by kind and never displaces the frame waiting
+there. One worker thread, started with the node whatever spins it, takes the newest frame
+whenever it is idle, decodes it (``offroad_vla_planner.pixels``: the conversion the bag reader
+uses; the planner applies the training resize rule) and plans. Frames replaced before the worker
+took them, and frames that never reached the callback (gaps in the publisher's sequence
+numbers), are counted as dropped. Every per-message failure is caught, counted and logged
+(throttled); the node keeps serving.
+
+Output: the Path in ``frame_id`` (REP-103 ``base_link`` at the image time) or, with
+``output_frame`` (e.g. ``odom``), transformed there with the vehicle's pose at the image stamp
+from the ``odom_topic`` odometry (``poses.OdometryBuffer``), the base_link Path then going to
+``local_path_topic``. Pose i is stamped with the image stamp + (i + 1) * dt. When no valid plan
+can be made (planner error, invalid trajectory, no pose, plan older than ``max_plan_age_s``,
+undecodable frame) an empty Path stamped with the image goes out on the path topic (the
+documented "no plan") and the reason on the reasoning and marker topics.
+
+Health: ``/diagnostics`` in the diagnostic_updater layout, ERROR when no valid plan was published
+for ``no_plan_error_s`` while images arrive, WARN on a plan rate below ``min_plan_rate_hz``,
+stale input (``max_frame_age_s``), an error ratio above ``max_error_ratio``, no images, loading.
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -28,86 +51,136 @@ import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from nav_msgs.msg import Path
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.exceptions import NameValidationException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from nav_msgs.msg import Odometry, Path
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidTopicNameException, NameValidationException
+from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
+                             SingleThreadedExecutor)
+from rclpy.lifecycle import LifecycleNodeMixin, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header, String
+from visualization_msgs.msg import MarkerArray
 
-from offroad_vla_planner import messages
+from offroad_vla_planner import messages, pixels
 from offroad_vla_planner.plan import Plan, Planner
+from offroad_vla_planner.poses import OdometryBuffer, PoseUnavailable
 from offroad_vla_planner.prompting import MODES
-from offroad_vla_planner.trajectory import DEFAULT_NUM_WAYPOINTS, model_to_ros
+from offroad_vla_planner.trajectory import DEFAULT_DT, DEFAULT_NUM_WAYPOINTS, model_to_ros
 
 NODE_NAME = 'planner_node'
+MAX_WAYPOINTS = 64
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One parameter: default, description, group, range.
+
+    group: ``load`` (model settings, read when the model loads), ``wiring`` (topics and
+    frames, read when the node is set up) or ``runtime`` (changeable while running). Plain
+    mode makes load and wiring parameters ``read_only``; lifecycle mode lets them change while
+    the node is unconfigured (the next ``configure`` reads them).
+    """
+
+    default: object
+    description: str
+    group: str
+    low: Optional[float] = None
+    high: Optional[float] = None
+    constraints: str = ''
+
+
+PARAMETERS: Dict[str, Spec] = {
+    'model': Spec('Qwen/Qwen3-VL-2B-Instruct',
+                  'base model: Hugging Face id or local folder', 'load'),
+    'adapter': Spec('', 'LoRA adapter folder; empty = base model only', 'load'),
+    'device': Spec('auto', 'torch device: auto, cpu, cuda, cuda:N or mps', 'load'),
+    'dtype': Spec('auto', 'auto, float32, float16 or bfloat16', 'load'),
+    'mode': Spec('', "reason (description, then trajectory) or trajectory_only; '' = as the "
+                     'adapter was trained (its answer_format.json), else reason', 'load'),
+    'num_waypoints': Spec(0, 'waypoints per trajectory; 0 = as the adapter was trained, else 8',
+                          'load', 0, MAX_WAYPOINTS, '0 = from the adapter'),
+    'decimals': Spec(-1, 'decimals of the trajectory text; -1 = as the adapter was trained, '
+                         'else 2', 'load', -1, 6, '-1 = from the adapter'),
+    'image_max_pixels': Spec(0, 'image budget in pixels; 0 = as the adapter was trained, else '
+                                '65536', 'load', 0, pixels.MAX_IMAGE_PIXELS,
+                             '0 = from the adapter, else >= 1024'),
+    'max_new_tokens': Spec(0, 'generation budget; 0 = the planner picks one', 'load', 0, 16384),
+    'image_topic': Spec('camera/image_raw', 'camera topic; with compressed:=true, '
+                                            '<image_topic>/compressed is used', 'wiring'),
+    'compressed': Spec(False, 'subscribe to sensor_msgs/CompressedImage (JPEG/PNG) instead of '
+                              'Image', 'wiring'),
+    'path_topic': Spec('planner/path', 'nav_msgs/Path output in output_frame (else frame_id); '
+                                       'an empty Path means "no plan"', 'wiring'),
+    'local_path_topic': Spec('planner/path_local', 'nav_msgs/Path in frame_id, published when '
+                                                   'output_frame is set', 'wiring'),
+    'reasoning_topic': Spec('planner/reasoning', 'std_msgs/String output: the description, or '
+                                                 'why there is no path', 'wiring'),
+    'marker_topic': Spec('planner/markers', 'visualization_msgs/MarkerArray: the path coloured '
+                                            'by elevation and the description', 'wiring'),
+    'diagnostics_topic': Spec('/diagnostics', 'diagnostic_msgs/DiagnosticArray output (absolute,'
+                                              ' as the aggregator expects)', 'wiring'),
+    'diagnostics_period_s': Spec(1.0, 'seconds between diagnostics reports', 'wiring',
+                                 0.05, 60.0),
+    'output_frame': Spec('', "fixed frame (e.g. odom) the Path is transformed into at the "
+                             "image stamp; '' = publish in frame_id", 'wiring'),
+    'odom_topic': Spec('odom', 'nav_msgs/Odometry of frame_id in output_frame (used with '
+                               'output_frame)', 'wiring'),
+    'debug_image': Spec(False, 'publish the camera frame with the planned path drawn on it',
+                        'wiring'),
+    'debug_image_topic': Spec('planner/debug_image', 'sensor_msgs/Image output of the debug '
+                                                     'view', 'wiring'),
+    'camera_info_topic': Spec('camera/camera_info', 'sensor_msgs/CameraInfo with the '
+                                                    'intrinsics for the debug view', 'wiring'),
+    'frame_id': Spec('base_link', 'the vehicle frame the model plans in (REP-103)', 'runtime'),
+    'min_period_s': Spec(0.0, 'least time between plan starts, seconds', 'runtime', 0.0, 3600.0),
+    'max_plan_age_s': Spec(0.0, 'drop a plan whose image is older than this at publication '
+                                '(node clock; use_sim_time for replayed bags); 0 = off',
+                           'runtime', 0.0, 3600.0),
+    'max_frame_age_s': Spec(1.0, 'diagnostics WARN when input images are older than this on '
+                                 'arrival; 0 = off', 'runtime', 0.0, 3600.0),
+    'no_plan_error_s': Spec(10.0, 'diagnostics ERROR when no valid plan was published for this '
+                                  'long while images arrive; 0 = off', 'runtime', 0.0, 3600.0),
+    'min_plan_rate_hz': Spec(0.0, 'diagnostics WARN when plans complete at a lower rate; '
+                                  '0 = off', 'runtime', 0.0, 1000.0),
+    'max_error_ratio': Spec(0.5, 'diagnostics WARN when more of the recent inputs failed '
+                                 '(rejected, undecodable, planner error, invalid, no pose, '
+                                 'too old)', 'runtime', 0.0, 1.0),
+    'odom_timeout_s': Spec(0.2, 'how long to wait for odometry at or after the image stamp',
+                           'runtime', 0.0, 10.0),
+    'camera_xyz': Spec([0.0, 0.0, 1.5], 'camera position in frame_id, metres (debug view)',
+                       'runtime'),
+    'camera_rpy': Spec([0.0, 0.0, 0.0], 'camera roll, pitch, yaw in frame_id, radians (debug '
+                                        'view)', 'runtime'),
+}
 
 # Defaults; config/planner.yaml repeats them (a test keeps the two equal).
-PARAMETER_DEFAULTS: Dict[str, object] = {
-    'model': 'Qwen/Qwen3-VL-2B-Instruct',
-    'adapter': '',
-    'device': 'auto',
-    'dtype': 'auto',
-    'mode': '',
-    'num_waypoints': 0,
-    'decimals': -1,
-    'image_max_pixels': 0,
-    'max_new_tokens': 0,
-    'image_topic': '/camera/image_raw',
-    'compressed': False,
-    'path_topic': '/planner/path',
-    'reasoning_topic': '/planner/reasoning',
-    'diagnostics_topic': '/diagnostics',
-    'frame_id': 'base_link',
-    'min_period_s': 0.0,
-    'debug_image': False,
-    'debug_image_topic': '/planner/debug_image',
-    'camera_info_topic': '/camera/camera_info',
-    'camera_xyz': [0.0, 0.0, 1.5],
-    'camera_rpy': [0.0, 0.0, 0.0],
-}
-
-PARAMETER_DESCRIPTIONS = {
-    'model': 'base model: Hugging Face id or local folder (read at start-up)',
-    'adapter': 'LoRA adapter folder; empty = base model only (read at start-up)',
-    'device': "torch device: auto, cpu, cuda, cuda:N or mps (read at start-up)",
-    'dtype': 'auto, float32, float16 or bfloat16 (read at start-up)',
-    'mode': "reason (description, then trajectory) or trajectory_only; '' = as the adapter "
-            'was trained (its answer_format.json), else reason (read at start-up)',
-    'num_waypoints': 'waypoints per trajectory; 0 = as the adapter was trained, else 8 '
-                     '(read at start-up)',
-    'decimals': 'decimals of the trajectory text; -1 = as the adapter was trained, else 2 '
-                '(read at start-up)',
-    'image_max_pixels': 'image budget in pixels; 0 = as the adapter was trained, else 65536 '
-                        '(read at start-up)',
-    'max_new_tokens': 'generation budget; 0 = the planner picks one (read at start-up)',
-    'image_topic': 'camera topic; with compressed:=true, <image_topic>/compressed is used',
-    'compressed': 'subscribe to sensor_msgs/CompressedImage (JPEG/PNG) instead of Image',
-    'path_topic': 'nav_msgs/Path output (REP-103, stamped with the source image)',
-    'reasoning_topic': 'std_msgs/String output: the description, or why there is no path',
-    'diagnostics_topic': 'diagnostic_msgs/DiagnosticArray output, about 1 Hz',
-    'frame_id': 'frame of the published Path (changeable at run time)',
-    'min_period_s': 'least time between plan starts, seconds (changeable at run time)',
-    'debug_image': 'publish the camera frame with the planned path drawn on it',
-    'debug_image_topic': 'sensor_msgs/Image output of the debug view',
-    'camera_info_topic': 'sensor_msgs/CameraInfo with the intrinsics for the debug view',
-    'camera_xyz': 'camera position in frame_id, metres (debug view; run-time changeable)',
-    'camera_rpy': 'camera roll, pitch, yaw in frame_id, radians (debug view; run-time '
-                  'changeable)',
-}
-
-# Parameters the node applies while running; all others are only read at start-up.
-RUNTIME_PARAMETERS = frozenset({'frame_id', 'min_period_s', 'camera_xyz', 'camera_rpy'})
+PARAMETER_DEFAULTS: Dict[str, object] = {n: s.default for n, s in PARAMETERS.items()}
+PARAMETER_DESCRIPTIONS: Dict[str, str] = {n: s.description for n, s in PARAMETERS.items()}
+# Parameters the node applies while running; the others are read at start-up / configure.
+RUNTIME_PARAMETERS = frozenset(n for n, s in PARAMETERS.items() if s.group == 'runtime')
+TOPIC_PARAMETERS = ('image_topic', 'path_topic', 'local_path_topic', 'reasoning_topic',
+                    'marker_topic', 'diagnostics_topic', 'odom_topic', 'debug_image_topic',
+                    'camera_info_topic')
+# Float parameters: integers given for them (-p min_period_s:=1, [0, 0, 2] in YAML) are taken.
+_FLOATS = frozenset(n for n, s in PARAMETERS.items()
+                    if isinstance(s.default, float) or isinstance(s.default, list))
 
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
 DTYPES = ('auto', 'float32', 'float16', 'bfloat16')
-MAX_WAYPOINTS = 64
-DIAGNOSTICS_PERIOD_S = 1.0
 STATS_WINDOW_S = 5.0
 LOG_THROTTLE_S = 5.0
-STOP_TIMEOUT_S = 0.8  # SIGINT/SIGTERM must end the process within 2 s
+# How long shutdown waits for the worker to leave plan(); SIGINT/SIGTERM must end the process
+# well within 2 s, so the rest of the exit path skips anything that can wait (os._exit).
+STOP_TIMEOUT_S = 0.25
+# Why inputs were refused (pixels.REJECT_KINDS plus the node's own).
+REJECT_KINDS = pixels.REJECT_KINDS + ('zero_stamp', 'exception')
 
 
 class PlannerLoadError(RuntimeError):
@@ -122,18 +195,15 @@ def validate_parameter(name: str, value) -> Optional[str]:
         return f'device must be one of {DEVICES} or cuda:N, got {value!r}'
     if name == 'dtype' and value not in DTYPES:
         return f'dtype must be one of {DTYPES}, got {value!r}'
-    if name == 'num_waypoints' and not 0 <= value <= MAX_WAYPOINTS:
-        return f'num_waypoints must be in 0..{MAX_WAYPOINTS} (0 = from the adapter), got {value}'
     if name == 'image_max_pixels' and value != 0 and value < 32 * 32:
         return f'image_max_pixels must be 0 (from the adapter) or >= 1024, got {value}'
-    if name == 'decimals' and not -1 <= value <= 6:
-        return f'decimals must be in -1..6 (-1 = from the adapter), got {value}'
-    if name == 'max_new_tokens' and value < 0:
-        return f'max_new_tokens must be >= 0 (0 = planner default), got {value}'
-    if name == 'min_period_s' and not (math.isfinite(value) and value >= 0.0):
-        return f'min_period_s must be a finite number >= 0, got {value}'
-    if name in ('model', 'frame_id', 'image_topic', 'path_topic', 'reasoning_topic',
-                'diagnostics_topic', 'debug_image_topic', 'camera_info_topic') and not value:
+    spec = PARAMETERS.get(name)
+    if spec is not None and spec.low is not None and isinstance(value, (int, float)) \
+            and not isinstance(value, bool):
+        if not (math.isfinite(value) and spec.low <= value <= spec.high):
+            extra = f' ({spec.constraints})' if spec.constraints else ''
+            return f'{name} must be in {_num(spec.low)}..{_num(spec.high)}{extra}, got {value}'
+    if name in ('model', 'frame_id') + TOPIC_PARAMETERS and not value:
         return f'{name} must not be empty'
     if name in ('camera_xyz', 'camera_rpy'):
         values = list(value)
@@ -142,8 +212,42 @@ def validate_parameter(name: str, value) -> Optional[str]:
     return None
 
 
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f'{x:g}'
+
+
 def _is_cuda_index(value: str) -> bool:
     return value.startswith('cuda:') and value[5:].isdigit()
+
+
+def _descriptor(name: str, spec: Spec, read_only: bool) -> ParameterDescriptor:
+    descriptor = ParameterDescriptor(description=spec.description, read_only=read_only,
+                                     additional_constraints=spec.constraints)
+    if spec.low is not None and isinstance(spec.default, bool) is False:
+        if isinstance(spec.default, int):
+            descriptor.integer_range = [IntegerRange(from_value=int(spec.low),
+                                                     to_value=int(spec.high), step=1)]
+        else:
+            descriptor.floating_point_range = [FloatingPointRange(
+                from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
+    return descriptor
+
+
+def _as_float_parameter(param: Parameter) -> Parameter:
+    """An INTEGER (array) parameter of a float (array) parameter, as DOUBLE (array)."""
+    if param.type_ == Parameter.Type.INTEGER:
+        return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+    if param.type_ == Parameter.Type.INTEGER_ARRAY:
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in param.value])
+    return param
+
+
+def _type_problem(name: str, param: Parameter) -> Optional[str]:
+    expected = Parameter.Type.from_parameter_value(PARAMETERS[name].default)
+    if param.type_ in (expected, Parameter.Type.NOT_SET):
+        return None
+    return (f'{name} must be of type {expected.name.lower()}, got {param.type_.name.lower()} '
+            f'{param.value!r}')
 
 
 def input_topic(image_topic: str, compressed: bool) -> str:
@@ -153,21 +257,22 @@ def input_topic(image_topic: str, compressed: bool) -> str:
     return image_topic
 
 
-def sensor_qos() -> QoSProfile:
-    """Sensor-data QoS with depth 1: only the newest camera message is ever kept."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+def sensor_qos(depth: int = 1) -> QoSProfile:
+    """Sensor-data QoS (best effort, volatile); depth 1: only the newest message is kept."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.VOLATILE)
 
 
 @dataclass
 class CameraFrame:
-    """A validated camera frame waiting for the planner."""
+    """A camera message that passed the cheap checks, waiting for the worker."""
 
-    rgb: np.ndarray
+    msg: object          # the Image / CompressedImage message
+    check: object        # pixels.RawLayout, or (data, pixels.CompressedHeader)
     stamp: Time
-    received: float  # time.monotonic() when the message arrived
-    decode_s: float
+    received: float      # time.monotonic() when the message arrived
+    check_s: float
 
 
 class LatestSlot:
@@ -197,6 +302,10 @@ class LatestSlot:
             item, self._item = self._item, None
             return item
 
+    def clear(self) -> None:
+        with self._cond:
+            self._item = None
+
     def close(self) -> None:
         with self._cond:
             self._closed = True
@@ -204,105 +313,216 @@ class LatestSlot:
 
 
 class _Stats:
-    """Counters and recent timings, shared by the callback, the worker and the timer."""
+    """Counters and recent timings, shared by the callbacks, the worker and the timer."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.received = 0
-        self.rejected = 0
+        self.inactive = 0
+        self.rejected = dict.fromkeys(REJECT_KINDS, 0)
         self.planned = 0
         self.published = 0
         self.invalid = 0
         self.errors = 0
+        self.too_old = 0
+        self.no_pose = 0
+        self.odom_rejected = 0
         self.last_rejection = ''
         self.last_error = ''
         self.last_invalid = ''
         self.last_received: Optional[float] = None
+        self.last_frame_age_s = math.nan  # node clock - image stamp, at arrival
+        self.last_valid_plan: Optional[float] = None
         # Frames that never reached the callback: gaps in the publisher's sequence numbers
         # (the depth-1 reader history was overwritten first, or the transport lost them).
         self.transport_dropped = 0
         self.last_sequence: Optional[int] = None
         # (done monotonic, decode, preprocess, generate, planner total, node latency) seconds
         self.recent: deque = deque(maxlen=256)
-        self.reported = (0, 0, 0)  # rejected, errors, invalid at the last report
+        # (monotonic, received, failures) at each diagnostics report, for the error ratio
+        self.history: deque = deque(maxlen=4096)
+
+    def failures(self) -> int:
+        return (sum(self.rejected.values()) + self.errors + self.invalid + self.too_old
+                + self.no_pose)
 
     def window(self, now: float) -> List[tuple]:
         return [r for r in self.recent if now - r[0] <= STATS_WINDOW_S]
 
 
+class _Io:
+    """The planning publishers and subscriptions (made once a planner is loaded)."""
+
+    def __init__(self) -> None:
+        self.path = self.local_path = self.text = self.markers = self.debug = None
+        self.image = self.odom = self.camera_info = None
+
+
 class PlannerNode(Node):
-    """Plans on the newest camera frame and publishes Path, reasoning String and diagnostics.
+    """Plans on the newest camera frame and publishes Path, reasoning, markers, diagnostics.
 
     Args:
-        planner: anything with ``plan(rgb) -> Plan``; None loads ``VlaPlanner`` from the
-            ``model``/``adapter``/``device``/``dtype``/``mode``/... parameters.
+        planner: anything with ``plan(rgb) -> Plan``, used as it is.
         node_name: the ROS node name.
+        planner_factory: called with the parameter values to build the planner when
+            ``planner`` is None (default: ``VlaPlanner`` from ``model``/``adapter``/...).
+        managed: lifecycle mode (see ``LifecyclePlannerNode``): nothing loads or plans
+            before ``configure`` / ``activate``.
         **node_kwargs: passed to ``rclpy.node.Node`` (``context``, ``parameter_overrides``,
             ``cli_args``, ...).
 
+    In plain mode the planner loads in a background thread at once; ``fatal`` is set (and
+    logged once) when that fails.
+
     Raises:
         ValueError: a parameter given at start-up is invalid (the message names it).
-        rclpy.exceptions.NameValidationException: a topic parameter is not a valid name.
-        PlannerLoadError: ``planner`` is None and the model cannot be loaded.
     """
 
-    def __init__(self, planner: Optional[Planner] = None, node_name: str = NODE_NAME,
-                 **node_kwargs) -> None:
+    def __init__(self, planner: Optional[Planner] = None, node_name: str = NODE_NAME, *,
+                 planner_factory: Optional[Callable[[Dict[str, object]], Planner]] = None,
+                 managed: bool = False, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
-        for name, default in PARAMETER_DEFAULTS.items():
-            self.declare_parameter(
-                name, default, ParameterDescriptor(description=PARAMETER_DESCRIPTIONS[name]))
-        params = {name: self.get_parameter(name).value for name in PARAMETER_DEFAULTS}
-        for name, value in params.items():
-            problem = validate_parameter(name, value)
-            if problem is not None:
-                raise ValueError(f'invalid parameter: {problem}')
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._params = params
-        self._frame_id = str(params['frame_id'])
-        self._min_period_s = float(params['min_period_s'])
-        self._camera_xyz = list(params['camera_xyz'])
-        self._camera_rpy = list(params['camera_rpy'])
-
-        self._loaded_model = planner is None
-        self._planner = planner if planner is not None else self._load_planner(params)
-        # The loaded planner knows its waypoint count (from the adapter's contract).
-        self._num_waypoints = int(getattr(self._planner, 'num_waypoints', 0)
-                                  or params['num_waypoints'] or DEFAULT_NUM_WAYPOINTS)
-
+        self.managed = bool(managed)
+        self.fatal: Optional[str] = None
+        self._given_planner = planner
+        self._factory = planner_factory
+        self._planner: Optional[Planner] = None
+        self._phase = 'unconfigured'
+        self._phase_since = time.monotonic()
+        self._active_since: Optional[float] = None
+        self._load_result = None
         self._stats = _Stats()
         self._slot = LatestSlot()
         self._stop = threading.Event()
-        self._worker: Optional[threading.Thread] = None
-        self._started = time.monotonic()
+        self._io_lock = threading.Lock()
+        self._io: Optional[_Io] = None
         self._camera_info: Optional[CameraInfo] = None
+        self._pose_source: Optional[OdometryBuffer] = None
+        self._num_waypoints = DEFAULT_NUM_WAYPOINTS
+        self._dt: Optional[float] = DEFAULT_DT
+        self._topic = ''
 
-        self._path_pub = self.create_publisher(Path, params['path_topic'], 10)
-        self._text_pub = self.create_publisher(String, params['reasoning_topic'], 10)
-        self._diag_pub = self.create_publisher(DiagnosticArray, params['diagnostics_topic'], 10)
-        self._debug_pub = None
-        if params['debug_image']:
-            self._debug_pub = self.create_publisher(Image, params['debug_image_topic'], 1)
-            self.create_subscription(CameraInfo, params['camera_info_topic'],
-                                     self._on_camera_info, sensor_qos())
-        self._compressed = bool(params['compressed'])
-        self._topic = input_topic(params['image_topic'], self._compressed)
-        self._image_sub = self.create_subscription(
-            CompressedImage if self._compressed else Image, self._topic, self._on_image,
-            sensor_qos())
-        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
-        self.get_logger().info(
-            f'planning on {self._topic} ({"CompressedImage" if self._compressed else "Image"})'
-            f' -> {params["path_topic"]}, {params["reasoning_topic"]}; planner '
-            f'{type(self._planner).__name__}')
+        self._declare_parameters()
+        self._params = self._read_parameters()
+        self._check_combination(self._params)
+        self._output_frame = str(self._params['output_frame'])
+        self._compressed = bool(self._params['compressed'])
+        # Diagnostics exist in every state (they say "loading", "inactive", ...); their timer
+        # runs on the steady clock so reports keep coming under use_sim_time.
+        self._diag_topic = self._resolve_topic('diagnostics_topic',
+                                               self._params['diagnostics_topic'])
+        self._diag_pub = self.create_publisher(DiagnosticArray, self._diag_topic, 10)
+        self._diag_timer = self.create_timer(float(self._params['diagnostics_period_s']),
+                                             self._publish_diagnostics,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._loaded_guard = self.create_guard_condition(self._on_load_done)
+        self._worker = threading.Thread(target=self._work, name='planner_worker', daemon=True)
+        self._worker.start()
+        if not self.managed:
+            self._resolve_all_topics(self._params)
+            if planner is not None:
+                self._planner_ready(planner)
+                self._set_phase('active')
+            else:
+                self._set_phase('loading')
+                threading.Thread(target=self._load_in_background, name='planner_loader',
+                                 daemon=True).start()
 
-    # ------------------------------------------------------------------ set-up
+    # ------------------------------------------------------------------ parameters
+
+    def _declare_parameters(self) -> None:
+        # Integers for float parameters are accepted at start (-p min_period_s:=1, a YAML
+        # list of ints) and at run time (the pre-set callback).
+        for name in _FLOATS:
+            override = self._parameter_overrides.get(name)
+            if override is not None:
+                self._parameter_overrides[name] = _as_float_parameter(override)
+        for name, param in self._parameter_overrides.items():
+            if name in PARAMETERS:
+                problem = _type_problem(name, param) or validate_parameter(name, param.value)
+                if problem is not None:
+                    raise ValueError(f'invalid parameter: {problem}')
+        self.add_pre_set_parameters_callback(self._before_set_parameters)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
+        for name, spec in PARAMETERS.items():
+            read_only = spec.group != 'runtime' and not self.managed
+            try:
+                self.declare_parameter(name, spec.default, _descriptor(name, spec, read_only))
+            except Exception as exc:  # noqa: BLE001 - anything left: one clear message
+                raise ValueError(f'invalid parameter {name}: {exc}') from exc
+
+    def _read_parameters(self) -> Dict[str, object]:
+        params = {name: self.get_parameter(name).value for name in PARAMETERS}
+        params['camera_xyz'] = [float(v) for v in params['camera_xyz']]
+        params['camera_rpy'] = [float(v) for v in params['camera_rpy']]
+        return params
+
+    @staticmethod
+    def _check_combination(params: Dict[str, object]) -> None:
+        if params['output_frame'] and params['output_frame'] == params['frame_id']:
+            raise ValueError(f"invalid parameter: output_frame must differ from frame_id "
+                             f"({params['frame_id']!r}); leave it '' to publish in frame_id")
+
+    def _resolve_topic(self, name: str, value: str) -> str:
+        try:
+            validate_topic_name(value)
+            return self.resolve_topic_name(value)
+        except (InvalidTopicNameException, NameValidationException, RuntimeError) as exc:
+            reason = str(exc).strip().splitlines()[0].rstrip(':')
+            raise ValueError(f'invalid parameter {name} ({value!r}): {reason}') from exc
+
+    def _resolve_all_topics(self, params: Dict[str, object]) -> Dict[str, str]:
+        topics = {name: self._resolve_topic(name, str(params[name])) for name in TOPIC_PARAMETERS}
+        topics['input'] = self._resolve_topic(
+            'image_topic', input_topic(str(params['image_topic']), bool(params['compressed'])))
+        return topics
+
+    def _before_set_parameters(self, parameters: List[Parameter]) -> List[Parameter]:
+        return [_as_float_parameter(p) if p.name in _FLOATS else p for p in parameters]
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        for param in parameters:
+            if param.name not in PARAMETERS:
+                continue
+            if param.name not in RUNTIME_PARAMETERS and self._phase not in ('unconfigured',):
+                # Plain mode never gets here after start-up (read_only); lifecycle mode
+                # reads these at configure.
+                return SetParametersResult(
+                    successful=False,
+                    reason=f'{param.name} is read when the node is configured: change it in '
+                           f'the unconfigured state (cleanup first); run-time changeable: '
+                           f'{sorted(RUNTIME_PARAMETERS)}')
+            problem = validate_parameter(param.name, param.value)
+            if problem is not None:
+                return SetParametersResult(successful=False, reason=problem)
+            if param.name == 'frame_id' and param.value == self.get_parameter_or(
+                    'output_frame', Parameter('output_frame', value='')).value:
+                return SetParametersResult(successful=False,
+                                           reason='frame_id must differ from output_frame')
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, parameters) -> None:
+        # Side effects of accepted changes (also runs once per parameter when declared).
+        params = getattr(self, '_params', None)
+        if params is None:
+            return
+        for param in parameters:
+            if param.name in RUNTIME_PARAMETERS:
+                value = param.value
+                if param.name in ('camera_xyz', 'camera_rpy'):
+                    value = [float(v) for v in value]
+                params[param.name] = value
+
+    # ------------------------------------------------------------------ loading
 
     def _load_planner(self, params: Dict[str, object]) -> Planner:
         model, adapter = str(params['model']), str(params['adapter'])
         what = f'model {model!r}' + (f' with adapter {adapter!r}' if adapter else '')
         self.get_logger().info(f'loading {what}')
         try:
+            if self._factory is not None:
+                return self._factory(dict(params))
             # Imported here: torch and transformers take seconds to import, and a node built
             # with a test double must not need them at all.
             from offroad_vla_planner.policy import VlaPlanner
@@ -327,77 +547,200 @@ class PlannerNode(Node):
                 reason = reason[:1000] + '...'
             raise PlannerLoadError(f'cannot load {what}: {reason}') from exc
 
-    def _on_set_parameters(self, parameters) -> SetParametersResult:
-        for param in parameters:
-            if param.name not in PARAMETER_DEFAULTS:
-                continue
-            if param.name not in RUNTIME_PARAMETERS:
-                return SetParametersResult(
-                    successful=False,
-                    reason=f'{param.name} is only read at start-up: restart the node (reload '
-                           f'needed) to change it; run-time changeable: '
-                           f'{sorted(RUNTIME_PARAMETERS)}')
-            problem = validate_parameter(param.name, param.value)
-            if problem is not None:
-                return SetParametersResult(successful=False, reason=problem)
-        for param in parameters:
-            if param.name == 'frame_id':
-                self._frame_id = str(param.value)
-            elif param.name == 'min_period_s':
-                self._min_period_s = float(param.value)
-            elif param.name == 'camera_xyz':
-                self._camera_xyz = list(param.value)
-            elif param.name == 'camera_rpy':
-                self._camera_rpy = list(param.value)
-        return SetParametersResult(successful=True)
+    def _load_in_background(self) -> None:
+        try:
+            self._load_result = self._load_planner(self._params)
+        except PlannerLoadError as exc:
+            self._load_result = exc
+        if not self._stop.is_set():
+            self._loaded_guard.trigger()  # _on_load_done runs in the executor
+
+    def _on_load_done(self) -> None:
+        result, self._load_result = self._load_result, None
+        if result is None or self._phase != 'loading':
+            return
+        if isinstance(result, PlannerLoadError):
+            self.fatal = str(result)
+            self._set_phase('failed')
+            self.get_logger().fatal(self.fatal)
+            return
+        try:
+            self._planner_ready(result)
+        except ValueError as exc:
+            self.fatal = str(exc)
+            self._set_phase('failed')
+            self.get_logger().fatal(self.fatal)
+            return
+        self._set_phase('active')
+
+    def _planner_ready(self, planner: Planner) -> None:
+        """Adopt ``planner`` and make the planning publishers and subscriptions."""
+        self._planner = planner
+        # The loaded planner knows its waypoint count and spacing (from the contract).
+        self._num_waypoints = int(getattr(planner, 'num_waypoints', 0)
+                                  or self._params['num_waypoints'] or DEFAULT_NUM_WAYPOINTS)
+        target = getattr(planner, 'target', 'poses') or 'poses'
+        self._dt = float(getattr(planner, 'dt', None) or DEFAULT_DT) if target == 'poses' \
+            else None
+        self._configure_io(self._params)
+        self.get_logger().info(
+            f'planning on {self._topic} ({"CompressedImage" if self._compressed else "Image"})'
+            f' -> {self._io.path.topic_name}, {self._io.text.topic_name}, '
+            f'{self._io.markers.topic_name}; planner {type(planner).__name__}'
+            + (f'; Path in {self._output_frame} from odometry on {self._io.odom.topic_name}'
+               if self._output_frame else ''))
+
+    def _configure_io(self, params: Dict[str, object]) -> None:
+        topics = self._resolve_all_topics(params)
+        io = _Io()
+        self._output_frame = str(params['output_frame'])
+        self._compressed = bool(params['compressed'])
+        self._topic = topics['input']
+        io.path = self.create_publisher(Path, topics['path_topic'], 10)
+        io.text = self.create_publisher(String, topics['reasoning_topic'], 10)
+        io.markers = self.create_publisher(MarkerArray, topics['marker_topic'], 10)
+        if self._output_frame:
+            io.local_path = self.create_publisher(Path, topics['local_path_topic'], 10)
+            self._pose_source = OdometryBuffer()
+            io.odom = self.create_subscription(Odometry, topics['odom_topic'], self._on_odometry,
+                                               sensor_qos(depth=50))
+        if params['debug_image']:
+            io.debug = self.create_publisher(Image, topics['debug_image_topic'], 1)
+            io.camera_info = self.create_subscription(
+                CameraInfo, topics['camera_info_topic'], self._on_camera_info, sensor_qos())
+        io.image = self.create_subscription(
+            CompressedImage if self._compressed else Image, self._topic, self._on_image,
+            sensor_qos())
+        with self._io_lock:
+            self._io = io
+
+    def _teardown_io(self) -> None:
+        with self._io_lock:
+            io, self._io = self._io, None
+        if io is None:
+            return
+        for sub in (io.image, io.odom, io.camera_info):
+            if sub is not None:
+                self.destroy_subscription(sub)
+        for pub in (io.path, io.local_path, io.text, io.markers, io.debug):
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self._pose_source = None
+        self._camera_info = None
+
+    def _release_planner(self) -> None:
+        planner, self._planner = self._planner, None
+        if planner is not None and planner is not self._given_planner:
+            del planner
+            gc.collect()
+            torch = sys.modules.get('torch')
+            if torch is not None and torch.cuda.is_available():
+                torch.cuda.empty_cache()
+
+    def _set_phase(self, phase: str) -> None:
+        self._phase = phase
+        self._phase_since = time.monotonic()
+        if phase == 'active':
+            self._active_since = self._phase_since
+            with self._stats.lock:
+                self._stats.last_valid_plan = None
+        else:
+            self._slot.clear()
+
+    @property
+    def phase(self) -> str:
+        """unconfigured, loading, inactive, active or failed."""
+        return self._phase
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
-        """Start the planning worker (``run`` calls this before spinning)."""
-        if self._worker is None:
-            self._worker = threading.Thread(target=self._work, name='planner_worker',
-                                            daemon=True)
-            self._worker.start()
+        """Kept for callers of the old API: the worker starts with the node."""
 
     def stop(self, timeout: float = STOP_TIMEOUT_S) -> bool:
         """Stop the worker; False when it is still inside ``plan()`` after ``timeout`` s."""
         self._stop.set()
         self._slot.close()
-        if self._worker is None:
-            return True
         self._worker.join(timeout)
         return not self._worker.is_alive()
 
+    def destroy_node(self):
+        self.stop(0.0)
+        return super().destroy_node()
+
     # ------------------------------------------------------------------ input
+
+    def _reject(self, kind: str, text: str) -> None:
+        with self._stats.lock:
+            self._stats.rejected[kind] += 1
+            self._stats.last_rejection = text
+        self.get_logger().warning(f'skipping a message on {self._topic}: {text}',
+                                  throttle_duration_sec=LOG_THROTTLE_S)
 
     def _on_image(self, msg, info: dict) -> None:
         # Two parameters, so rclpy passes the message info (sequence numbers) along.
         t0 = time.monotonic()
-        sequence = info.get('publication_sequence_number')
-        # Sequence numbers are per publisher and the info does not say which one sent the
-        # message, so gaps only mean lost frames while a single camera publishes.
-        single = sequence is not None and self._image_sub.get_publisher_count() == 1
-        with self._stats.lock:
-            self._stats.received += 1
-            self._stats.last_received = t0
-            last = self._stats.last_sequence
-            if single and last is not None and sequence > last + 1:
-                self._stats.transport_dropped += sequence - last - 1
-            self._stats.last_sequence = sequence if single else None
         try:
-            if self._compressed:
-                rgb = messages.compressed_to_rgb(msg)
-            else:
-                rgb = messages.image_to_rgb(msg)
-        except messages.InvalidImageError as exc:
+            sequence = info.get('publication_sequence_number')
+            io = self._io
+            # Sequence numbers are per publisher and the info does not say which one sent the
+            # message, so gaps only mean lost frames while a single camera publishes.
+            single = (sequence is not None and io is not None
+                      and io.image.get_publisher_count() == 1)
             with self._stats.lock:
-                self._stats.rejected += 1
-                self._stats.last_rejection = str(exc)
-            self.get_logger().warning(f'skipping a message on {self._topic}: {exc}',
-                                      throttle_duration_sec=LOG_THROTTLE_S)
-            return
-        self._slot.put(CameraFrame(rgb, msg.header.stamp, t0, time.monotonic() - t0))
+                s = self._stats
+                s.received += 1
+                s.last_received = t0
+                last = s.last_sequence
+                if single and last is not None and sequence > last + 1:
+                    s.transport_dropped += sequence - last - 1
+                s.last_sequence = sequence if single else None
+                if self._phase != 'active':
+                    s.inactive += 1
+                    return
+            stamp = msg.header.stamp
+            if stamp.sec == 0 and stamp.nanosec == 0:
+                self._reject('zero_stamp', 'image header stamp is zero (the driver sets no '
+                                           'time): no plan can be placed in time')
+                return
+            check = (messages.check_compressed_image(msg) if self._compressed
+                     else messages.check_image(msg))
+            now_ns = self.get_clock().now().nanoseconds
+            if now_ns > 0:
+                with self._stats.lock:
+                    self._stats.last_frame_age_s = (now_ns - messages.stamp_ns(stamp)) / 1e9
+            self._slot.put(CameraFrame(msg, check, stamp, t0, time.monotonic() - t0))
+        except pixels.InvalidImageError as exc:
+            self._reject(exc.kind, str(exc))
+        except Exception as exc:  # noqa: BLE001 - no message may take the node down
+            self._reject('exception', f'{type(exc).__name__} while checking: {exc}')
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        try:
+            source = self._pose_source
+            if source is None:
+                return
+            problem = None
+            if msg.header.frame_id.lstrip('/') != self._output_frame.lstrip('/'):
+                problem = (f'odometry is in {msg.header.frame_id!r}, output_frame is '
+                           f'{self._output_frame!r}')
+            elif msg.child_frame_id and msg.child_frame_id.lstrip('/') != str(
+                    self._params['frame_id']).lstrip('/'):
+                problem = (f'odometry is of {msg.child_frame_id!r}, frame_id is '
+                           f'{self._params["frame_id"]!r}')
+            elif msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+                problem = 'odometry stamp is zero'
+            if problem is None:
+                p, q = msg.pose.pose.position, msg.pose.pose.orientation
+                source.add(messages.stamp_ns(msg.header.stamp), (p.x, p.y, p.z),
+                           (q.x, q.y, q.z, q.w))
+                return
+        except Exception as exc:  # noqa: BLE001
+            problem = f'{type(exc).__name__}: {exc}'
+        with self._stats.lock:
+            self._stats.odom_rejected += 1
+        self.get_logger().warning(f'ignoring odometry: {problem}',
+                                  throttle_duration_sec=LOG_THROTTLE_S)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._camera_info = msg
@@ -407,12 +750,12 @@ class PlannerNode(Node):
     def _work(self) -> None:
         last_start = -math.inf
         while not self._stop.is_set():
-            wait = last_start + self._min_period_s - time.monotonic()
+            wait = last_start + float(self._params['min_period_s']) - time.monotonic()
             if wait > 0:
                 self._stop.wait(min(wait, 0.1))
                 continue
             frame = self._slot.take(timeout=0.1)
-            if frame is None or self._stop.is_set():
+            if frame is None or self._stop.is_set() or self._phase != 'active':
                 continue
             last_start = time.monotonic()
             try:
@@ -422,50 +765,121 @@ class PlannerNode(Node):
                     return  # publishers may already be gone during shutdown
                 self._count_error(f'{type(exc).__name__} while publishing: {exc}')
 
+    def _decode(self, frame: CameraFrame) -> np.ndarray:
+        if isinstance(frame.check, pixels.RawLayout):
+            return pixels.raw_to_rgb(frame.check, frame.msg.data)
+        data, header = frame.check
+        return pixels.decode_compressed(data, frame.msg.format, header)
+
     def _plan_frame(self, frame: CameraFrame) -> None:
+        t0 = time.monotonic()
+        try:
+            rgb = self._decode(frame)
+        except pixels.InvalidImageError as exc:
+            self._reject(exc.kind, str(exc))
+            self._publish_no_plan(frame, None, f'undecodable image: {exc}')
+            return
+        decode_s = frame.check_s + time.monotonic() - t0
+        planner = self._planner
         with self._stats.lock:
             self._stats.planned += 1  # handed to the planner, whatever comes back
         t_plan = time.monotonic()
         try:
-            plan = self._planner.plan(frame.rgb)
+            plan = planner.plan(rgb)
         except Exception as exc:  # noqa: BLE001 - a planner failure must not stop the node
             self._count_error(f'planner raised {type(exc).__name__}: {exc}')
+            self._publish_no_plan(frame, None, f'planner error: {type(exc).__name__}: {exc}')
             return
         planner_s = time.monotonic() - t_plan
         if not isinstance(plan, Plan):
             self._count_error(f'planner returned {type(plan).__name__}, not a Plan')
+            self._publish_no_plan(frame, None, f'planner returned {type(plan).__name__}')
             return
         problem = messages.check_plan(plan, self._num_waypoints)
+        counter = 'invalid'
+        transform = None
+        if problem is None and self._output_frame:
+            try:
+                transform = self._pose_source.transform_at(
+                    messages.stamp_ns(frame.stamp), float(self._params['odom_timeout_s']))
+            except PoseUnavailable as exc:
+                problem, counter = f'no vehicle pose in {self._output_frame}: {exc}', 'no_pose'
+        max_age = float(self._params['max_plan_age_s'])
+        if problem is None and max_age > 0:
+            age = (self.get_clock().now().nanoseconds - messages.stamp_ns(frame.stamp)) / 1e9
+            if age > max_age:
+                problem = (f'plan is {age:.3f} s old at publication (max_plan_age_s '
+                           f'{max_age:g})')
+                counter = 'too_old'
         if problem is None:
-            self._path_pub.publish(
-                messages.waypoints_to_path(plan.waypoints, frame.stamp, self._frame_id))
+            self._publish_plan(frame, plan, transform)
         else:
             with self._stats.lock:
-                self._stats.invalid += 1
+                setattr(self._stats, counter, getattr(self._stats, counter) + 1)
                 self._stats.last_invalid = problem
-            self.get_logger().warning(f'no valid trajectory, Path not published: {problem}',
+            self.get_logger().warning(f'no valid plan, empty Path published: {problem}',
                                       throttle_duration_sec=LOG_THROTTLE_S)
-        self._text_pub.publish(messages.plan_text(plan, problem))
+            self._publish_no_plan(frame, plan, problem)
         done = time.monotonic()
         timings = plan.timings or {}
         with self._stats.lock:
-            self._stats.published += problem is None
             self._stats.recent.append((
-                done, frame.decode_s, float(timings.get('preprocess_s', math.nan)),
+                done, decode_s, float(timings.get('preprocess_s', math.nan)),
                 float(timings.get('generate_s', math.nan)),
                 float(timings.get('total_s', planner_s)), done - frame.received))
-        if self._debug_pub is not None:
-            self._publish_debug(frame, plan if problem is None else None)
+        if self._params['debug_image']:
+            self._publish_debug(frame, rgb, plan if problem is None else None)
 
-    def _publish_debug(self, frame: CameraFrame, plan: Optional[Plan]) -> None:
-        rgb = frame.rgb
+    def _out_frame(self) -> str:
+        return self._output_frame or str(self._params['frame_id'])
+
+    def _publish_plan(self, frame: CameraFrame, plan: Plan, transform) -> None:
+        frame_id = str(self._params['frame_id'])
+        local = messages.waypoints_to_path(plan.waypoints, frame.stamp, frame_id, self._dt)
+        path = local
+        origin = np.zeros(3)
+        if transform is not None:
+            path = messages.waypoints_to_path(plan.waypoints, frame.stamp, self._output_frame,
+                                              self._dt, transform)
+            origin = transform.translation
+        text = messages.plan_text(plan)
+        markers = messages.plan_markers(path, origin, text.data)
+        with self._io_lock:
+            io = self._io
+            if io is None or self._phase != 'active':
+                return
+            io.path.publish(path)
+            if io.local_path is not None:
+                io.local_path.publish(local)
+            io.text.publish(text)
+            io.markers.publish(markers)
+        with self._stats.lock:
+            self._stats.published += 1
+            self._stats.last_valid_plan = time.monotonic()
+
+    def _publish_no_plan(self, frame: CameraFrame, plan: Optional[Plan], reason: str) -> None:
+        text = messages.plan_text(plan or Plan('', None), reason)
+        empty = messages.empty_path(frame.stamp, self._out_frame())
+        markers = messages.plan_markers(empty, np.zeros(3), text.data, ok=False)
+        with self._io_lock:
+            io = self._io
+            if io is None or self._phase != 'active':
+                return
+            io.path.publish(empty)
+            if io.local_path is not None:
+                io.local_path.publish(messages.empty_path(frame.stamp,
+                                                          str(self._params['frame_id'])))
+            io.text.publish(text)
+            io.markers.publish(markers)
+
+    def _publish_debug(self, frame: CameraFrame, rgb: np.ndarray, plan: Optional[Plan]) -> None:
         info = self._camera_info
         if plan is not None and info is not None:
             try:
                 k = messages.camera_matrix(info, (rgb.shape[1], rgb.shape[0]))
                 points = model_to_ros(plan.waypoints)
-                uv, visible = messages.project_points(points, k, self._camera_xyz,
-                                                      self._camera_rpy)
+                uv, visible = messages.project_points(points, k, self._params['camera_xyz'],
+                                                      self._params['camera_rpy'])
                 rgb = messages.draw_path(rgb, uv, visible)
             except ValueError as exc:
                 self.get_logger().warning(f'debug view not drawn: {exc}',
@@ -475,7 +889,10 @@ class PlannerNode(Node):
                                       throttle_duration_sec=LOG_THROTTLE_S)
         camera_frame = info.header.frame_id if info is not None else ''
         header = Header(stamp=frame.stamp, frame_id=camera_frame)
-        self._debug_pub.publish(messages.rgb_to_image(rgb, header))
+        msg = messages.rgb_to_image(rgb, header)
+        with self._io_lock:
+            if self._io is not None and self._io.debug is not None:
+                self._io.debug.publish(msg)
 
     def _count_error(self, text: str) -> None:
         with self._stats.lock:
@@ -492,6 +909,7 @@ class PlannerNode(Node):
         with s.lock:
             recent = s.window(now)
             values = {
+                'state': self._phase,
                 'frames_received': s.received,
                 'frames_planned': s.planned,
                 'frames_dropped': self._slot.dropped + s.transport_dropped,
@@ -499,91 +917,244 @@ class PlannerNode(Node):
                 'frames_dropped_waiting': self._slot.dropped,
                 # never reached the node (reader history overwritten or lost in transport)
                 'frames_dropped_transport': s.transport_dropped,
-                'inputs_rejected': s.rejected,
+                'frames_inactive': s.inactive,
+                'inputs_rejected': sum(s.rejected.values()),
+                **{f'rejected_{kind}': n for kind, n in s.rejected.items()},
                 'planner_errors': s.errors,
                 'invalid_trajectories': s.invalid,
+                'plans_too_old': s.too_old,
+                'plans_without_pose': s.no_pose,
                 'paths_published': s.published,
+                'odometry_rejected': s.odom_rejected,
+                'input_age_ms': 1e3 * s.last_frame_age_s,
+                'since_valid_plan_s': (math.nan if s.last_valid_plan is None
+                                       else now - s.last_valid_plan),
             }
             last = (s.last_rejection, s.last_error, s.last_invalid)
-        span = min(STATS_WINDOW_S, max(now - self._started, 1e-3))
+        since = self._active_since if self._active_since is not None else now
+        span = min(STATS_WINDOW_S, max(now - since, 1e-3))
         values['plan_rate_hz'] = len(recent) / span
         for i, key in enumerate(('decode', 'preprocess', 'generate', 'total', 'node'), 1):
             column = [r[i] for r in recent if not math.isnan(r[i])]
             values[f'latency_{key}_ms'] = 1e3 * float(np.mean(column)) if column else math.nan
         values['last_rejection'], values['last_error'], values['last_invalid'] = last
+        io = self._io
         values['input_topic'] = self._topic
-        values['input_publishers'] = self._image_sub.get_publisher_count()
-        values['planner'] = type(self._planner).__name__
-        values['model'] = self._params['model'] if self._loaded_model else ''
+        values['input_publishers'] = io.image.get_publisher_count() if io is not None else 0
+        values['output_frame'] = self._out_frame()
+        values['planner'] = type(self._planner).__name__ if self._planner is not None else ''
+        values['model'] = (self._params['model'] if self._planner is not None
+                           and self._planner is not self._given_planner else '')
         return values
 
-    def _publish_diagnostics(self) -> None:
-        values = self.diagnostic_values()
+    def health(self, values: Dict[str, object]) -> tuple:
+        """(level, message) for the diagnostics values (see the module docstring)."""
+        now = time.monotonic()
+        p = self._params
         s = self._stats
         with s.lock:
-            counts = (s.rejected, s.errors, s.invalid)
-            new = [c - r for c, r in zip(counts, s.reported)]
-            s.reported = counts
             last_received = s.last_received
-        level, message = DiagnosticStatus.OK, 'planning'
-        if last_received is None or time.monotonic() - last_received > STATS_WINDOW_S:
-            level, message = DiagnosticStatus.WARN, f'no images on {self._topic}'
-        elif any(new):
-            level = DiagnosticStatus.WARN
-            message = (f'since last report: {new[0]} inputs rejected, {new[1]} planner errors, '
-                       f'{new[2]} invalid trajectories')
-        self._diag_pub.publish(messages.diagnostics(
-            self.get_clock().now().to_msg(), f'{self.get_name()}: planner', level, message,
-            values, hardware_id=self._topic))
+            last_valid = s.last_valid_plan
+            received, failures = s.received, s.failures()
+            s.history.append((now, received, failures))
+            while len(s.history) > 2 and now - s.history[1][0] >= STATS_WINDOW_S:
+                s.history.popleft()
+            t_old, received_old, failures_old = s.history[0]
+        phase = self._phase
+        if phase == 'failed':
+            return DiagnosticStatus.ERROR, f'model load failed: {self.fatal}'
+        if phase == 'loading':
+            return (DiagnosticStatus.WARN, f'loading the planner ({now - self._phase_since:.0f} s)'
+                    f'; not planning yet')
+        if phase != 'active':
+            return DiagnosticStatus.OK, f'{phase} (lifecycle): not planning'
+        arriving = last_received is not None and now - last_received <= STATS_WINDOW_S
+        since_valid = now - (last_valid if last_valid is not None else self._active_since)
+        limit = float(p['no_plan_error_s'])
+        if arriving and limit > 0 and since_valid > limit:
+            reason = values['last_invalid'] or values['last_error'] or values['last_rejection']
+            return (DiagnosticStatus.ERROR,
+                    f'no valid plan for {since_valid:.1f} s while images arrive'
+                    + (f' (last problem: {reason})' if reason else ''))
+        if not arriving:
+            return DiagnosticStatus.WARN, f'no images on {self._topic}'
+        warnings = []
+        min_rate = float(p['min_plan_rate_hz'])
+        if min_rate > 0 and now - self._active_since >= STATS_WINDOW_S \
+                and values['plan_rate_hz'] < min_rate:
+            warnings.append(f'plan rate {values["plan_rate_hz"]:.2f} Hz < {min_rate:g} Hz')
+        max_age = float(p['max_frame_age_s'])
+        age_s = values['input_age_ms'] / 1e3
+        if max_age > 0 and math.isfinite(age_s) and age_s > max_age:
+            warnings.append(f'input images are {age_s:.2f} s old on arrival '
+                            f'(max_frame_age_s {max_age:g})')
+        inputs = received - received_old
+        ratio = (failures - failures_old) / inputs if inputs > 0 else 0.0
+        values['error_ratio'] = ratio
+        if inputs > 0 and ratio > float(p['max_error_ratio']):
+            last = values['last_invalid'] or values['last_rejection'] or values['last_error']
+            warnings.append(f'{ratio:.0%} of the last {inputs} inputs failed (last: {last})')
+        if warnings:
+            return DiagnosticStatus.WARN, '; '.join(warnings)
+        return DiagnosticStatus.OK, 'planning'
+
+    def _publish_diagnostics(self) -> None:
+        try:
+            values = self.diagnostic_values()
+            level, message = self.health(values)
+            name = f'{self.get_fully_qualified_name().lstrip("/")}: planner'
+            self._diag_pub.publish(messages.diagnostics(
+                self.get_clock().now().to_msg(), name, level, message, values,
+                hardware_id=self._topic or self.get_fully_qualified_name()))
+        except Exception as exc:  # noqa: BLE001 - diagnostics must never stop the node
+            self.get_logger().error(f'diagnostics failed: {type(exc).__name__}: {exc}',
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+
+
+class LifecyclePlannerNode(LifecycleNodeMixin, PlannerNode):
+    """The planner as a managed node (REP-2002 lifecycle, the standard lifecycle services).
+
+    ``configure`` loads the model and makes the publishers and subscriptions (run it from a
+    multi-threaded executor, as ``run`` does, so parameter services and diagnostics keep
+    answering during a long load), ``activate`` starts planning, ``deactivate`` stops it,
+    ``cleanup`` frees the model. Load and wiring parameters can change while unconfigured.
+    """
+
+    def __init__(self, planner: Optional[Planner] = None, node_name: str = NODE_NAME, *,
+                 planner_factory=None, **node_kwargs) -> None:
+        PlannerNode.__init__(self, planner, node_name, planner_factory=planner_factory,
+                             managed=True, **node_kwargs)
+        # Own callback group: a long configure must not block the node's other callbacks.
+        LifecycleNodeMixin.__init__(self, enable_communication_interface=True,
+                                    callback_group=MutuallyExclusiveCallbackGroup())
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._set_phase('loading')
+        try:
+            params = self._read_parameters()
+            self._check_combination(params)
+            self._resolve_all_topics(params)
+            self._params = params
+            planner = self._given_planner or self._load_planner(params)
+            if self._stop.is_set():
+                return TransitionCallbackReturn.FAILURE
+            self._planner_ready(planner)
+        except (PlannerLoadError, ValueError) as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            self._release_planner()
+            self._set_phase('unconfigured')
+            return TransitionCallbackReturn.FAILURE
+        self._set_phase('inactive')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._set_phase('active')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._set_phase('inactive')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._set_phase('unconfigured')
+        self._teardown_io()
+        self._release_planner()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self.on_cleanup(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self.on_cleanup(state)
 
 
 def run(make_node: Callable[[], PlannerNode], args: Optional[Sequence[str]] = None) -> int:
     """Init rclpy, build the node with ``make_node``, spin until SIGINT/SIGTERM; exit code.
 
     ``main`` and the test/benchmark runners share this, so shutdown behaves the same: rclpy's
-    signal handlers end the spin, the worker gets ``STOP_TIMEOUT_S`` to leave ``plan()``, then
-    the node is destroyed and rclpy shut down. Returns 0 after a signal, 1 when the node
-    could not be built (a bad parameter or an unloadable model: one message, no traceback).
+    signal handlers end the spin at any moment (loading included), the worker gets
+    ``STOP_TIMEOUT_S`` to leave ``plan()``, the node is destroyed and rclpy shut down. Returns
+    0 after a signal, 1 when the node could not start (a bad parameter, an unloadable model:
+    one message, no traceback). Call ``exit_now`` with the code: threads still inside native
+    code (a model load, ``generate``) must not hold up the exit.
     """
-    rclpy.init(args=args)
+    _install_exit_handlers()
+    try:
+        rclpy.init(args=args)
+    except Exception as exc:  # noqa: BLE001 - bad --ros-args / params file: one message
+        print(f'[{NODE_NAME}] cannot start: {exc}', file=sys.stderr)
+        return 1
+    _RCLPY_UP.set()
     node: Optional[PlannerNode] = None
-    clean = True
     try:
         try:
             node = make_node()
         except (PlannerLoadError, ValueError, NameValidationException) as exc:
             rclpy.logging.get_logger(NODE_NAME).fatal(str(exc))
             return 1
-        executor = SingleThreadedExecutor()
+        executor = (MultiThreadedExecutor(num_threads=2) if node.managed
+                    else SingleThreadedExecutor())
         executor.add_node(node)
-        node.start()
         try:
-            executor.spin()
+            while executor.context.ok() and node.fatal is None:
+                executor.spin_once(timeout_sec=0.5)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
-        return 0
+        return 1 if node.fatal is not None else 0
     finally:
         if node is not None:
-            clean = node.stop()
-            if not clean:
-                # Plain stderr: the signal already shut the context down, so /rosout is gone.
-                print(f'[{NODE_NAME}] planner still busy after {STOP_TIMEOUT_S:g} s; exiting '
-                      f'without waiting for it', file=sys.stderr)
+            node.stop(STOP_TIMEOUT_S)
             node.destroy_node()
         rclpy.try_shutdown()
-        if not clean:
-            # The worker is inside native planner code: do not let interpreter teardown
-            # race it. Everything ROS-side is already shut down.
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(0)
+        _RCLPY_UP.clear()
+
+
+# Set while rclpy's own signal handlers are in charge.
+_RCLPY_UP = threading.Event()
+
+
+def _leave_on_signal(signum, frame) -> None:
+    if not _RCLPY_UP.is_set():
+        exit_now(0)  # before rclpy took over, or after it let go: nothing to clean up
+    # Otherwise rclpy (which chains to this handler) is already shutting the context down.
+
+
+def _install_exit_handlers() -> None:
+    """SIGINT/SIGTERM end the process with 0 at any moment: before ``rclpy.init`` and after
+    shutdown this handler exits; in between rclpy's handlers (installed over it, chaining to
+    it) shut the context down and the spin loop ends. Without it a signal arriving while
+    rclpy restores the previous handlers (SIG_DFL for SIGTERM) could kill the process."""
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _leave_on_signal)
+
+
+def exit_now(code: int) -> None:
+    """End the process with ``code`` at once: flush, then ``os._exit`` (no interpreter
+    teardown, which can take a second with torch loaded, nor joins of busy threads)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def main(args: Optional[Sequence[str]] = None) -> int:
-    """Console script ``planner_node`` (what ``ros2 run offroad_vla_planner planner_node`` runs).
-    """
-    return run(PlannerNode, args=args)
+    """Console script ``planner_node`` (what ``ros2 run offroad_vla_planner planner_node`` runs);
+    ``--lifecycle`` (before ``--ros-args``) runs the managed node."""
+    argv = list(sys.argv if args is None else args)
+    lifecycle = '--lifecycle' in argv[:argv.index('--ros-args')] if '--ros-args' in argv \
+        else '--lifecycle' in argv
+    if lifecycle:
+        argv.remove('--lifecycle')
+    exit_now(run(LifecyclePlannerNode if lifecycle else PlannerNode, args=argv))
+    return 0  # not reached
+
+
+def lifecycle_main(args: Optional[Sequence[str]] = None) -> int:
+    """Console script ``planner_lifecycle_node``: the managed node."""
+    argv = list(sys.argv if args is None else args)
+    exit_now(run(LifecyclePlannerNode, args=argv))
+    return 0  # not reached
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    main()

@@ -1,13 +1,13 @@
 """The planner node as real processes over loopback-only DDS (DESIGN.md sections 2 and 8).
 
-camera process (test/helpers/camera.py) -> node process -> recorder process
-(test/helpers/recorder.py). The node runs with the scripted planner double
+camera process (test/helpers/camera.py, or the fuzzer test/helpers/fuzz.py) -> node process ->
+recorder process (test/helpers/recorder.py). The node runs with the scripted planner double
 (test/helpers/scripted_node.py spins the real PlannerNode exactly as ``planner_node`` does)
 where a test needs controlled timing or outcomes, and as the real console entry point where
 model loading is the subject. All children get ``ros_env`` (same random domain, localhost
-discovery, shared-memory transport).
+discovery, shared-memory transport). Exit times get a generous bound here (a loaded 2-core
+machine); benchmarks/bench_shutdown.py measures them.
 """
-import math
 import signal
 import statistics
 import sys
@@ -26,6 +26,8 @@ from offroad_vla_planner.trajectory import model_to_ros
 HELPERS = Path(__file__).resolve().parent / 'helpers'
 PY = sys.executable
 GOOD_KINDS = ('good', 'good2', 'good3')
+DT = 0.5  # the scripted planner's waypoint spacing (the default)
+EXIT_LIMIT_S = 10.0  # generous: a loaded 2-core machine; bench_shutdown.py measures the 2 s
 
 
 @pytest.fixture
@@ -34,8 +36,8 @@ def procs(tmp_path, ros_env):
         yield group
 
 
-def _node_cmd(*ros_params, delay=0.0):
-    cmd = [PY, str(HELPERS / 'scripted_node.py'), '--delay', str(delay), '--ros-args']
+def _node_cmd(*ros_params, delay=0.0, extra=()):
+    cmd = [PY, str(HELPERS / 'scripted_node.py'), '--delay', str(delay), *extra, '--ros-args']
     for param in ros_params:
         cmd += ['-p', param]
     return cmd
@@ -45,9 +47,17 @@ def _records(path, topic):
     return [r for r in read_jsonl(path) if r['topic'] == topic]
 
 
-def _last_diag(path):
-    diags = _records(path, 'diagnostics')
+def _diags(path, name=None):
+    return [r for r in _records(path, 'diagnostics') if name is None or r['name'] == name]
+
+
+def _last_diag(path, name=None):
+    diags = _diags(path, name)
     return diags[-1]['values'] if diags else {}
+
+
+def _valid(paths):
+    return [p for p in paths if p['poses']]
 
 
 def _start_pipeline(procs, tmp_path, node_cmd, recorder_args=()):
@@ -56,30 +66,31 @@ def _start_pipeline(procs, tmp_path, node_cmd, recorder_args=()):
     procs.start('node', node_cmd)
     procs.start('recorder', [PY, str(HELPERS / 'recorder.py'), '--out', str(rec),
                              *recorder_args])
-    procs.wait_until(lambda: _records(rec, 'ready'), 30, 'the recorder to discover the node')
+    procs.wait_until(lambda: _records(rec, 'ready'), 60, 'the recorder to discover the node')
     return rec
 
 
-def _run_camera(procs, tmp_path, rec, *args, timeout=60):
+def _run_camera(procs, tmp_path, rec, *args, timeout=60, name='camera'):
     """Run the camera to the end; it starts publishing only once the node's diagnostics show
     its publisher matched (discovery is not symmetric: the camera may see the node's
     subscription before the node accepts the camera's samples)."""
-    sent, gate = tmp_path / 'sent.jsonl', tmp_path / 'camera.go'
-    cam = procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(sent),
-                                 '--start-file', str(gate), *args])
-    procs.wait_until(lambda: _last_diag(rec).get('input_publishers') == '1', 30,
+    sent, gate = tmp_path / f'{name}_sent.jsonl', tmp_path / f'{name}.go'
+    cam = procs.start(name, [PY, str(HELPERS / 'camera.py'), '--log', str(sent),
+                             '--start-file', str(gate), *args])
+    procs.wait_until(lambda: _last_diag(rec).get('input_publishers') == '1', 60,
                      'the node to match the camera')
     gate.touch()
     code = cam.wait(timeout)
-    assert code == 0, procs.output('camera')
+    assert code == 0, procs.output(name)
     return read_jsonl(sent)
 
 
-def _assert_stops(procs, sig, limit=2.0):
-    assert procs.procs['node'].poll() is None, 'node died early:\n' + procs.output('node')
-    code, seconds = procs.stop('node', sig)
-    assert code == 0, f'exit code {code} after {sig.name}:\n{procs.output("node")}'
+def _assert_stops(procs, sig, name='node', limit=EXIT_LIMIT_S):
+    assert procs.procs[name].poll() is None, 'node died early:\n' + procs.output(name)
+    code, seconds = procs.stop(name, sig, timeout=limit + 5)
+    assert code == 0, f'exit code {code} after {sig.name}:\n{procs.output(name)}'
     assert seconds < limit, f'{sig.name} took {seconds:.2f} s'
+    return seconds
 
 
 # ---------------------------------------------------------------------------- in-process
@@ -88,51 +99,100 @@ def test_declared_defaults_match_the_parameters_file(repo_root):
     from offroad_vla_planner.planner_node import PARAMETER_DEFAULTS, PARAMETER_DESCRIPTIONS
 
     config = yaml.safe_load((repo_root / 'config' / 'planner.yaml').read_text())
-    assert config['planner_node']['ros__parameters'] == PARAMETER_DEFAULTS
+    # '/**': the file applies whatever the node's name and namespace.
+    assert list(config) == ['/**']
+    assert config['/**']['ros__parameters'] == PARAMETER_DEFAULTS
     assert set(PARAMETER_DESCRIPTIONS) == set(PARAMETER_DEFAULTS)
     assert PARAMETER_DEFAULTS['model'] == 'Qwen/Qwen3-VL-2B-Instruct'
     assert PARAMETER_DEFAULTS['frame_id'] == 'base_link'
-    assert PARAMETER_DEFAULTS['image_topic'] == '/camera/image_raw'
+    # Relative topics follow the node's namespace; /diagnostics stays absolute.
+    topics = {k: v for k, v in PARAMETER_DEFAULTS.items() if k.endswith('_topic')}
+    assert topics.pop('diagnostics_topic') == '/diagnostics'
+    assert topics and not any(v.startswith('/') for v in topics.values()), topics
 
 
-def test_parameters_are_validated_and_reload_ones_say_so():
+def _context():
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    return context
+
+
+def test_parameters_have_ranges_read_only_flags_and_take_ints_for_floats():
     import rclpy
     from rclpy.parameter import Parameter
 
     from helpers.scripted_planner import ScriptedPlanner
-    from offroad_vla_planner.planner_node import PlannerNode
+    from offroad_vla_planner.planner_node import LifecyclePlannerNode, PlannerNode
 
-    context = rclpy.Context()
-    rclpy.init(context=context)
+    context = _context()
     try:
         with pytest.raises(ValueError, match=r"invalid parameter: mode must be one of .*'fly'"):
             PlannerNode(planner=ScriptedPlanner(), context=context,
                         parameter_overrides=[Parameter('mode', value='fly')])
-        node = PlannerNode(planner=ScriptedPlanner(), context=context)
+        # One clear message for a value out of range or of the wrong type.
+        with pytest.raises(ValueError, match=r'^invalid parameter: num_waypoints must be in '
+                                             r'0\.\.64 \(0 = from the adapter\), got 100$'):
+            PlannerNode(planner=ScriptedPlanner(), context=context, node_name='p1',
+                        parameter_overrides=[Parameter('num_waypoints', value=100)])
+        with pytest.raises(ValueError, match='compressed must be of type bool, got integer 3'):
+            PlannerNode(planner=ScriptedPlanner(), context=context, node_name='p2',
+                        parameter_overrides=[Parameter('compressed', value=3)])
+        # Integers where floats are meant: -p min_period_s:=1, camera_xyz: [0, 0, 2].
+        node = PlannerNode(planner=ScriptedPlanner(), context=context, cli_args=[
+            '--ros-args', '-p', 'min_period_s:=1', '-p', 'camera_xyz:=[0, 0, 2]'])
         try:
+            assert node.get_parameter('min_period_s').value == 1.0
+            assert node.get_parameter('min_period_s').type_ == Parameter.Type.DOUBLE
+            assert node.get_parameter('camera_xyz').value == [0.0, 0.0, 2.0]
+
             def set_one(name, value):
                 return node.set_parameters([Parameter(name, value=value)])[0]
 
+            # Start-up parameters are read_only (rclpy refuses them itself).
             result = set_one('model', '/other/model')
-            assert not result.successful
-            assert 'model is only read at start-up' in result.reason
-            assert 'reload needed' in result.reason
+            assert not result.successful and 'read-only' in result.reason
             assert node.get_parameter('model').value == 'Qwen/Qwen3-VL-2B-Instruct'
+            describe = {d.name: d for d in node.describe_parameters(list(node._params))}
+            assert describe['model'].read_only and not describe['frame_id'].read_only
+            # Ranges leave room for the adapter-contract defaults ("unset").
+            (ints,) = describe['num_waypoints'].integer_range
+            assert (ints.from_value, ints.to_value) == (0, 64)
+            (ints,) = describe['decimals'].integer_range
+            assert (ints.from_value, ints.to_value) == (-1, 6)
+            assert describe['image_max_pixels'].integer_range[0].from_value == 0
+            (floats,) = describe['min_period_s'].floating_point_range
+            assert (floats.from_value, floats.to_value) == (0.0, 3600.0)
+            # Run-time parameters: validated, ints taken for floats, applied after the set.
             result = set_one('min_period_s', -1.0)
-            assert not result.successful and 'min_period_s must be a finite number >= 0' in \
-                result.reason
-            result = set_one('frame_id', '')
-            assert not result.successful and 'frame_id must not be empty' in result.reason
-            result = set_one('camera_xyz', [1.0, 2.0])
-            assert not result.successful and 'camera_xyz must be 3 finite numbers' in \
-                result.reason
+            assert not result.successful and 'out of range' in result.reason.lower()
+            assert not set_one('frame_id', '').successful
+            assert not set_one('camera_xyz', [1.0, 2.0]).successful
             assert set_one('frame_id', 'vehicle').successful
-            assert node.get_parameter('frame_id').value == 'vehicle'
-            assert set_one('min_period_s', 0.5).successful
-            # A type change is refused by rclpy itself (parameters are statically typed).
-            assert not set_one('num_waypoints', 'eight').successful
+            assert node._params['frame_id'] == 'vehicle'
+            assert set_one('min_period_s', 2).successful
+            assert node._params['min_period_s'] == 2.0
+            assert set_one('camera_rpy', [0, 1, 0]).successful
+            assert node._params['camera_rpy'] == [0.0, 1.0, 0.0]
         finally:
             node.destroy_node()
+        # Lifecycle mode: load and wiring parameters change while unconfigured (the next
+        # configure reads them) and are refused once configured.
+        managed = LifecyclePlannerNode(planner=ScriptedPlanner(), node_name='managed',
+                                       context=context)
+        try:
+            assert not managed.describe_parameter('model').read_only
+            ok = managed.set_parameters([Parameter('num_waypoints', value=8)])[0]
+            assert ok.successful, ok.reason
+            managed.trigger_configure()
+            assert managed._state_machine.current_state[1] == 'inactive'
+            refused = managed.set_parameters([Parameter('num_waypoints', value=6)])[0]
+            assert not refused.successful and 'cleanup first' in refused.reason
+            managed.trigger_cleanup()
+            assert managed.set_parameters([Parameter('num_waypoints', value=6)])[0].successful
+        finally:
+            managed.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
 
@@ -151,13 +211,115 @@ def test_latest_slot_keeps_only_the_newest_item():
     assert slot.take(5.0) is None and time.monotonic() - t0 < 1.0
 
 
+def test_worker_starts_with_the_node_whatever_spins_it():
+    """No start() call, no run(): a node spun by any executor (rclpy.spin) plans."""
+    import rclpy
+
+    from helpers.scripted_planner import ScriptedPlanner
+    from offroad_vla_planner.messages import rgb_to_image
+    from offroad_vla_planner.planner_node import PlannerNode
+
+    context = _context()
+    node = PlannerNode(planner=ScriptedPlanner(), context=context)
+    try:
+        msg = rgb_to_image(np.full((8, 8, 3), 40, np.uint8))
+        msg.header.stamp.sec = 1700000000
+        node._on_image(msg, {'publication_sequence_number': 1})
+        deadline = time.monotonic() + 5.0
+        while node.diagnostic_values()['paths_published'] < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        values = node.diagnostic_values()
+        assert values['paths_published'] == 1 and values['state'] == 'active', values
+        # A zero stamp is refused and counted (no Path could be placed in time).
+        msg.header.stamp.sec = 0
+        node._on_image(msg, {'publication_sequence_number': 2})
+        assert node.diagnostic_values()['rejected_zero_stamp'] == 1
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_min_period_limits_plan_starts_and_the_rest_is_dropped():
+    """In-process, no DDS peers: frames are handed to the camera callback directly."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from helpers.scripted_planner import ScriptedPlanner
+    from offroad_vla_planner.messages import rgb_to_image
+    from offroad_vla_planner.planner_node import PlannerNode
+
+    context = _context()
+    node = PlannerNode(planner=ScriptedPlanner(), context=context,
+                       parameter_overrides=[Parameter('min_period_s', value=0.2)])
+    try:
+        msg = rgb_to_image(np.full((8, 8, 3), 40, np.uint8))
+        msg.header.stamp.sec = 1700000000
+        t0 = time.monotonic()
+        sent = 0
+        while time.monotonic() - t0 < 1.0:
+            sent += 1
+            node._on_image(msg, {'publication_sequence_number': sent})
+            time.sleep(0.01)
+        time.sleep(0.05)
+        values = node.diagnostic_values()
+        # Plan starts at t = 0, 0.2, ..., 1.0 at most; every other frame was dropped.
+        assert 4 <= values['frames_planned'] <= 6, values
+        assert values['frames_received'] == sent
+        assert values['frames_dropped_waiting'] >= sent - values['frames_planned'] - 1
+        assert values['frames_dropped_transport'] == 0
+        assert values['paths_published'] == values['frames_planned']
+        assert node.stop()
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_launch_file_has_namespace_remappings_sim_time_and_the_parameters_file(repo_root):
+    """ROS 2 launch is not installable as wheels here, so check the file's structure."""
+    import ast
+
+    source = (repo_root / 'launch' / 'planner.launch.py').read_text()
+    tree = ast.parse(source)
+    functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    assert 'generate_launch_description' in functions
+    strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)}
+    assert {'planner_node', 'planner_lifecycle_node', 'planner.yaml', 'config',
+            'offroad_vla_planner'} <= strings
+    # Launch arguments: the parameters file, namespace, remappings, use_sim_time, lifecycle.
+    declared = {n.args[0].value for n in ast.walk(tree) if isinstance(n, ast.Call)
+                and getattr(n.func, 'id', '') == 'DeclareLaunchArgument'
+                and n.args and isinstance(n.args[0], ast.Constant)}
+    assert {'params_file', 'namespace', 'remappings', 'use_sim_time', 'lifecycle'} <= declared
+    node_calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call)
+                  and getattr(n.func, 'id', '') in ('Node', 'LifecycleNode')]
+    assert node_calls
+    for call in node_calls:
+        keywords = {k.arg for k in call.keywords}
+        assert {'namespace', 'remappings', 'parameters', 'executable', 'name'} <= keywords
+    from offroad_vla_planner.planner_node import PARAMETER_DEFAULTS
+
+    overridable = next(n.value for n in tree.body if isinstance(n, ast.Assign)
+                       and n.targets[0].id == 'OVERRIDABLE')
+    assert {e.value for e in overridable.elts} <= set(PARAMETER_DEFAULTS)
+    # The remappings argument's parser, run on its own.
+    module = ast.Module(body=[n for n in tree.body if isinstance(n, ast.FunctionDef)
+                              and n.name == 'parse_remappings'], type_ignores=[])
+    scope = {}
+    exec(compile(module, 'planner.launch.py', 'exec'), scope)
+    assert scope['parse_remappings']('camera/image_raw:=/front/image;odom:=/robot/odom ') == [
+        ('camera/image_raw', '/front/image'), ('odom', '/robot/odom')]
+    assert scope['parse_remappings']('') == []
+    with pytest.raises(ValueError, match='from:=to'):
+        scope['parse_remappings']('camera/image_raw')
+
+
 # ---------------------------------------------------------------------------- processes
 
 RAW_SEQUENCE = ['good', 'bad_encoding', 'good2', 'bad_step', 'raise', 'short_data', 'good3',
-                'invalid', 'long_data', 'wrong_count', 'empty']
+                'invalid', 'long_data', 'wrong_count', 'empty', 'zero_stamp']
 
 
-def _wait_settled(rec, sent, timeout=6.0):
+def _wait_settled(rec, sent, timeout=10.0):
     """Diagnostics once every sent frame is accounted for and handled (or at ``timeout``)."""
     def settled(d):
         received = int(d.get('frames_received', -1))
@@ -197,7 +359,7 @@ def _about(value, expected, lost):
 
 def _check_paths(paths, sent, frame_id, lost=0):
     """Every good frame that reached the node has exactly one Path, with its stamp, 8 REP-103
-    poses, z kept."""
+    poses each stamped with its own time, z kept."""
     good_stamps = np.array(sorted(s['stamp'] for s in sent if s['kind'] in GOOD_KINDS))
     got_stamps = sorted(p['stamp'] for p in paths)
     assert len(good_stamps) - lost <= len(got_stamps) <= len(good_stamps)
@@ -207,8 +369,8 @@ def _check_paths(paths, sent, frame_id, lost=0):
     expected = model_to_ros(fixed_waypoints(8))
     for path in paths:
         assert path['frame_id'] == frame_id and path['pose_frames'] == [frame_id]
-        assert len(path['pose_stamps']) == 1
-        assert math.isclose(path['pose_stamps'][0], path['stamp'], abs_tol=1e-9)
+        np.testing.assert_allclose(path['pose_stamps'],
+                                   path['stamp'] + DT * np.arange(1, 9), atol=2e-9)
         poses = np.asarray(path['poses'])
         assert poses.shape == (8, 7)
         np.testing.assert_allclose(poses[:, :3], expected, atol=1e-9)
@@ -228,6 +390,8 @@ def test_raw_images_good_and_malformed(procs, tmp_path):
     diag = _wait_settled(rec, sent)
     lost = _lost_before_node(diag, sent)
     assert _about(diag['inputs_rejected'], n_bad, lost), diag
+    assert _about(diag['rejected_zero_stamp'], kinds.count('zero_stamp'), lost), diag
+    assert _about(diag['rejected_encoding'], kinds.count('bad_encoding'), lost), diag
     assert _about(diag['frames_planned'], len(sent) - n_bad, lost), diag
     assert _about(diag['planner_errors'], kinds.count('raise'), lost), diag
     n_invalid = kinds.count('invalid') + kinds.count('wrong_count')
@@ -238,18 +402,39 @@ def test_raw_images_good_and_malformed(procs, tmp_path):
     assert diag['input_topic'] == '/test/cam'
     for key in ('latency_total_ms', 'latency_node_ms', 'latency_decode_ms', 'plan_rate_hz'):
         assert float(diag[key]) >= 0.0
-    paths = _records(rec, 'path')
+    all_paths = _records(rec, 'path')
+    paths = _valid(all_paths)
     assert len(paths) == int(diag['paths_published'])
     _check_paths(paths, sent, 'base_link', lost)
+    # "No plan": an empty Path with the image's stamp for every planned frame without one.
+    empty = [p for p in all_paths if not p['poses']]
+    assert len(empty) == int(diag['planner_errors']) + int(diag['invalid_trajectories'])
+    stamps = {s['stamp'] for s in sent}
+    assert all(min(abs(p['stamp'] - s) for s in stamps) < 2e-6 for p in empty)
 
     texts = [r['data'] for r in _records(rec, 'reasoning')]
     invalid = [t for t in texts if t.startswith('[no valid trajectory: ')]
-    assert len(texts) == int(diag['paths_published']) + int(diag['invalid_trajectories'])
-    assert len(invalid) == int(diag['invalid_trajectories'])
+    assert len(texts) == int(diag['frames_planned'])
+    assert len(invalid) == int(diag['invalid_trajectories']) + int(diag['planner_errors'])
     assert _about(sum('no <trajectory>' in t for t in invalid), kinds.count('invalid'), lost)
     assert _about(sum('has 3 waypoints, expected 8' in t for t in invalid),
                   kinds.count('wrong_count'), lost)
+    assert _about(sum('planner error: RuntimeError' in t for t in invalid),
+                  kinds.count('raise'), lost)
     assert all(t.startswith('scripted plan start=') for t in texts if t not in invalid)
+    # Markers: the path line strip (coloured by elevation) and the description, stamped.
+    markers = _records(rec, 'markers')
+    assert len(markers) == len(texts)
+    drawn = [m for m in markers if m['markers'][0]['action'] == 0]
+    assert len(drawn) == len(paths)
+    for m in drawn:
+        line, label = m['markers']
+        assert line['ns'] == 'planner_path' and line['type'] == 4  # LINE_STRIP
+        assert len(line['points']) == 9 and len(line['colors']) == 9  # vehicle + waypoints
+        reds = [c[0] for c in line['colors']]
+        assert reds[0] == 0.0 and reds == sorted(reds)  # climbing: greener to redder
+        assert label['type'] == 9 and label['text'].startswith('scripted plan start=')
+        assert line['stamp'] in [p['stamp'] for p in paths]
     log = procs.output('node')
     assert 'unsupported encoding' in log and 'planner raised RuntimeError' in log
     _assert_stops(procs, signal.SIGTERM)
@@ -279,7 +464,7 @@ def test_compressed_images_with_debug_view(procs, tmp_path):
     assert _about(diag['frames_planned'], n_planned, lost), diag
     assert _about(diag['inputs_rejected'], len(sent) - n_planned, lost), diag
     assert diag['input_topic'] == '/camera/image_raw/compressed'
-    paths = _records(rec, 'path')
+    paths = _valid(_records(rec, 'path'))
     _check_paths(paths, sent, 'vehicle', lost)
     debug = _records(rec, 'debug')
     # One debug frame per plan; valid plans get the path drawn (the frames are flat grey).
@@ -306,7 +491,7 @@ def test_fast_camera_slow_planner_plans_freshest_frame_with_flat_memory(procs, t
     cam = procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(sent),
                                  '--rate', '30', '--duration', str(duration),
                                  '--width', '320', '--height', '240'])
-    procs.wait_until(lambda: read_jsonl(sent), 20, 'the first frame')
+    procs.wait_until(lambda: read_jsonl(sent), 30, 'the first frame')
     t_first = time.monotonic()
     rss = []  # (seconds since the first frame, MB)
     while cam.poll() is None:
@@ -318,10 +503,10 @@ def test_fast_camera_slow_planner_plans_freshest_frame_with_flat_memory(procs, t
     # A diagnostics report taken after the last frame and the last plan in flight.
     procs.wait_until(lambda: any(r['t'] > t_camera_done + 2 * delay + 0.1
                                  for r in _records(rec, 'diagnostics')),
-                     5, 'diagnostics after the last frame')
+                     10, 'diagnostics after the last frame')
     paths, texts = _records(rec, 'path'), _records(rec, 'reasoning')
     # All plans are valid, so Path i and String i come from the same plan.
-    assert len(paths) == len(texts)
+    assert len(paths) == len(texts) == len(_valid(paths))
     assert len(paths) >= 0.6 * duration / delay
     ages = [start_time(t['data']) - p['stamp'] for p, t in zip(paths, texts)]
     assert min(ages) >= 0.0
@@ -361,18 +546,411 @@ def test_start_up_failures_exit_non_zero_with_one_message(procs, tmp_path):
     missing = str(tmp_path / 'no_such_model')
     procs.start('model', [PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
                           '-p', f'model:={missing}'])
-    procs.start('param', _node_cmd('num_waypoints:=0'))
+    procs.start('range', _node_cmd('num_waypoints:=100'))
+    procs.start('type', _node_cmd('compressed:=3'))
     procs.start('topic', _node_cmd('path_topic:=bad topic'))
-    for name, expected in (('model', f"cannot load model '{missing}'"),
-                           ('param', 'invalid parameter: num_waypoints must be in 1..64, got 0'),
-                           ('topic', 'Invalid topic name')):
-        code = procs.procs[name].wait(60)
+    for name, expected in (
+            ('model', f"cannot load model '{missing}'"),
+            ('range', 'invalid parameter: num_waypoints must be in 0..64 (0 = from the '
+                      'adapter), got 100'),
+            ('type', 'invalid parameter: compressed must be of type bool, got integer 3'),
+            ('topic', "invalid parameter path_topic ('bad topic'): Invalid topic name")):
+        code = procs.procs[name].wait(90)
         out = procs.output(name)
         assert code == 1, out
         assert expected in out
         assert 'Traceback' not in out
         assert sum(expected in line for line in out.splitlines()) == 1
 
+
+# ---------------------------------------------------------------------------- hostile input
+
+def _fuzz_expectations(sent, stream):
+    counts = {}
+    for s in sent:
+        if s['stream'] == stream:
+            counts[s['expect']] = counts.get(s['expect'], 0) + 1
+    return counts
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_fuzzed_hostile_messages_are_counted_by_kind_and_good_frames_planned(procs, tmp_path):
+    """A few hundred malformed or hostile messages of every kind (test/helpers/fuzz.py)
+    interleaved with good frames, into a raw-Image node and a CompressedImage node."""
+    from helpers.fuzz import COMPRESSED_KINDS, RAW_KINDS
+
+    count = 300  # per stream: 150 good, 150 hostile (every kind many times)
+    recs = {}
+    for stream, compressed in (('raw', False), ('compressed', True)):
+        procs.start(f'node_{stream}', _node_cmd(
+            f'image_topic:=/fuzz/{stream}/image', f'compressed:={str(compressed).lower()}',
+            f'path_topic:=/fuzz/{stream}/path', f'reasoning_topic:=/fuzz/{stream}/reasoning',
+            f'marker_topic:=/fuzz/{stream}/markers',
+            f'diagnostics_topic:=/fuzz/{stream}/diagnostics', 'diagnostics_period_s:=0.5'))
+        recs[stream] = tmp_path / f'rec_{stream}.jsonl'
+        procs.start(f'recorder_{stream}', [
+            PY, str(HELPERS / 'recorder.py'), '--out', str(recs[stream]),
+            '--path-topic', f'/fuzz/{stream}/path',
+            '--reasoning-topic', f'/fuzz/{stream}/reasoning',
+            '--marker-topic', f'/fuzz/{stream}/markers',
+            '--diagnostics-topic', f'/fuzz/{stream}/diagnostics'])
+    for stream in recs:
+        procs.wait_until(lambda: _last_diag(recs[stream]).get('state') == 'active', 60,
+                         f'the {stream} node')
+    sent_log, gate = tmp_path / 'fuzz.jsonl', tmp_path / 'fuzz.go'
+    fuzz = procs.start('fuzz', [
+        PY, str(HELPERS / 'fuzz.py'), '--raw-topic', '/fuzz/raw/image',
+        '--compressed-topic', '/fuzz/compressed/image/compressed', '--count', str(count),
+        '--rate', '40', '--log', str(sent_log), '--start-file', str(gate)])
+    for stream in recs:
+        procs.wait_until(lambda: _last_diag(recs[stream]).get('input_publishers') == '1', 60,
+                         f'the {stream} node to match the fuzzer')
+    gate.touch()
+    assert fuzz.wait(120) == 0, procs.output('fuzz')
+    sent = read_jsonl(sent_log)
+    assert len(sent) == 2 * count
+    for stream, kinds in (('raw', RAW_KINDS), ('compressed', COMPRESSED_KINDS)):
+        stream_sent = [s for s in sent if s['stream'] == stream]
+        expect = _fuzz_expectations(sent, stream)
+        assert set(expect) == {'planned'} | set(kinds.values()), expect
+
+        def settled(d, n=len(stream_sent)):
+            received = int(d.get('frames_received', -1))
+            return received + int(d.get('frames_dropped_transport', 0)) >= n - 1 and int(
+                d.get('frames_planned', 0)) + int(d.get('inputs_rejected', 0)) + int(
+                d.get('frames_dropped_waiting', 0)) == received
+        procs.wait_until(lambda: settled(_last_diag(recs[stream])), 20,
+                         f'the {stream} node to account for every message')
+        diag = _last_diag(recs[stream])
+        assert procs.procs[f'node_{stream}'].poll() is None, procs.output(f'node_{stream}')
+        lost = len(stream_sent) - int(diag['frames_received'])
+        waiting = int(diag['frames_dropped_waiting'])
+        assert 0 <= lost <= 5 and waiting <= 5, diag
+        # Each kind counted exactly (less what never arrived or waited behind another).
+        slack = lost + waiting
+        for kind, n in expect.items():
+            if kind == 'planned':
+                continue
+            got = int(diag[f'rejected_{kind}'])
+            assert n - slack <= got <= n, (stream, kind, n, got, diag)
+        assert sum(int(diag[f'rejected_{k}']) for k in set(kinds.values())) == int(
+            diag['inputs_rejected']), diag
+        assert diag['rejected_exception'] == '0', diag['last_rejection']
+        # Every good frame that arrived while the worker was idle was planned.
+        good = [s for s in stream_sent if s['expect'] == 'planned']
+        paths = _valid(_records(recs[stream], 'path'))
+        assert len(good) - slack <= len(paths) <= len(good), (len(good), len(paths), diag)
+        good_stamps = np.array([s['stamp'] for s in good])
+        assert all(np.min(np.abs(good_stamps - p['stamp'])) < 2e-6 for p in paths)
+        assert int(diag['paths_published']) == len(paths) == int(diag['frames_planned'])
+        # Logged, but throttled: not one line per bad message.
+        log = procs.output(f'node_{stream}')
+        assert 0 < log.count('skipping a message') <= 10, log[-3000:]
+        assert 'Traceback' not in log
+    # Undecodable frames that passed the cheap checks get the documented "no plan".
+    empty = [p for p in _records(recs['compressed'], 'path') if not p['poses']]
+    assert len(empty) == int(_last_diag(recs['compressed'])['rejected_decode'])
+    for stream in recs:
+        _assert_stops(procs, signal.SIGTERM, name=f'node_{stream}')
+
+
+# ---------------------------------------------------------------------------- health
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_diagnostics_go_ok_error_ok_as_the_planner_stalls_and_recovers(procs, tmp_path):
+    rec = _start_pipeline(procs, tmp_path, _node_cmd(
+        'no_plan_error_s:=1.0', 'diagnostics_period_s:=0.2', extra=('--stall', '3.0')))
+    sequence = ['good'] * 25 + ['stall'] + ['good'] * 45
+    _run_camera(procs, tmp_path, rec, '--rate', '10', '--count', str(len(sequence)),
+                '--sequence', ','.join(sequence), timeout=60)
+    time.sleep(0.5)
+    diags = [d for d in _records(rec, 'diagnostics') if d['values']['state'] == 'active']
+    assert {d['name'] for d in diags} == {'planner_node: planner'}
+    levels = [d['level'] for d in diags]
+    first_ok = levels.index(0)
+    first_error = levels.index(2, first_ok)
+    assert 0 in levels[first_error:], levels  # recovered
+    error = diags[first_error]
+    assert error['message'].startswith('no valid plan for '), error
+    assert 'while images arrive' in error['message']
+    assert float(error['values']['since_valid_plan_s']) > 1.0
+    recovered = diags[levels.index(0, first_error)]
+    assert recovered['message'] == 'planning'
+    assert all(d['values']['input_topic'] == '/camera/image_raw' for d in diags)
+    _assert_stops(procs, signal.SIGTERM)
+
+
+# ---------------------------------------------------------------------------- odom frame
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_odom_frame_path_matches_the_scripted_drive(procs, tmp_path):
+    """Odometry of a scripted drive (a climbing left circle with pitch and roll); the Path in
+    odom must be the base_link waypoints moved by the vehicle's pose at the image stamp."""
+    from helpers.odom import drive_pose, rotation
+
+    t0 = time.time()
+    procs.start('odom', [PY, str(HELPERS / 'odom.py'), '--topic', '/odom', '--rate', '50',
+                         '--t0', str(t0), '--duration', '120'])
+    rec = _start_pipeline(procs, tmp_path, _node_cmd('output_frame:=odom', 'odom_topic:=/odom'),
+                          recorder_args=('--local-path-topic', '/planner/path_local'))
+    sent = _run_camera(procs, tmp_path, rec, '--rate', '5', '--count', '20')
+    procs.wait_until(lambda: len(_records(rec, 'path')) >= len(sent) - 2, 20, 'the Paths')
+    time.sleep(0.5)
+    paths = _records(rec, 'path')
+    local = {p['stamp']: p for p in _records(rec, 'path_local')}
+    assert len(_valid(paths)) == len(paths) >= len(sent) - 2, _last_diag(rec)
+    base = model_to_ros(fixed_waypoints(8))
+    worst = 0.0
+    for path in paths:
+        assert path['frame_id'] == 'odom'
+        np.testing.assert_allclose(path['pose_stamps'],
+                                   path['stamp'] + DT * np.arange(1, 9), atol=2e-9)
+        position, q = drive_pose(path['stamp'] - t0)
+        r = rotation(q)
+        expected = base @ r.T + position
+        got = np.asarray(path['poses'])[:, :3]
+        worst = max(worst, float(np.abs(got - expected).max()))
+        np.testing.assert_allclose(got, expected, atol=0.01)  # within 1 cm
+        # Orientations turned with the vehicle: each pose's x axis along its odom segment.
+        steps = np.diff(np.vstack([position, got]), axis=0)
+        for pose, step in zip(path['poses'], steps):
+            x, y, z, w = pose[3:]
+            axis = rotation((x, y, z, w))[:, 0]
+            np.testing.assert_allclose(axis, step / np.linalg.norm(step), atol=1e-3)
+        # The base_link Path of the same image stays available.
+        np.testing.assert_allclose(np.asarray(local[path['stamp']]['poses'])[:, :3], base,
+                                   atol=1e-9)
+        assert local[path['stamp']]['frame_id'] == 'base_link'
+    assert worst < 0.01
+    markers = _records(rec, 'markers')[-1]['markers']
+    assert markers[0]['frame_id'] == 'odom' and markers[0]['action'] == 0
+    _assert_stops(procs, signal.SIGTERM)
+    # Without odometry there is no pose: the documented "no plan" with the reason.
+    procs.stop('odom')
+    procs.start('node2', _node_cmd('output_frame:=odom', 'odom_topic:=/no_odom',
+                                   'path_topic:=/n2/path', 'reasoning_topic:=/n2/reasoning',
+                                   'diagnostics_topic:=/n2/diagnostics',
+                                   'image_topic:=/n2/image'))
+    rec2 = tmp_path / 'rec2.jsonl'
+    procs.start('recorder2', [PY, str(HELPERS / 'recorder.py'), '--out', str(rec2),
+                              '--path-topic', '/n2/path', '--reasoning-topic', '/n2/reasoning',
+                              '--diagnostics-topic', '/n2/diagnostics'])
+    procs.wait_until(lambda: _records(rec2, 'ready'), 60, 'the second node')
+    _run_camera(procs, tmp_path, rec2, '--topic', '/n2/image', '--rate', '5', '--count', '3',
+                name='camera2')
+    procs.wait_until(lambda: len(_records(rec2, 'reasoning')) >= 2, 20, 'the answers')
+    assert all(not p['poses'] and p['frame_id'] == 'odom' for p in _records(rec2, 'path'))
+    assert all('no vehicle pose in odom: no odometry received yet' in r['data']
+               for r in _records(rec2, 'reasoning'))
+    _assert_stops(procs, signal.SIGTERM, name='node2')
+
+
+# ---------------------------------------------------------------------------- lifecycle
+
+class _LifecycleClient:
+    """The standard lifecycle and parameter services of one node, called from the test."""
+
+    def __init__(self, node_name):
+        import rclpy
+        from lifecycle_msgs.srv import ChangeState, GetState
+        from rcl_interfaces.srv import GetParameters, SetParameters
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = _context()
+        self.node = rclpy.create_node('lifecycle_test_client', context=self.context)
+        self.change = self.node.create_client(ChangeState, f'{node_name}/change_state')
+        self.get = self.node.create_client(GetState, f'{node_name}/get_state')
+        self.get_params = self.node.create_client(GetParameters, f'{node_name}/get_parameters')
+        self.set_params = self.node.create_client(SetParameters, f'{node_name}/set_parameters')
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def wait_for_services(self, timeout=60.0):
+        deadline = time.monotonic() + timeout
+        for client in (self.change, self.get, self.get_params, self.set_params):
+            while not client.service_is_ready():
+                assert time.monotonic() < deadline, f'no service {client.srv_name}'
+                self.executor.spin_once(timeout_sec=0.1)
+
+    def result(self, future, timeout=60.0):
+        self.executor.spin_until_future_complete(future, timeout_sec=timeout)
+        assert future.done(), 'service call timed out'
+        return future.result()
+
+    def transition(self, label):
+        from lifecycle_msgs.srv import ChangeState
+
+        request = ChangeState.Request()
+        request.transition.label = label
+        return self.change.call_async(request)
+
+    def state(self):
+        from lifecycle_msgs.srv import GetState
+
+        return self.result(self.get.call_async(GetState.Request())).current_state.label
+
+    def set_parameter(self, name, value):
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        request = SetParameters.Request(parameters=[Parameter(name, value=value)
+                                                    .to_parameter_msg()])
+        return self.result(self.set_params.call_async(request)).results[0]
+
+    def close(self):
+        import rclpy
+
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_lifecycle_transitions_through_the_standard_services(procs, tmp_path):
+    from rcl_interfaces.srv import GetParameters
+
+    rec = _start_pipeline(procs, tmp_path, [
+        PY, str(HELPERS / 'scripted_node.py'), '--lifecycle', '--load-delay', '2.0',
+        '--ros-args', '-p', 'diagnostics_period_s:=0.2'])
+    # (the recorder's "ready" waits for a Path publisher: not before configure)
+    client = _LifecycleClient('/planner_node')
+    try:
+        client.wait_for_services()
+        assert client.state() == 'unconfigured'
+        assert _last_diag(rec).get('state') == 'unconfigured'
+        # Load/wiring parameters change while unconfigured; configure reads them.
+        assert client.set_parameter('num_waypoints', 8).successful
+        configure = client.transition('configure')
+        # The 2 s "model load" runs while the other services answer.
+        t0 = time.monotonic()
+        answer = client.result(client.get_params.call_async(
+            GetParameters.Request(names=['model', 'num_waypoints'])), timeout=10)
+        assert not configure.done(), 'parameters answered only after the load'
+        assert answer.values[1].integer_value == 8 and time.monotonic() - t0 < 1.5
+        procs.wait_until(lambda: _last_diag(rec).get('state') == 'loading', 10, 'loading')
+        assert client.result(configure).success
+        assert client.state() == 'inactive'
+        assert not client.set_parameter('num_waypoints', 6).successful  # configured now
+        procs.wait_until(lambda: _records(rec, 'ready'), 30, 'the Path publisher')
+        sent = tmp_path / 'sent.jsonl'
+        procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(sent),
+                               '--rate', '10', '--duration', '90'])
+        procs.wait_until(lambda: int(_last_diag(rec).get('frames_inactive', 0)) >= 5, 30,
+                         'frames while inactive')
+        assert not _records(rec, 'path')  # inactive: nothing planned
+        assert client.result(client.transition('activate')).success
+        procs.wait_until(lambda: len(_records(rec, 'path')) >= 5, 30, 'Paths once active')
+        assert client.result(client.transition('deactivate')).success
+        time.sleep(0.5)
+        n = len(_records(rec, 'path'))
+        time.sleep(1.0)
+        assert len(_records(rec, 'path')) == n  # deactivated: planning stopped
+        assert client.result(client.transition('cleanup')).success
+        assert client.state() == 'unconfigured'
+        procs.wait_until(lambda: _last_diag(rec).get('state') == 'unconfigured', 10,
+                         'unconfigured diagnostics')
+        assert _last_diag(rec)['planner'] == ''  # the planner was freed
+        # Re-configure (parameters are not read_only in lifecycle mode) and plan again.
+        assert client.set_parameter('frame_id', 'vehicle').successful
+        assert client.result(client.transition('configure')).success
+        assert client.result(client.transition('activate')).success
+        procs.wait_until(lambda: any(p['frame_id'] == 'vehicle'
+                                     for p in _records(rec, 'path')), 30, 'Paths again')
+        assert client.state() == 'active'
+    finally:
+        client.close()
+    _assert_stops(procs, signal.SIGTERM)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_sigterm_during_a_slow_model_load_exits_zero(procs, tmp_path):
+    """A 60 s "model load": plain mode loads in the background (diagnostics say loading),
+    lifecycle mode inside configure; SIGTERM ends both at once with exit code 0."""
+    for name in ('plain', 'lifecycle'):
+        procs.start(name, [PY, str(HELPERS / 'scripted_node.py'), '--load-delay', '60']
+                    + (['--lifecycle'] if name == 'lifecycle' else [])
+                    + ['--ros-args', '-r', f'__node:={name}', '-p', 'diagnostics_period_s:=0.2',
+                       '-p', f'diagnostics_topic:=/{name}/diagnostics'])
+        procs.start(f'recorder_{name}', [
+            PY, str(HELPERS / 'recorder.py'), '--out', str(tmp_path / f'{name}.jsonl'),
+            '--diagnostics-topic', f'/{name}/diagnostics'])
+    client = _LifecycleClient('/lifecycle')
+    try:
+        client.wait_for_services()
+        configure = client.transition('configure')
+        for name in ('plain', 'lifecycle'):
+            procs.wait_until(lambda: _last_diag(tmp_path / f'{name}.jsonl').get('state')
+                             == 'loading', 60, f'the {name} node to be loading')
+        diag = _diags(tmp_path / 'plain.jsonl')[-1]
+        assert diag['level'] == 1 and diag['message'].startswith('loading the planner')
+        assert not configure.done()
+    finally:
+        client.close()
+    for name in ('plain', 'lifecycle'):
+        _assert_stops(procs, signal.SIGTERM, name=name)
+        assert 'Traceback' not in procs.output(name)
+
+
+# ---------------------------------------------------------------------------- namespaces
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_two_namespaced_nodes_with_the_parameters_file_stay_apart(procs, tmp_path, repo_root):
+    """--params-file config/planner.yaml and a /** override file (ints for floats) under
+    -r __ns:=/robot1 and /robot2: each node plans only its own camera on its own topics."""
+    override = tmp_path / 'robots.yaml'
+    override.write_text('/**:\n  ros__parameters:\n    frame_id: chassis\n'
+                        '    min_period_s: 0\n    camera_xyz: [0, 0, 2]\n')
+    levels = {'robot1': 'good', 'robot2': 'good2'}
+    for robot in levels:
+        procs.start(f'node_{robot}', [
+            PY, str(HELPERS / 'scripted_node.py'), '--ros-args', '-r', f'__ns:=/{robot}',
+            '--params-file', str(repo_root / 'config' / 'planner.yaml'),
+            '--params-file', str(override)])
+        procs.start(f'recorder_{robot}', [
+            PY, str(HELPERS / 'recorder.py'), '--out', str(tmp_path / f'{robot}.jsonl'),
+            '--path-topic', f'/{robot}/planner/path',
+            '--reasoning-topic', f'/{robot}/planner/reasoning',
+            '--marker-topic', f'/{robot}/planner/markers'])
+    for robot in levels:
+        rec = tmp_path / f'{robot}.jsonl'
+        procs.wait_until(lambda: _records(rec, 'ready'), 60, f'{robot} ready')
+        procs.wait_until(lambda: _last_diag(rec, f'{robot}/planner_node: planner'), 30,
+                         f'{robot} diagnostics on /diagnostics')
+    gate = tmp_path / 'cameras.go'
+    for robot, kind in levels.items():
+        procs.start(f'camera_{robot}', [
+            PY, str(HELPERS / 'camera.py'), '--log', str(tmp_path / f'{robot}_sent.jsonl'),
+            '--topic', f'/{robot}/camera/image_raw', '--rate', '5', '--count', '10',
+            '--sequence', kind, '--start-file', str(gate)])
+    for robot in levels:
+        name = f'{robot}/planner_node: planner'
+        procs.wait_until(lambda: _last_diag(tmp_path / f'{robot}.jsonl', name).get(
+            'input_publishers') == '1', 60, f'{robot} to match its camera')
+    gate.touch()
+    for robot in levels:
+        assert procs.procs[f'camera_{robot}'].wait(60) == 0
+    for robot, kind in levels.items():
+        rec = tmp_path / f'{robot}.jsonl'
+        procs.wait_until(lambda: len(_records(rec, 'path')) >= 8, 20, f'{robot} Paths')
+        marker = {'good': 40, 'good2': 70}[kind]
+        texts = [r['data'] for r in _records(rec, 'reasoning')]
+        assert texts and all(f'marker={marker} ' in t for t in texts), texts
+        assert all(p['frame_id'] == 'chassis' for p in _records(rec, 'path'))
+        diag = _last_diag(rec, f'{robot}/planner_node: planner')
+        assert diag['input_topic'] == f'/{robot}/camera/image_raw'
+        sent = {s['stamp'] for s in read_jsonl(tmp_path / f'{robot}_sent.jsonl')}
+        assert all(min(abs(p['stamp'] - s) for s in sent) < 2e-6
+                   for p in _records(rec, 'path'))
+    for robot in levels:
+        _assert_stops(procs, signal.SIGTERM, name=f'node_{robot}')
+
+
+# ---------------------------------------------------------------------------- real model
 
 @pytest.mark.ros
 @pytest.mark.slow
@@ -407,11 +985,12 @@ def test_tiny_model_plans_from_image_and_compressed_image(procs, tmp_path, tiny_
             '--topic', f'/{name}/image' + ('/compressed' if compressed else ''),
             '--rate', '2', '--duration', '120', *extra])
     for name in recs:
-        procs.wait_until(lambda: _records(recs[name], 'path'), 90, f'a Path from the {name} node')
+        procs.wait_until(lambda: _valid(_records(recs[name], 'path')), 120,
+                         f'a Path from the {name} node')
     expected = model_to_ros(reference.waypoints)
     for name in recs:
         sent = {s['stamp'] for s in read_jsonl(tmp_path / f'sent_{name}.jsonl')}
-        path = _records(recs[name], 'path')[0]
+        path = _valid(_records(recs[name], 'path'))[0]
         assert path['frame_id'] == 'base_link'
         assert any(abs(path['stamp'] - s) < 2e-6 for s in sent)
         poses = np.asarray(path['poses'])
@@ -420,61 +999,7 @@ def test_tiny_model_plans_from_image_and_compressed_image(procs, tmp_path, tiny_
         texts = _records(recs[name], 'reasoning')
         assert texts and texts[0]['data'] == ' '.join(reference.description.split())
     for name in recs:
-        code, seconds = procs.stop(f'node_{name}', signal.SIGTERM)
-        assert code == 0 and seconds < 2.0, (code, seconds, procs.output(f'node_{name}'))
-
-
-def test_launch_file_uses_the_installed_parameters_file(repo_root):
-    """ROS 2 launch is not installable as wheels here, so check the file's structure."""
-    import ast
-
-    source = (repo_root / 'launch' / 'planner.launch.py').read_text()
-    tree = ast.parse(source)
-    functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
-    assert 'generate_launch_description' in functions
-    strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)}
-    assert {'planner_node', 'planner.yaml', 'config', 'offroad_vla_planner'} <= strings
-    from offroad_vla_planner.planner_node import PARAMETER_DEFAULTS
-
-    overridable = next(n.value for n in tree.body if isinstance(n, ast.Assign)
-                       and n.targets[0].id == 'OVERRIDABLE')
-    assert {e.value for e in overridable.elts} <= set(PARAMETER_DEFAULTS)
-
-
-def test_min_period_limits_plan_starts_and_the_rest_is_dropped():
-    """In-process, no DDS peers: frames are handed to the camera callback directly."""
-    import rclpy
-    from rclpy.parameter import Parameter
-
-    from helpers.scripted_planner import ScriptedPlanner
-    from offroad_vla_planner.messages import rgb_to_image
-    from offroad_vla_planner.planner_node import PlannerNode
-
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = PlannerNode(planner=ScriptedPlanner(), context=context,
-                       parameter_overrides=[Parameter('min_period_s', value=0.2)])
-    try:
-        node.start()
-        msg = rgb_to_image(np.full((8, 8, 3), 40, np.uint8))
-        t0 = time.monotonic()
-        sent = 0
-        while time.monotonic() - t0 < 1.0:
-            sent += 1
-            node._on_image(msg, {'publication_sequence_number': sent})
-            time.sleep(0.01)
-        time.sleep(0.05)
-        values = node.diagnostic_values()
-        # Plan starts at t = 0, 0.2, ..., 1.0 at most; every other frame was dropped.
-        assert 4 <= values['frames_planned'] <= 6, values
-        assert values['frames_received'] == sent
-        assert values['frames_dropped_waiting'] >= sent - values['frames_planned'] - 1
-        assert values['frames_dropped_transport'] == 0
-        assert values['paths_published'] == values['frames_planned']
-        assert node.stop()
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        _assert_stops(procs, signal.SIGTERM, name=f'node_{name}')
 
 
 @pytest.mark.slow

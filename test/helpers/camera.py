@@ -29,15 +29,15 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
 
 from offroad_vla_planner.messages import rgb_to_compressed, rgb_to_image  # noqa: E402
 from scripted_planner import (GOOD_MARKERS, MARKER_INVALID, MARKER_RAISE,  # noqa: E402
-                              MARKER_WRONG_COUNT)
+                              MARKER_STALL, MARKER_WRONG_COUNT)
 
 # Kinds the node must plan (the planner double decides the outcome) ...
 PLANNED_KINDS = {'good': GOOD_MARKERS[0], 'good2': GOOD_MARKERS[1], 'good3': GOOD_MARKERS[2],
                  'raise': MARKER_RAISE, 'invalid': MARKER_INVALID,
-                 'wrong_count': MARKER_WRONG_COUNT}
-# ... and kinds it must reject before planning.
-BAD_RAW = ('bad_encoding', 'bad_step', 'short_data', 'long_data', 'empty')
-BAD_COMPRESSED = ('not_image', 'truncated_jpeg', 'corrupt_jpeg', 'empty')
+                 'wrong_count': MARKER_WRONG_COUNT, 'stall': MARKER_STALL}
+# ... and kinds it must reject before planning (zero_stamp: a good frame stamped 0).
+BAD_RAW = ('bad_encoding', 'bad_step', 'short_data', 'long_data', 'empty', 'zero_stamp')
+BAD_COMPRESSED = ('not_image', 'truncated_jpeg', 'corrupt_jpeg', 'empty', 'zero_stamp')
 
 
 def frame(width: int, height: int, level: int) -> np.ndarray:
@@ -46,8 +46,8 @@ def frame(width: int, height: int, level: int) -> np.ndarray:
 
 def build_message(kind: str, compressed: bool, width: int, height: int, fmt: str):
     """One message of ``kind`` (header left to the caller)."""
-    if kind in PLANNED_KINDS:
-        rgb = frame(width, height, PLANNED_KINDS[kind])
+    if kind in PLANNED_KINDS or kind == 'zero_stamp':
+        rgb = frame(width, height, PLANNED_KINDS.get(kind, GOOD_MARKERS[0]))
         if compressed:
             # good2 always goes as PNG, so one compressed stream carries both containers.
             return rgb_to_compressed(rgb, fmt='png' if kind == 'good2' else fmt)
@@ -130,7 +130,7 @@ def main() -> int:
                     break
                 kind = kinds[i % len(kinds)]
                 msg = messages[kind]
-                now = time.time()
+                now = 0.0 if kind == 'zero_stamp' else time.time()
                 msg.header.stamp.sec = int(now)
                 msg.header.stamp.nanosec = int((now - int(now)) * 1e9)
                 msg.header.frame_id = 'camera'

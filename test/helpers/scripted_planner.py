@@ -6,6 +6,7 @@ value, which survives JPEG) picks the outcome, so a test decides per frame what 
 - ``MARKER_RAISE`` (250): ``plan`` raises RuntimeError,
 - ``MARKER_INVALID`` (128): a Plan without waypoints and with an error,
 - ``MARKER_WRONG_COUNT`` (200): a Plan with 3 waypoints instead of ``num_waypoints``,
+- ``MARKER_STALL`` (160): a valid Plan after ``stall_s`` seconds (a planner that hangs),
 - anything else: a valid Plan with ``fixed_waypoints(num_waypoints)``.
 
 The description carries the wall-clock time planning started (``start=<unix seconds>``), so
@@ -24,6 +25,7 @@ from offroad_vla_planner.plan import Plan
 MARKER_RAISE = 250
 MARKER_INVALID = 128
 MARKER_WRONG_COUNT = 200
+MARKER_STALL = 160
 GOOD_MARKERS = (40, 70, 90)
 _START_RE = re.compile(r'start=([0-9.]+)')
 
@@ -49,9 +51,11 @@ def start_time(description: str) -> float:
 class ScriptedPlanner:
     """``plan`` sleeps ``delay_s`` (the model's time) and answers as the marker says."""
 
-    def __init__(self, delay_s: float = 0.0, num_waypoints: int = 8) -> None:
+    def __init__(self, delay_s: float = 0.0, num_waypoints: int = 8,
+                 stall_s: float = 0.0) -> None:
         self.delay_s = float(delay_s)
         self.num_waypoints = int(num_waypoints)
+        self.stall_s = float(stall_s)
 
     def plan(self, image_rgb: np.ndarray) -> Plan:
         start = time.time()
@@ -59,6 +63,8 @@ class ScriptedPlanner:
         marker = marker_of(image_rgb)
         if self.delay_s:
             time.sleep(self.delay_s)
+        if marker == MARKER_STALL:
+            time.sleep(self.stall_s)
         description = (f'scripted plan start={start:.6f} marker={marker} '
                        f'size={image_rgb.shape[1]}x{image_rgb.shape[0]}')
         timings = {'preprocess_s': 0.0, 'generate_s': time.perf_counter() - t0,
