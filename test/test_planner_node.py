@@ -812,13 +812,16 @@ class _LifecycleClient:
 def test_lifecycle_transitions_through_the_standard_services(procs, tmp_path):
     from rcl_interfaces.srv import GetParameters
 
-    rec = _start_pipeline(procs, tmp_path, [
-        PY, str(HELPERS / 'scripted_node.py'), '--lifecycle', '--load-delay', '2.0',
-        '--ros-args', '-p', 'diagnostics_period_s:=0.2'])
-    # (the recorder's "ready" waits for a Path publisher: not before configure)
+    rec = tmp_path / 'rec.jsonl'
+    procs.start('node', [PY, str(HELPERS / 'scripted_node.py'), '--lifecycle',
+                         '--load-delay', '2.0', '--ros-args', '-p', 'diagnostics_period_s:=0.2'])
+    procs.start('recorder', [PY, str(HELPERS / 'recorder.py'), '--out', str(rec)])
     client = _LifecycleClient('/planner_node')
     try:
         client.wait_for_services()
+        # (no Path publisher before configure: the diagnostics say so)
+        procs.wait_until(lambda: _last_diag(rec).get('state') == 'unconfigured', 60,
+                         'unconfigured diagnostics')
         assert client.state() == 'unconfigured'
         assert _last_diag(rec).get('state') == 'unconfigured'
         # Load/wiring parameters change while unconfigured; configure reads them.
