@@ -433,8 +433,10 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
         bag = write_frames_bag(frames, work / 'input_bag')
         image_topic, image_type = NODE_INPUT_TOPIC, 'sensor_msgs/msg/Image'
     settings = node_topic_settings(image_topic, image_type)
+    # use_sim_time: the node's clock is the bag's (replay --clock), so old stamps are fresh.
     params = {'model': str(args.model), 'device': args.device, 'dtype': args.dtype,
-              'path_topic': PATH_TOPIC, 'reasoning_topic': REASONING_TOPIC, **settings}
+              'path_topic': PATH_TOPIC, 'reasoning_topic': REASONING_TOPIC,
+              'use_sim_time': 'true', **settings}
     # Only what the user gave: the node reads the same contract for everything else.
     given = getattr(args, 'given_settings', {})
     for name in ('mode', 'num_waypoints', 'decimals', 'image_max_pixels'):
@@ -456,7 +458,7 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
                   '--wait-for', image_topic, PATH_TOPIC, '--wait-timeout', str(args.node_timeout),
                   '--step-topic', REASONING_TOPIC, '--step-on', image_topic,
                   '--step-timeout', str(args.step_timeout), '--stamps', str(stamps),
-                  '--rate', str(args.rate), '--linger', '1.0', '--progress',
+                  '--rate', str(args.rate), '--linger', '1.0', '--progress', '--clock',
                   '--stats', str(work / 'replay_stats.json')]
     node = _Child('planner_node', node_cmd, work / 'planner_node.log', env)
     replay = None

@@ -11,6 +11,10 @@ rosbag2 MCAP bag, with the receive time as log time. Without a bag it only recor
         --wait-for /camera/image_raw /planner/path
     python -m offroad_vla_training.replay --record out/ --record-topics /odom --duration 10
 
+``--clock`` also publishes ``rosgraph_msgs/Clock`` on ``/clock``: before each played message, its
+log time, so nodes run with ``use_sim_time:=true`` see the bag's time (a replayed bag's old
+stamps are then fresh to them; ``evaluate --through-node`` runs the planner node that way).
+
 Step mode (``--step-topic T``): after each message on the gating topic (``--step-on``, default
 the first image topic played) the player waits until one more message arrived on ``T``, or
 ``--step-timeout`` s; a marker (``std_msgs/Header`` with the gated message's stamp) goes to
@@ -115,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--stamps', default=None,
                    help='file of 13-digit ms stamps: gated messages with other stamps are not '
                         'played')
+    p.add_argument('--clock', action='store_true',
+                   help='publish /clock (rosgraph_msgs/Clock) with the played log times, for '
+                        'nodes with use_sim_time')
     p.add_argument('--stats', default=None, help='write the run summary (JSON) here too')
     p.add_argument('--progress', action='store_true',
                    help='print a JSON line {"event": "step", "n": k} after each gated message')
@@ -269,6 +276,11 @@ def run(opts: argparse.Namespace) -> dict:
                                                           _publisher_qos(topic))
             except ValueError as exc:
                 summary['skipped_types'][topic] = str(exc)
+        clock = None
+        if opts.clock and source is not None:
+            from rosgraph_msgs.msg import Clock
+
+            clock = (node.create_publisher(Clock, '/clock', 10), Clock())
         record_specs = [parse_topic_spec(s) for s in opts.record_topics]
         if opts.step_topic and opts.step_topic not in [t for t, _ in record_specs]:
             record_specs.append((opts.step_topic, None))
@@ -280,7 +292,7 @@ def run(opts: argparse.Namespace) -> dict:
         t_start = time.monotonic()
         if source is not None:
             _play(source, publishers, recorder, gate, stamps, opts, stop, summary,
-                  header_stamp_ns, ms_timestamp)
+                  header_stamp_ns, ms_timestamp, clock)
             if source.error:
                 summary['bag_error'] = source.error
             end = time.monotonic() + opts.linger
@@ -356,7 +368,7 @@ def _wait_for(node, publishers, subs, opts, stop) -> None:
 
 
 def _play(source, publishers, recorder, gate, stamps, opts, stop, summary, header_stamp_ns,
-          ms_timestamp) -> None:
+          ms_timestamp, clock=None) -> None:
     published = summary['published']
     lateness: Dict[str, List[float]] = {}
     first_log = None
@@ -391,6 +403,10 @@ def _play(source, publishers, recorder, gate, stamps, opts, stop, summary, heade
         if stamp is not None and opts.step_topic:
             before = recorder.counts.get(opts.step_topic, 0)
             recorder.marker(stamp, msg.topic)
+        if clock is not None:  # the bag's time, just before the message it belongs to
+            clock_pub, clock_msg = clock
+            clock_msg.clock.sec, clock_msg.clock.nanosec = divmod(int(msg.log_ns), 1_000_000_000)
+            clock_pub.publish(clock_msg)
         now = time.monotonic()
         publishers[msg.topic].publish(msg.data if isinstance(msg.data, bytes)
                                       else bytes(msg.data))
