@@ -1,31 +1,48 @@
-"""Constrained trajectory decoding: a ``transformers.LogitsProcessor`` over a character grammar.
+"""Constrained trajectory decoding at token level: the answers the tokenizer itself writes.
 
-The answer is ``<description>\\n<trajectory>\\n[x,y,z],...,[x,y,z]`` (DESIGN.md section 3). While
-the description is written every ordinary token is allowed; ``<trajectory>`` is plain text in our
-format, so it is detected as a string however the tokenizer splits it (``<`` ``trajectory``
-``>\\n`` with the Qwen vocabulary). From the marker on, only tokens whose text keeps the output
-inside this grammar are admitted::
+The answer is ``<description>\\n<trajectory>\\n[x,y,z],...,[x,y,z]`` (DESIGN.md section 3), and a
+model is trained on the tokens ``tokenizer(completion, add_special_tokens=False)`` gives for it.
+:class:`TrajectoryGrammar` is a token automaton that admits exactly those token sequences (the
+*canonical* tokenization of every valid answer) and nothing else, so the model is never asked to
+continue a spelling it has not seen (a character grammar also admits ``]`` ``,`` ``[`` where the
+tokenizer writes the single token ``],[``). With the Qwen vocabulary a trajectory reads::
 
-    [ws] "[" num "," num "," num "]" ( "," "[" num "," num "," num "]" ){N-1}  then EOS
+    '<' 'trajectory' '>\\n' '[' '1' '.' '2' '5' ',-' '3' '.' '0' '0' ... '],[-' ... ']' EOS
+
+Character level (:class:`CharGrammar`)::
+
+    "[" num "," num "," num "]" ( "," "[" num "," num "," num "]" ){N-1}
     num = ["-"] int ["." digit{decimals}]     int = "0" | [1-9] digit{0..int_digits-1}
 
-so every finished answer has exactly N triplets with the configured decimals and
-``|value| < 10 ** int_digits``. Any vocabulary token whose text fits at that point is allowed
-(multi-character tokens such as ``],[`` or ``[-`` included), and nothing depends on hard-coded
-ids: the tables are built from the tokenizer's own vocabulary, each id decoded to its text once.
+with no negative zero (``format_trajectory`` never writes ``-0.00``), so ``|value| <
+10 ** int_digits`` and the decimals are fixed. Token level: every digit is its own token and the
+punctuation between two digits (``.``, ``,``, ``,-``, ``],[``, ``],[-``, ...) is one *run* the
+tokenizer writes as a fixed token sequence. The runs' token sequences are not assumed: they are
+read off the tokenizer by tokenizing each run between digits, and the build checks that digits
+stay single tokens (true for Qwen and the byte-level demo vocabulary; a tokenizer that merges
+digits is refused with a clear error). The description (``reason`` mode) is free text on one
+line: any ordinary token, no special token, no ``<trajectory>`` inside it, no newline but a last
+one; the token that ends the description with its newline (``.\\n`` with Qwen) leads straight to
+the marker, so a reason-mode description is never empty.
 
-Speed: the grammar is a small DFA over characters. For every DFA state the admissible token ids
-(and the state each one leads to) are precomputed once per tokenizer and configuration, so a
-decoding step costs a dictionary lookup per row and a masked copy of the logits (no per-step
-vocabulary scan). In ``reason`` mode the description phase only masks special tokens (an end of
-sequence before the trajectory would leave the plan empty) and marker completions the grammar
-could not continue; when the remaining token budget only just covers the longest possible
-trajectory, the marker is forced, so a plan always parses whatever the model does.
+Jump-forward: wherever exactly one token can follow (the marker after the description's newline,
+``.`` after a leading ``0``, the closing ``]``, end of sequence), :meth:`TrajectoryGrammar.forced`
+lists the tokens that must come, and ``generation.Decoder`` runs them through the model in one
+forward pass instead of one pass each; the output stays that of step-by-step constrained greedy
+decoding, which the HF-compatible :class:`TrajectoryLogitsProcessor` performs.
+
+A second answer format plugs in as another grammar with the same interface (states,
+``allowed``/``advance``/``forced``, ``mask_table``/``mask_row`` and the entry states), driven by
+the same :class:`TrajectoryConstraint` and decode loop.
+
+Speed: each state's admissible tokens are one row of a boolean table (identical rows shared),
+built once per tokenizer and configuration, so constraining a whole batch costs one gather and
+one masked fill per step; advancing a row is a dictionary lookup.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, FrozenSet, List, Optional, Sequence, Tuple
 
 import torch
 from transformers import LogitsProcessor
@@ -34,8 +51,11 @@ from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_NUM_WAYPOI
                                             TRAJECTORY_MARKER)
 
 DIGITS = '0123456789'
-WHITESPACE = ' \n'
-_REJECT = -1
+PUNCTUATION = '.-,[]'
+# advance() result for a token the grammar does not admit, and the state after end of sequence.
+REJECT = -1
+FINISHED = -1
+_REJECT = REJECT
 
 
 @dataclass(frozen=True)
@@ -65,19 +85,24 @@ class GrammarConfig:
             1 + self.decimals if self.decimals else 0)
 
     def max_trajectory_chars(self) -> int:
-        """Longest text the grammar admits after the marker (one leading whitespace incl.)."""
+        """Longest text the grammar admits after the marker (its newline included)."""
         point = 3 * self.max_number_chars() + 4  # '[', two commas, ']'
         return 1 + self.num_waypoints * point + (self.num_waypoints - 1)
 
 
 class CharGrammar:
-    """The trajectory DFA over characters; states are small ints, ``done`` accepts only EOS."""
+    """The trajectory DFA over characters; states are small ints, ``done`` accepts nothing more.
+
+    A number state is ``('num', point, coord, phase, count, negzero, leading_zero)``: ``negzero``
+    is set while the number is negative and all its digits so far are zeros, so its last digit
+    cannot be a zero (no ``-0.00``, which the formatter never writes).
+    """
 
     def __init__(self, config: GrammarConfig):
         self.config = config
         self._ids: Dict[tuple, int] = {}
         self._keys: List[tuple] = []
-        self.start = self._id(('pre', 0))
+        self.start = self._id(('open', 0))
         self.done = self._id(('done',))
         self._table: Dict[Tuple[int, str], int] = {}
 
@@ -90,6 +115,9 @@ class CharGrammar:
     @property
     def num_states(self) -> int:
         return len(self._keys)
+
+    def key(self, state: int) -> tuple:
+        return self._keys[state]
 
     def step(self, state: int, char: str) -> int:
         """Next state after ``char``, or -1 when the character breaks the grammar."""
@@ -110,14 +138,8 @@ class CharGrammar:
     def _next(self, key: tuple, ch: str) -> Optional[tuple]:
         cfg = self.config
         kind = key[0]
-        if kind == 'pre':
-            if ch == '[':
-                return ('num', 0, 0, 'start')
-            if ch in WHITESPACE and key[1] == 0:
-                return ('pre', 1)
-            return None
         if kind == 'open':
-            return ('num', key[1], 0, 'start') if ch == '[' else None
+            return ('num', key[1], 0, 'start', 0, False, False) if ch == '[' else None
         if kind == 'after':
             point = key[1]
             if ch == ',' and point < cfg.num_waypoints - 1:
@@ -125,34 +147,41 @@ class CharGrammar:
             return None
         if kind == 'done':
             return None
-        _, point, coord, phase = key[:4]
+        _, point, coord, phase, count, negzero, leading_zero = key
         if phase in ('start', 'sign'):
             if ch == '-' and phase == 'start' and cfg.allow_negative:
-                return ('num', point, coord, 'sign')
+                return ('num', point, coord, 'sign', 0, True, False)
             if ch == '0':
-                return ('num', point, coord, 'int', 1, True)
+                if negzero and not cfg.decimals:
+                    return None  # '-0'
+                return ('num', point, coord, 'int', 1, negzero, True)
             if ch in DIGITS:
-                return ('num', point, coord, 'int', 1, False)
+                return ('num', point, coord, 'int', 1, False, False)
             return None
         if phase == 'int':
-            count, zero = key[4], key[5]
-            if ch in DIGITS and not zero and count < cfg.int_digits:
-                return ('num', point, coord, 'int', count + 1, False)
+            if ch in DIGITS and not leading_zero and count < cfg.int_digits:
+                return ('num', point, coord, 'int', count + 1, False, False)
             if cfg.decimals:
-                return ('num', point, coord, 'frac', 0) if ch == '.' else None
+                return ('num', point, coord, 'frac', 0, negzero, False) if ch == '.' else None
             return self._end_number(point, coord, ch)
         # phase == 'frac'
-        count = key[4]
         if count < cfg.decimals:
-            return ('num', point, coord, 'frac', count + 1) if ch in DIGITS else None
+            if ch not in DIGITS:
+                return None
+            if negzero and ch == '0' and count == cfg.decimals - 1:
+                return None  # '-0.00'
+            return ('num', point, coord, 'frac', count + 1, negzero and ch == '0', False)
         return self._end_number(point, coord, ch)
 
     def _end_number(self, point: int, coord: int, ch: str) -> Optional[tuple]:
         if coord < 2:
-            return ('num', point, coord + 1, 'start') if ch == ',' else None
+            return ('num', point, coord + 1, 'start', 0, False, False) if ch == ',' else None
         if ch != ']':
             return None
         return ('done',) if point == self.config.num_waypoints - 1 else ('after', point)
+
+    def accepts(self, text: str) -> bool:
+        return self.run(self.start, text) == self.done
 
 
 def vocabulary_texts(tokenizer) -> List[Optional[str]]:
@@ -220,20 +249,24 @@ def _gpt2_printable(b: int) -> bool:
     return ord('!') <= b <= ord('~') or 0xA1 <= b <= 0xAC or 0xAE <= b <= 0xFF
 
 
-def _prefix_ids(tokenizer, text: str, upto: str) -> List[int]:
-    """The shortest prefix of ``tokenizer(text)`` whose decoded text contains ``upto``."""
-    ids = tokenizer(text, add_special_tokens=False)['input_ids']
-    for n in range(1, len(ids) + 1):
-        if upto in tokenizer.decode(ids[:n]):
-            return ids[:n]
-    raise ValueError(f'the tokenizer does not reproduce {upto!r} from {text!r}')
+class TokenizerNotSupported(ValueError):
+    """The tokenizer writes trajectories in a way the token grammar cannot follow."""
+
+
+# Body node keys: ('D', g) after a digit at character state g; ('R', items) inside a punctuation
+# run, items = frozenset of (remaining tokens, character state after the run).
+_Items = FrozenSet[Tuple[Tuple[int, ...], int]]
 
 
 class TrajectoryGrammar:
-    """Token-level tables for one tokenizer and one GrammarConfig (build once, reuse).
+    """Token automaton of the canonical answers for one tokenizer and GrammarConfig.
 
-    Unified states: ``0 .. M-1`` are description states (how many marker characters the text
-    currently ends with, M = len(marker)); ``M + g`` is grammar state ``g``.
+    States (ints): description states (``reason`` mode: :attr:`reason_start`, then one per
+    marker prefix the text ends with), then body states, starting at :attr:`marker_start`
+    (where the marker itself is forced: the state after a description's newline and the start
+    of a ``trajectory_only`` answer). :data:`FINISHED` follows end of sequence.
+
+    Build once per tokenizer (:func:`grammar_for` caches); the tables are read-only afterwards.
     """
 
     def __init__(self, tokenizer, config: GrammarConfig = GrammarConfig(),
@@ -243,101 +276,362 @@ class TrajectoryGrammar:
         self.chars = CharGrammar(config)
         self.eos_token_id = int(tokenizer.eos_token_id if eos_token_id is None
                                 else eos_token_id)
+        self._tokenizer = tokenizer
         texts = vocabulary_texts(tokenizer)
+        self.texts = texts
         self.vocab_size = len(texts)
+        self._encode_cache: Dict[str, List[int]] = {}
+
+        self.digit_ids = self._digit_tokens()
+        self.marker_ids, tails = self._marker_tokens()
+        self.newline_id = self._single_token('\n')
+        self._run_cache: Dict[Tuple[str, bool], Tuple[int, ...]] = {}
+
+        # ----- states -----
         m = len(marker)
-        self.num_desc = m
-        # Forced marker sequences, tokenized as the training text would be.
-        self.force_start = _prefix_ids(tokenizer, f'{marker}\n[', marker)
-        self.force_reason = _prefix_ids(tokenizer, f'\n{marker}\n[', marker)
-        self.max_trajectory_tokens = config.max_trajectory_chars() + 1  # + EOS
+        self.num_desc = m + 1          # reason_start, then 'text ends with marker[:k]', k < m
+        self.reason_start = 0
+        self._desc_k = [0] + list(range(m))
+        self._allowed: List[Optional[List[int]]] = [None] * self.num_desc
+        self._next: List[Dict[int, int]] = [{} for _ in range(self.num_desc)]
+        self._body_keys: Dict[tuple, int] = {}
+        self._pending: List[Tuple[int, tuple]] = []
+        entry: set = set()
+        for run, tail in tails.items():
+            entry.add((tuple(self.marker_ids) + tail, self.chars.run(self.chars.start, run)))
+        self.marker_start = self._body_state(('R', frozenset(entry)))
+        self._build_body()
+        self._build_description()
+        self.done_state = next(s for s in range(self.num_desc, self.num_states)
+                               if self._allowed[s] == [self.eos_token_id])
+        self._forced: Dict[int, Tuple[int, ...]] = {}
+        self._longest: Dict[int, Tuple[int, int]] = {}
+        self._rows, self._row_of = self._mask_rows()
+        self._tables: Dict[tuple, torch.Tensor] = {}
+        # The most tokens (and forced tokens) an answer can still take from the marker on.
+        self.max_trajectory_tokens, self.max_trajectory_forced = self._longest_from(
+            self.marker_start)
 
-        alphabet = set(DIGITS + '.-,[]' + WHITESPACE)
-        grammar_tokens = [(i, t) for i, t in enumerate(texts)
-                          if t and set(t) <= alphabet]
-        # Grammar states are discovered by walking from the start with every grammar token.
-        self.allowed: Dict[int, List[int]] = {}
-        self.next_state: Dict[int, Dict[int, int]] = {}
-        frontier = [self.chars.start]
-        seen = {self.chars.start}
-        while frontier:
-            g = frontier.pop()
-            allowed, nxt = [], {}
-            if g == self.chars.done:
-                allowed.append(self.eos_token_id)
+    # ----- tokenizer probes -----
+
+    def _encode(self, text: str) -> List[int]:
+        ids = self._encode_cache.get(text)
+        if ids is None:
+            ids = list(self._tokenizer(text, add_special_tokens=False)['input_ids'])
+            self._encode_cache[text] = ids
+        return ids
+
+    def _single_token(self, text: str) -> int:
+        ids = self._encode(text)
+        if len(ids) != 1:
+            raise TokenizerNotSupported(f'{text!r} is not a single token with this tokenizer '
+                                        f'({ids})')
+        return ids[0]
+
+    def _digit_tokens(self) -> Dict[str, int]:
+        digits = {d: self._single_token(d) for d in DIGITS}
+        for probe in (DIGITS, '9876543210', '00', '1200'):
+            if self._encode(probe) != [digits[d] for d in probe]:
+                raise TokenizerNotSupported(
+                    'the trajectory grammar needs every digit to be its own token (as with the '
+                    f'Qwen and byte-level vocabularies); this tokenizer writes {probe!r} as '
+                    f'{self._encode(probe)}')
+        return digits
+
+    def _strip_digits(self, text: str, left: str, right: str) -> Tuple[int, ...]:
+        """Tokens of ``text`` between a leading ``left`` and a trailing ``right`` digit."""
+        ids = self._encode(left + text + right)
+        lead = [self.digit_ids[left]] if left else []
+        trail = [self.digit_ids[right]] if right else []
+        if ids[:len(lead)] != lead or (trail and ids[-1:] != trail) or len(ids) <= len(
+                lead) + len(trail):
+            raise TokenizerNotSupported(f'this tokenizer does not split {left + text + right!r} '
+                                        f'at its digits: {ids}')
+        return tuple(ids[len(lead):len(ids) - len(trail)])
+
+    def _run_tokens(self, run: str, final: bool) -> Tuple[int, ...]:
+        """How the tokenizer writes the punctuation ``run`` between digits (or at the end)."""
+        key = (run, final)
+        cached = self._run_cache.get(key)
+        if cached is None:
+            probes = [self._strip_digits(run, a, '' if final else b)
+                      for a, b in (('0', '0'), ('7', '3'), ('5', '9'))]
+            if len(set(probes)) != 1:
+                raise TokenizerNotSupported(f'this tokenizer writes {run!r} differently '
+                                            f'depending on the digits around it: {probes}')
+            cached = probes[0]
+            if ''.join(self.texts[i] or '' for i in cached) != run:
+                raise TokenizerNotSupported(f'tokens {cached} do not spell {run!r}')
+            self._run_cache[key] = cached
+        return cached
+
+    def _marker_tokens(self) -> Tuple[List[int], Dict[str, Tuple[int, ...]]]:
+        """The marker's tokens (as a trajectory_only answer and after a description's newline)
+        and, per opening run of the body, the tokens between the marker and the first digit."""
+        chars = self.chars
+        tails: Dict[str, Tuple[int, ...]] = {}
+        marker_ids: Optional[List[int]] = None
+        for run, _ in self._runs_from(chars.start):
+            text = f'{self.marker}\n{run}'
+            ids = list(self._strip_digits(text, '', '0'))
+            spelled = ''
+            for end, token_id in enumerate(ids):
+                spelled += self.texts[token_id] or ''
+                if self.marker in spelled:
+                    break
             else:
-                for token_id, text in grammar_tokens:
-                    end = self.chars.run(g, text)
-                    if end != _REJECT:
-                        allowed.append(token_id)
-                        nxt[token_id] = m + end
-                        if end not in seen:
-                            seen.add(end)
-                            frontier.append(end)
-            if not allowed:
-                raise ValueError(f'no token of this vocabulary continues grammar state '
-                                 f'{self.chars._keys[g]}')
-            self.allowed[m + g] = allowed
-            self.next_state[m + g] = nxt
-        self.done_state = m + self.chars.done
+                raise TokenizerNotSupported(f'the tokens of {text!r} never spell the marker')
+            head = ids[:end + 1]
+            if marker_ids is None:
+                marker_ids = head
+            elif head != marker_ids:
+                raise TokenizerNotSupported(f'the marker is tokenized differently before '
+                                            f'{run!r}: {head} vs {marker_ids}')
+            tails[run] = tuple(ids[end + 1:])
+            # After a description the marker must be written the same way, following a token
+            # that ends with the description's newline.
+            after = self._encode(f'Flat ground.\n{text}0')
+            if after[-len(ids) - 1:-1] != ids or not (
+                    self.texts[after[-len(ids) - 2]] or '').endswith('\n'):
+                raise TokenizerNotSupported(f'after a description the marker is tokenized as '
+                                            f'{after}, not as after a newline token + {ids}')
+        return marker_ids, tails
 
-        # Description states: only tokens that can touch the marker need simulation.
+    def _runs_from(self, state: int) -> List[Tuple[str, int]]:
+        """Maximal punctuation runs from character ``state``: (text, state after it), each
+        followed by a digit or ending the trajectory."""
+        chars = self.chars
+        out = []
+        stack = [('', state)]
+        while stack:
+            text, s = stack.pop()
+            for ch in PUNCTUATION:
+                nxt = chars.step(s, ch)
+                if nxt == _REJECT:
+                    continue
+                run = text + ch
+                if nxt == chars.done or any(chars.step(nxt, d) != _REJECT for d in DIGITS):
+                    out.append((run, nxt))
+                stack.append((run, nxt))
+        return sorted(out)
+
+    # ----- body -----
+
+    def _body_state(self, key: tuple) -> int:
+        state = self._body_keys.get(key)
+        if state is None:
+            state = len(self._allowed)
+            self._body_keys[key] = state
+            self._allowed.append(None)
+            self._next.append({})
+            self._pending.append((state, key))
+        return state
+
+    def _build_body(self) -> None:
+        chars = self.chars
+        while self._pending:
+            state, key = self._pending.pop()
+            trans: Dict[int, int] = {}
+            groups: Dict[int, set] = {}
+            if key[0] == 'D':
+                g = key[1]
+                for d, token_id in self.digit_ids.items():
+                    nxt = chars.step(g, d)
+                    if nxt != _REJECT:
+                        trans[token_id] = self._body_state(('D', nxt))
+                for run, end in self._runs_from(g):
+                    tokens = self._run_tokens(run, end == chars.done)
+                    groups.setdefault(tokens[0], set()).add((tokens[1:], end))
+            else:
+                for rest, end in key[1]:
+                    if rest:
+                        groups.setdefault(rest[0], set()).add((rest[1:], end))
+                    elif end == chars.done:
+                        trans[self.eos_token_id] = FINISHED
+                    else:
+                        for d, token_id in self.digit_ids.items():
+                            nxt = chars.step(end, d)
+                            if nxt != _REJECT:
+                                trans[token_id] = self._body_state(('D', nxt))
+            for token_id, items in groups.items():
+                if token_id in trans:
+                    raise TokenizerNotSupported(f'token {token_id} is both a digit and '
+                                                'punctuation')
+                trans[token_id] = self._body_state(('R', frozenset(items)))
+            if not trans:
+                raise ValueError(f'no token continues body state {key}')
+            self._allowed[state] = sorted(trans)
+            self._next[state] = trans
+
+    @property
+    def num_states(self) -> int:
+        return len(self._allowed)
+
+    # ----- description -----
+
+    def _build_description(self) -> None:
+        """reason mode: free text on one line that never contains the marker, ended by a token
+        whose text ends with the (only) newline; that token leads to :attr:`marker_start`."""
+        texts = self.texts
+        marker = self.marker
         special = [i for i, t in enumerate(texts) if t is None]
         with_lt = [i for i, t in enumerate(texts) if t and '<' in t]
+        with_nl = [i for i, t in enumerate(texts) if t and ('\n' in t or '\r' in t)]
         by_first: Dict[str, List[int]] = {}
         for i, t in enumerate(texts):
             if t:
                 by_first.setdefault(t[0], []).append(i)
-        self.desc_next: Dict[int, Dict[int, int]] = {}
-        self.desc_banned: Dict[int, List[int]] = {}
-        for k in range(m):
-            candidates = set(with_lt)
+        self._desc_banned: List[List[int]] = []
+        self._desc_banned_set: List[set] = []
+        self._newline_ok: List[set] = []
+        for state in range(self.num_desc):
+            k = self._desc_k[state]
+            candidates = set(with_lt) | set(with_nl)
             if k:
                 candidates.update(by_first.get(marker[k], ()))
-            nxt, banned = {}, list(special)
+            banned, ends, nxt = list(special), set(), {}
             for token_id in candidates:
-                end = self._desc_run(k, texts[token_id])
-                if end == _REJECT:
+                text = texts[token_id]
+                line, newline, rest = text.partition('\n')
+                bad_newline = bool(newline) and (rest or '\r' in line or (
+                    state == self.reason_start and not line.strip()))
+                end_k = self._marker_run(k, line)
+                if bad_newline or end_k == _REJECT or (not newline and '\r' in text):
                     banned.append(token_id)
-                elif end != 0:
-                    nxt[token_id] = end
-            self.desc_next[k] = nxt
-            self.desc_banned[k] = sorted(banned)
-        self._tensors: Dict[tuple, torch.Tensor] = {}
+                elif newline:
+                    ends.add(token_id)
+                elif end_k:
+                    nxt[token_id] = 1 + end_k
+            self._desc_banned.append(sorted(banned))
+            self._desc_banned_set.append(set(banned))
+            self._newline_ok.append(ends)
+            self._next[state] = nxt
 
-    def _desc_run(self, k: int, text: str) -> int:
-        """Unified state after ``text`` from description state ``k`` (-1: grammar broken)."""
+    def _marker_run(self, k: int, text: str) -> int:
+        """Marker characters the text ends with after ``text`` from ``k`` (-1: it completes the
+        marker, which a description must not contain)."""
         marker = self.marker
-        for pos, ch in enumerate(text):
+        for ch in text:
             # The marker has no proper border, so a mismatch restarts at 0 (or 1 on '<').
             if ch == marker[k]:
                 k += 1
             else:
                 k = 1 if ch == marker[0] else 0
             if k == len(marker):
-                g = self.chars.run(self.chars.start, text[pos + 1:])
-                return _REJECT if g == _REJECT else self.num_desc + g
+                return _REJECT
         return k
 
+    # ----- queries -----
+
     def is_grammar(self, state: int) -> bool:
+        """Whether ``state`` is past the description (the marker or the trajectory)."""
         return state >= self.num_desc
 
-    def advance(self, state: int, token_id: int) -> int:
-        """Unified state after ``token_id``; -1 if the grammar did not admit it."""
-        if state < self.num_desc:
-            return self.desc_next[state].get(token_id, 0)
-        if state == self.done_state:
-            return _REJECT
-        return self.next_state[state].get(token_id, _REJECT)
+    def is_description(self, state: int) -> bool:
+        return 0 <= state < self.num_desc
 
-    def tensor(self, kind: str, state: int, device) -> torch.Tensor:
-        key = (kind, state, str(device))
-        cached = self._tensors.get(key)
+    def allowed(self, state: int) -> Optional[List[int]]:
+        """The admissible token ids of a body state (None for a description state: every
+        ordinary token but :meth:`banned`)."""
+        return None if state < 0 else self._allowed[state]
+
+    def banned(self, state: int) -> List[int]:
+        """Token ids a description state refuses (special tokens, the marker, bad newlines)."""
+        return self._desc_banned[state] if self.is_description(state) else []
+
+    def advance(self, state: int, token_id: int) -> int:
+        """State after ``token_id``; :data:`REJECT` if the grammar does not admit it."""
+        if state < 0:
+            return _REJECT
+        if state < self.num_desc:
+            if token_id == self.newline_id:
+                # Also where the model may not pick it (an empty description): a forced end.
+                return self.marker_start
+            if token_id in self._desc_banned_set[state] or not 0 <= token_id < self.vocab_size:
+                return _REJECT
+            if token_id in self._newline_ok[state]:
+                return self.marker_start
+            return self._next[state].get(token_id, 1)
+        return self._next[state].get(token_id, _REJECT)
+
+    def forced(self, state: int) -> Tuple[int, ...]:
+        """The tokens that must follow ``state`` (empty where the model has a choice); the
+        last may be end of sequence."""
+        cached = self._forced.get(state)
         if cached is None:
-            ids = self.allowed[state] if kind == 'allowed' else self.desc_banned[state]
-            cached = torch.tensor(ids, dtype=torch.long, device=device)
-            self._tensors[key] = cached
+            out, s = [], state
+            while s >= self.num_desc and len(self._allowed[s]) == 1:
+                token_id = self._allowed[s][0]
+                out.append(token_id)
+                s = self._next[s][token_id]
+                if s == FINISHED:
+                    break
+            cached = self._forced[state] = tuple(out)
         return cached
+
+    def _longest_from(self, state: int) -> Tuple[int, int]:
+        """(most tokens, most forced tokens) from body ``state`` to the end (EOS included)."""
+        longest = self._longest
+        longest[FINISHED] = (0, 0)
+        stack = [state]
+        while stack:  # iterative post-order over the (acyclic) body
+            s = stack[-1]
+            if s in longest:
+                stack.pop()
+                continue
+            todo = [n for n in set(self._next[s].values()) if n not in longest]
+            if todo:
+                stack.extend(todo)
+                continue
+            stack.pop()
+            forced = int(len(self._allowed[s]) == 1)
+            nexts = [longest[n] for n in set(self._next[s].values())]
+            longest[s] = (1 + max(n[0] for n in nexts), forced + max(n[1] for n in nexts))
+        return longest[state]
+
+    def force_sequence(self, state: int) -> List[int]:
+        """What ends a description now (budget running out, or a teacher-forced one): its
+        newline; the marker is then forced by the grammar."""
+        return [self.newline_id] if self.is_description(state) else []
+
+    # ----- masks -----
+
+    def _mask_rows(self) -> Tuple[List[tuple], List[int]]:
+        rows: Dict[tuple, int] = {('all',): 0}
+        row_of = []
+        for state in range(self.num_states):
+            key = (('ban', tuple(self._desc_banned[state])) if state < self.num_desc
+                   else ('allow', tuple(self._allowed[state])))
+            row_of.append(rows.setdefault(key, len(rows)))
+        return sorted(rows, key=rows.get), row_of
+
+    @property
+    def num_mask_rows(self) -> int:
+        return len(self._rows)
+
+    def mask_row(self, state: int) -> int:
+        """Row of :meth:`mask_table` for ``state`` (0: everything allowed)."""
+        return 0 if state < 0 else self._row_of[state]
+
+    def mask_table(self, device, width: int) -> torch.Tensor:
+        """(rows, width) bool: which logits each state REFUSES (True = masked out); ids beyond
+        the tokenizer (a padded embedding) never carry text and are refused too."""
+        key = (str(device), int(width))
+        table = self._tables.get(key)
+        if table is None:
+            table = torch.ones((len(self._rows), width), dtype=torch.bool)
+            table[0] = False
+            for index, (kind, *ids) in enumerate(self._rows[1:], start=1):
+                ids = torch.tensor(ids[0] if ids else (), dtype=torch.long)
+                ids = ids[ids < width]
+                if kind == 'allow':
+                    table[index, ids] = False
+                else:
+                    table[index, :min(width, self.vocab_size)] = False
+                    table[index, ids] = True
+            table = table.to(device)
+            self._tables[key] = table
+        return table
 
 
 _GRAMMAR_CACHE: Dict[tuple, tuple] = {}
@@ -370,105 +664,142 @@ def trajectory_only_token_budget(config: GrammarConfig = GrammarConfig()) -> int
     return len(TRAJECTORY_MARKER) + config.max_trajectory_chars() + 1
 
 
-class TrajectoryLogitsProcessor(LogitsProcessor):
-    """Keeps greedy or sampled generation inside the trajectory grammar (one per generate call).
+MODES = ('reason', 'trajectory_only')
+
+
+class TrajectoryConstraint:
+    """The grammar state of each row of one batch: what ``generation.Decoder`` (and the
+    step-by-step :class:`TrajectoryLogitsProcessor`) constrain with.
 
     Args:
         grammar: tables from :func:`grammar_for`.
-        mode: 'reason' (free description until the marker) or 'trajectory_only' (the marker
-            is forced at once).
-        max_new_tokens: the generate budget; in 'reason' mode the marker is forced when only
-            the longest trajectory still fits.
-        after_description: 'reason' mode with the description already in the prompt
-            (teacher-forced): the marker is forced at once, then the trajectory follows.
+        batch: number of rows.
+        mode: 'reason' (a description, then the marker) or 'trajectory_only' (the marker at
+            once).
+        max_new_tokens: the generation budget; in 'reason' mode the description is ended (its
+            newline forced) when only the longest trajectory still fits.
+        after_description: 'reason' mode with the description and its newline already in the
+            prompt (teacher-forced): the answer starts at the marker.
+    """
+
+    def __init__(self, grammar: TrajectoryGrammar, batch: int, mode: str = 'reason',
+                 max_new_tokens: Optional[int] = None, after_description: bool = False):
+        if mode not in MODES:
+            raise ValueError(f"mode must be 'reason' or 'trajectory_only', got {mode!r}")
+        if after_description and mode != 'reason':
+            raise ValueError("after_description needs mode 'reason'")
+        check_budget(grammar, mode, max_new_tokens)
+        self.grammar = grammar
+        self.mode = mode
+        self.max_new_tokens = max_new_tokens
+        start = (grammar.marker_start if mode == 'trajectory_only' or after_description
+                 else grammar.reason_start)
+        self.states = [start] * batch
+        self.queues: List[List[int]] = [[] for _ in range(batch)]
+        self.counts = [0] * batch
+        self._reserve = 1 + grammar.max_trajectory_tokens
+
+    @property
+    def batch(self) -> int:
+        return len(self.states)
+
+    def max_forced_tokens(self) -> int:
+        """The most tokens one row can be given without a forward pass of their own."""
+        return len(self.grammar.force_sequence(0)) + self.grammar.max_trajectory_forced
+
+    def _maybe_force(self, row: int) -> None:
+        if self.max_new_tokens is None or self.queues[row]:
+            return
+        state = self.states[row]
+        if (self.grammar.is_description(state)
+                and self.max_new_tokens - self.counts[row] <= self._reserve):
+            self.queues[row] = self.grammar.force_sequence(state)
+
+    def forced(self, row: int) -> List[int]:
+        """Every token that must follow in ``row`` now, up to the next free choice."""
+        self._maybe_force(row)
+        queue = self.queues[row]
+        state = self.states[row]
+        for token_id in queue:
+            state = self.grammar.advance(state, token_id)
+        return list(queue) + list(self.grammar.forced(state))
+
+    def advance(self, row: int, token_id: int) -> None:
+        if self.states[row] == FINISHED:
+            return
+        self.counts[row] += 1
+        queue = self.queues[row]
+        if queue:
+            if queue[0] != token_id:
+                raise ValueError(f'row {row}: token {token_id} where {queue[0]} was forced')
+            queue.pop(0)
+        self.states[row] = self.grammar.advance(self.states[row], token_id)
+
+    def done(self, row: int) -> bool:
+        return self.states[row] == FINISHED
+
+    def restrict(self, scores: torch.Tensor) -> torch.Tensor:
+        """Mask every row of ``scores`` (batch, vocab) to what its state admits, in place."""
+        low = torch.finfo(scores.dtype).min
+        rows, onehot = [], []
+        for row in range(self.batch):
+            self._maybe_force(row)
+            if self.queues[row]:
+                onehot.append(row)
+            rows.append(self.grammar.mask_row(self.states[row]))
+        table = self.grammar.mask_table(scores.device, scores.shape[1])
+        index = torch.tensor(rows, dtype=torch.long).to(scores.device, non_blocking=True)
+        scores.masked_fill_(table[index], low)
+        for row in onehot:
+            forced = self.queues[row][0]
+            keep = scores[row, forced].clone()
+            scores[row].fill_(low)
+            scores[row, forced] = keep
+        return scores
+
+
+def check_budget(grammar: TrajectoryGrammar, mode: str, max_new_tokens: Optional[int]) -> None:
+    """Refuse a budget that cannot fit the longest legal answer (ValueError)."""
+    need = grammar.max_trajectory_tokens + (1 if mode == 'reason' else 0)
+    if max_new_tokens is not None and max_new_tokens < need:
+        raise ValueError(f'max_new_tokens {max_new_tokens} cannot fit a {mode} answer: '
+                         f'the longest legal trajectory needs {need} tokens')
+
+
+class TrajectoryLogitsProcessor(LogitsProcessor):
+    """Step-by-step constrained generation with ``model.generate`` (one per generate call):
+    the reference the jump-forward decode loop is tested against.
 
     Rows are tracked by position, so beam search (which reorders rows) is not supported.
     """
 
     def __init__(self, grammar: TrajectoryGrammar, mode: str = 'reason',
                  max_new_tokens: Optional[int] = None, after_description: bool = False):
-        if mode not in ('reason', 'trajectory_only'):
+        check_budget(grammar, mode, max_new_tokens)
+        if mode not in MODES:
             raise ValueError(f"mode must be 'reason' or 'trajectory_only', got {mode!r}")
-        if after_description and mode != 'reason':
-            raise ValueError("after_description needs mode 'reason'")
         self.grammar = grammar
         self.mode = mode
-        self.after_description = bool(after_description)
         self.max_new_tokens = max_new_tokens
-        need = grammar.max_trajectory_tokens + len(
-            grammar.force_start if mode == 'trajectory_only' else grammar.force_reason)
-        if max_new_tokens is not None and max_new_tokens < need:
-            raise ValueError(f'max_new_tokens {max_new_tokens} cannot fit a {mode} answer: '
-                             f'the longest legal trajectory needs {need} tokens')
+        self.after_description = bool(after_description)
+        self.constraint: Optional[TrajectoryConstraint] = None
         self._last_len: Optional[int] = None
-        self._states: List[int] = []
-        self._forced: List[List[int]] = []
-        self._generated = 0
-
-    def _reset(self, batch: int, length: int) -> None:
-        self._last_len = length
-        self._generated = 0
-        self._states = [0] * batch
-        forced = self.grammar.force_start if self.mode == 'trajectory_only' else (
-            self.grammar.force_reason if self.after_description else [])
-        self._forced = [list(forced) for _ in range(batch)]
 
     def states(self) -> List[int]:
-        return list(self._states)
+        return list(self.constraint.states) if self.constraint else []
 
     def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor
                  ) -> torch.FloatTensor:
         batch, length = input_ids.shape
-        if self._last_len is None or length != self._last_len + 1 or batch != len(
-                self._states):
-            self._reset(batch, length)
+        if (self.constraint is None or length != self._last_len + 1
+                or batch != self.constraint.batch):
+            self.constraint = TrajectoryConstraint(self.grammar, batch, self.mode,
+                                                   self.max_new_tokens, self.after_description)
         else:
-            self._last_len = length
-            self._generated += 1
             for row, token_id in enumerate(input_ids[:, -1].tolist()):
-                state = self._states[row]
-                if state == _REJECT:
-                    continue
-                if self._forced[row]:
-                    self._forced[row].pop(0)
-                self._states[row] = self.grammar.advance(state, token_id)
-        self._maybe_force()
-        return self._mask(scores)
-
-    def _maybe_force(self) -> None:
-        if self.mode != 'reason' or self.max_new_tokens is None:
-            return
-        remaining = self.max_new_tokens - self._generated
-        reserve = self.grammar.max_trajectory_tokens + len(self.grammar.force_reason)
-        for row, state in enumerate(self._states):
-            if (0 <= state < self.grammar.num_desc and not self._forced[row]
-                    and remaining <= reserve):
-                self._forced[row] = list(self.grammar.force_reason)
-
-    def _mask(self, scores: torch.FloatTensor) -> torch.FloatTensor:
-        grammar = self.grammar
-        device = scores.device
-        low = torch.finfo(scores.dtype).min
-        for row, state in enumerate(self._states):
-            if state == _REJECT:
-                # Finished (after EOS) or pushed off the grammar by another processor.
-                continue
-            if self._forced[row]:
-                forced = self._forced[row][0]
-                keep = scores[row, forced].clone()
-                scores[row].fill_(low)
-                scores[row, forced] = keep
-            elif grammar.is_grammar(state):
-                ids = grammar.tensor('allowed', state, device)
-                keep = scores[row, ids]
-                scores[row].fill_(low)
-                scores[row, ids] = keep
-            else:
-                scores[row, grammar.tensor('banned', state, device)] = low
-            # Rows beyond the tokenizer (padded embedding) never carry text.
-            if scores.shape[1] > grammar.vocab_size:
-                scores[row, grammar.vocab_size:] = low
-        return scores
+                self.constraint.advance(row, token_id)
+        self._last_len = length
+        return self.constraint.restrict(scores)
 
 
 def trajectory_logits_processor(tokenizer, num_waypoints: int = DEFAULT_NUM_WAYPOINTS,

@@ -3,8 +3,10 @@
 One forward generation writes the terrain-aware description and then the trajectory
 (``reason`` mode), or only the trajectory (``trajectory_only``). The prompt comes from
 ``prompting.prompt_messages`` through the processor's chat template (``model_io.render_prompt``),
-the very text the training records are rendered with. Decoding is greedy and, by default,
-constrained by ``decoding.TrajectoryLogitsProcessor`` so the answer always parses.
+the very text the training records are rendered with. Decoding is greedy, by default constrained
+to the token grammar of ``decoding.TrajectoryGrammar`` so the answer always parses, and runs in
+the KV-cached jump-forward loop of ``generation.Decoder`` (forced tokens share one forward pass;
+static cache and torch.compile are switches of the same loop, ``decoding=``).
 
 Baseline mode (``baseline_demos``): a base VLM without adapter gets three in-context image /
 answer demonstrations (``baseline.select_demos``) and its answer is parsed leniently, the way
@@ -81,6 +83,8 @@ class VlaPlanner:
         int_digits: magnitude bound of the constrained grammar (|value| < 10 ** int_digits).
         processor: a processor to use instead of loading one.
         allow_contract_mismatch: accept explicit settings that contradict the contract.
+        decoding: ``generation.DecodeOptions`` (or a dict of its fields): jump_forward,
+            static_cache, compile. The plans are the same whatever is chosen.
 
     Raises:
         model_io.ModelNotFoundError: model or adapter not found (the message says how to
@@ -96,7 +100,12 @@ class VlaPlanner:
                  baseline_demos: Optional[Union[Sequence[Demo], str, os.PathLike]] = None,
                  merge_adapter: bool = False, int_digits: int = 2, processor=None,
                  min_pixels: Optional[int] = None, target: Optional[str] = None,
-                 allow_contract_mismatch: bool = False):
+                 allow_contract_mismatch: bool = False, decoding=None):
+        from offroad_vla_planner import generation
+
+        self.decode_options = generation.DecodeOptions.from_value(decoding)
+        self._decoder = None
+        self.last_decode: Optional['generation.DecodeResult'] = None
         from offroad_vla_planner import decoding
 
         self.contract, self.contract_source = answer_format.find_contract(adapter, model)
@@ -162,7 +171,7 @@ class VlaPlanner:
                         if self.constrained else None)
         if self.grammar is not None:
             # Fails early (ValueError) when the budget cannot fit a whole trajectory.
-            self._logits_processor()
+            decoding.check_budget(self.grammar, self.mode, self.max_new_tokens)
         self.prompt_text = model_io.render_prompt(self.processor, self.messages())
 
     def contract_info(self) -> dict:
@@ -194,7 +203,9 @@ class VlaPlanner:
                      descriptions: Optional[Sequence[str]] = None):
         """The processor's batch for these images (left-padded), as ``plan_batch`` feeds it
         to the model: the images at the contract's budget, the prompt of ``messages``, and
-        each row's forced description after it when ``descriptions`` are given."""
+        each row's forced description after it when ``descriptions`` are given, with the
+        newline that ends a description (so the tokenizer writes its end as in training,
+        e.g. ``.\n``; the marker follows)."""
         images = [check_image(img, i) for i, img in enumerate(images)]
         pil = [_to_pil(img, self.max_pixels) for img in images]
         per_row = [self._demo_images + [img] for img in pil]
@@ -202,17 +213,45 @@ class VlaPlanner:
         if descriptions is not None:
             if len(descriptions) != len(images):
                 raise ValueError(f'{len(descriptions)} descriptions for {len(images)} images')
-            texts = [self.prompt_text + ' '.join(d.split()) for d in descriptions]
+            texts = [self.prompt_text + ' '.join(d.split()) + '\n' for d in descriptions]
         self.tokenizer.padding_side = 'left'
         return self.processor(text=texts, images=per_row if self.demos else pil, padding=True,
                               return_tensors='pt')
 
     def _logits_processor(self, after_description: bool = False):
+        """The step-by-step HF ``generate`` equivalent of this planner's constraint (the
+        reference the decode loop is tested against)."""
         from offroad_vla_planner.decoding import TrajectoryLogitsProcessor
 
         return TrajectoryLogitsProcessor(self.grammar, mode=self.mode,
                                          max_new_tokens=self.max_new_tokens,
                                          after_description=after_description)
+
+    def constraint(self, batch: int, after_description: bool = False):
+        """The per-row constraint of one batch: the grammar's, or none when unconstrained."""
+        from offroad_vla_planner.decoding import TrajectoryConstraint
+        from offroad_vla_planner.generation import FreeConstraint
+
+        if self.grammar is None:
+            return FreeConstraint(batch)
+        return TrajectoryConstraint(self.grammar, batch, mode=self.mode,
+                                    max_new_tokens=self.max_new_tokens,
+                                    after_description=after_description)
+
+    @property
+    def decoder(self):
+        """The decode loop (kept: it holds the static cache and the compiled step)."""
+        from offroad_vla_planner.generation import Decoder
+
+        if self._decoder is None or self._decoder.options != self.decode_options:
+            self._decoder = Decoder(self.model, self.decode_options)
+        return self._decoder
+
+    def eos_token_ids(self) -> List[int]:
+        eos = self.model.generation_config.eos_token_id
+        eos = set(eos if isinstance(eos, (list, tuple)) else [eos]) - {None}
+        eos.add(self.tokenizer.eos_token_id)
+        return sorted(eos)
 
     # ----- planning -----
 
@@ -222,15 +261,17 @@ class VlaPlanner:
 
     def plan_batch(self, images: Sequence[np.ndarray],
                    descriptions: Optional[Sequence[str]] = None) -> List[Plan]:
-        """Plan for several images in one batched, left-padded generate call.
+        """Plan for several images in one batched, left-padded decode.
 
         ``descriptions`` (reason mode, constrained): teacher-forced descriptions, one per
         image (e.g. the ground truth's refined language); the model then writes only the
         trajectory after each, so language and trajectory decoding can be told apart.
-        Timings of each plan are the batch's, divided evenly over its plans.
+        Timings of each plan are the batch's, divided evenly over its plans: ``preprocess_s``
+        (images and prompt), ``vision_s`` (vision tower), ``prefill_s`` (prompt pass),
+        ``decode_s`` (the decode loop), ``generate_s`` (vision + prefill + decode),
+        ``parse_s`` and ``total_s``. ``last_decode`` keeps the batch's ``DecodeResult``
+        (forward passes, forced tokens).
         """
-        import torch
-
         if not images:
             return []
         forced = descriptions is not None
@@ -242,43 +283,25 @@ class VlaPlanner:
         if 'pixel_values' in inputs:
             inputs['pixel_values'] = inputs['pixel_values'].to(self.model.dtype)
         t1 = time.perf_counter()
-        kwargs = dict(max_new_tokens=self.max_new_tokens, do_sample=False,
-                      pad_token_id=self.tokenizer.pad_token_id)
-        if self.grammar is not None:
-            kwargs['logits_processor'] = [self._logits_processor(after_description=forced)]
-        with torch.inference_mode():
-            out = self.model.generate(**inputs, **kwargs)
-        if self.device.type == 'cuda':
-            torch.cuda.synchronize(self.device)
+        result = self.decoder.generate(inputs, self.constraint(len(images), forced),
+                                       self.max_new_tokens, self.eos_token_ids(),
+                                       self.tokenizer.pad_token_id)
         t2 = time.perf_counter()
-        new = out[:, inputs['input_ids'].shape[1]:].cpu()
-        counts = self._count_generated(new)
-        texts = self.tokenizer.batch_decode(new, skip_special_tokens=True,
+        self.last_decode = result
+        texts = self.tokenizer.batch_decode(result.tokens, skip_special_tokens=True,
                                             clean_up_tokenization_spaces=False)
         if forced:
-            texts = [' '.join(d.split()) + text for d, text in zip(descriptions, texts)]
-        plans = [self._parse(text, count) for text, count in zip(texts, counts)]
+            texts = [' '.join(d.split()) + '\n' + text for d, text in zip(descriptions, texts)]
+        plans = [self._parse(text, len(tokens)) for text, tokens in zip(texts, result.tokens)]
         t3 = time.perf_counter()
         n = len(plans)
+        phases = result.timings
         for plan in plans:
-            plan.timings = {'preprocess_s': (t1 - t0) / n, 'generate_s': (t2 - t1) / n,
+            plan.timings = {'preprocess_s': (t1 - t0) / n, 'vision_s': phases['vision_s'] / n,
+                            'prefill_s': phases['prefill_s'] / n,
+                            'decode_s': phases['decode_s'] / n, 'generate_s': (t2 - t1) / n,
                             'parse_s': (t3 - t2) / n, 'total_s': (t3 - t0) / n}
         return plans
-
-    def _count_generated(self, new) -> List[int]:
-        """Generated tokens per row up to and including the first end-of-sequence token."""
-        eos = self.model.generation_config.eos_token_id
-        eos = set(eos if isinstance(eos, (list, tuple)) else [eos]) - {None}
-        eos.add(self.tokenizer.eos_token_id)
-        counts = []
-        for row in new.tolist():
-            n = len(row)
-            for i, token_id in enumerate(row):
-                if token_id in eos:
-                    n = i + 1
-                    break
-            counts.append(n)
-        return counts
 
     def _parse(self, text: str, count: int) -> Plan:
         description, body = split_completion(text)

@@ -39,8 +39,17 @@ def test_plan_returns_finite_waypoints_description_and_timings(planner):
     assert TRAJECTORY_MARKER in plan.raw_text
     assert plan.description == plan.raw_text[:plan.raw_text.rfind(TRAJECTORY_MARKER)].strip()
     assert 0 < plan.num_generated_tokens <= planner.max_new_tokens
-    assert set(plan.timings) == {'preprocess_s', 'generate_s', 'parse_s', 'total_s'}
-    assert plan.timings['total_s'] >= plan.timings['generate_s'] > 0
+    assert set(plan.timings) == {'preprocess_s', 'vision_s', 'prefill_s', 'decode_s',
+                                 'generate_s', 'parse_s', 'total_s'}
+    timings = plan.timings
+    assert timings['total_s'] >= timings['generate_s'] > 0
+    assert min(timings['vision_s'], timings['prefill_s'], timings['decode_s']) > 0
+    phases = timings['vision_s'] + timings['prefill_s'] + timings['decode_s']
+    assert phases <= timings['generate_s'] <= phases + 0.5
+    # one pass per token the model chose: the forced ones (marker, ']', end, ...) ride along
+    decode = planner.last_decode
+    assert decode.forward_passes == plan.num_generated_tokens - decode.forced_tokens[0]
+    assert decode.forced_tokens[0] >= len(planner.grammar.marker_ids) + 2
 
 
 def test_default_budget_covers_description_and_trajectory(planner, tiny_model_dir):
@@ -87,6 +96,26 @@ def test_plan_batch_equals_plan_one_by_one(small):
         assert b.valid and s.valid
         assert b.raw_text == s.raw_text
         np.testing.assert_array_equal(b.waypoints, s.waypoints)
+
+
+def test_decoding_switches_give_the_same_plans(small):
+    """Jump-forward on or off, dynamic or static cache: the same plans, fewer passes."""
+    from offroad_vla_planner.generation import DecodeOptions
+
+    images = _images(2, seed=6)
+    base = small.plan_batch(images)
+    passes = small.last_decode.forward_passes
+    other = VlaPlanner(small.model, processor=small.processor, num_waypoints=4, decimals=1,
+                       max_new_tokens=small.max_new_tokens,
+                       decoding=dict(jump_forward=False, static_cache=True))
+    assert other.decode_options == DecodeOptions(jump_forward=False, static_cache=True)
+    stepped = other.plan_batch(images)
+    assert [p.raw_text for p in stepped] == [p.raw_text for p in base]
+    assert other.last_decode.forward_passes > passes
+    # The static cache is kept for the next call of the same shape.
+    cache = other.decoder._static[1]
+    assert [p.raw_text for p in other.plan_batch(images)] == [p.raw_text for p in base]
+    assert other.decoder._static[1] is cache
 
 
 def test_bad_images_are_rejected_with_their_index(planner):
