@@ -12,27 +12,34 @@
   <maintainer email="maintainers@offroad-vla-planner.invalid">offroad_vla_planner maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every key below resolves with rosdep (test/test_packaging.py lists each with its
+       source). The model stack (torch, transformers, peft, safetensors, accelerate, trl) and
+       the bag tools (rosbags, mcap) have no usable rosdep key (torch none, the versions
+       pinned), so they come from the package's pip extras: see README "Install". -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-pil</exec_depend>
-  <exec_depend>python3-torch</exec_depend>
-  <exec_depend>python3-transformers-pip</exec_depend>
-  <exec_depend>python3-peft-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-flake8</test_depend>
-  <test_depend>python3-mcap-pip</test_depend>
-  <test_depend>python3-rosbags-pip</test_depend>
+  <test_depend>python3-psutil</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

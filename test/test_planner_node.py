@@ -748,6 +748,59 @@ def test_odom_frame_path_matches_the_scripted_drive(procs, tmp_path):
     _assert_stops(procs, signal.SIGTERM, name='node2')
 
 
+@pytest.mark.ros
+@pytest.mark.slow
+def test_replayed_bag_with_old_stamps_plans_under_sim_time_and_max_plan_age(procs, tmp_path):
+    """A 2023 bag replayed with --clock: the use_sim_time node finds its plans fresh
+    (max_plan_age_s on); the same node on the wall clock drops every plan as too old and
+    publishes the documented "no plan" instead."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bag_drives import write_arc_bag
+    from offroad_vla_training.bags import open_bag
+
+    bag = tmp_path / 'drive'
+    stamps = write_arc_bag(bag, duration=2.0)
+    for name, sim in (('sim', 'true'), ('wall', 'false')):
+        procs.start(name, _node_cmd('image_topic:=/camera/image_raw', f'use_sim_time:={sim}',
+                                    'max_plan_age_s:=1.0', f'path_topic:=/{name}/path',
+                                    f'reasoning_topic:=/{name}/reasoning',
+                                    f'diagnostics_topic:=/{name}/diagnostics'))
+    record = tmp_path / 'recording'
+    player = procs.start('replay', [
+        PY, '-m', 'offroad_vla_training.replay', str(bag), '--topics', '/camera/image_raw',
+        '--clock', '--rate', '1', '--record', str(record), '--record-topics',
+        '/sim/path:nav_msgs/msg/Path', '/wall/path:nav_msgs/msg/Path',
+        '/sim/reasoning:std_msgs/msg/String', '/wall/reasoning:std_msgs/msg/String',
+        '--wait-for', '/camera/image_raw',
+        '/sim/path', '/wall/path', '--wait-timeout', '60', '--delay', '1.0',
+        '--linger', '1.5'])
+    assert player.wait(120) == 0, procs.output('replay')
+    paths = {'sim': [], 'wall': []}
+    texts = {'sim': [], 'wall': []}
+    with open_bag(record) as source:
+        for raw in source.messages():
+            msg = source.decode(raw)
+            name = raw.topic.split('/')[1]
+            if raw.topic.endswith('/path'):
+                paths[name].append(msg)
+            else:
+                texts[name].append(msg.data)
+    image_ns = set(stamps)
+    for name in paths:
+        assert len(paths[name]) >= len(stamps) - 3, (name, len(paths[name]))
+        assert all(p.header.stamp.sec * 10 ** 9 + p.header.stamp.nanosec in image_ns
+                   for p in paths[name])
+    too_old = 'old at publication (max_plan_age_s 1)'
+    # (the scripted planner answers "invalid" to the odd bag frame whose corner is grey 128)
+    scripted_invalid = sum('scripted: no <trajectory>' in t for t in texts['sim'])
+    assert not any(too_old in t for t in texts['sim'])
+    assert sum(len(p.poses) == 8 for p in paths['sim']) == len(paths['sim']) - scripted_invalid
+    assert all(len(p.poses) == 0 for p in paths['wall'])
+    assert sum(too_old in t for t in texts['wall']) >= len(stamps) - 3 - scripted_invalid
+    for name in paths:
+        _assert_stops(procs, signal.SIGTERM, name=name)
+
+
 # ---------------------------------------------------------------------------- lifecycle
 
 class _LifecycleClient:
