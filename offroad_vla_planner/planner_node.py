@@ -1100,12 +1100,22 @@ def run(make_node: Callable[[], PlannerNode], args: Optional[Sequence[str]] = No
                 executor.spin_once(timeout_sec=0.5)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except RuntimeError:  # RCLError: the signal shut the context down mid-call
+            if executor.context.ok():
+                raise
         return 1 if node.fatal is not None else 0
     finally:
+        # Shutting down after a signal: nothing here may keep the process from ending.
         if node is not None:
             node.stop(STOP_TIMEOUT_S)
-            node.destroy_node()
-        rclpy.try_shutdown()
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+        try:
+            rclpy.try_shutdown()
+        except Exception:  # noqa: BLE001
+            pass
         _RCLPY_UP.clear()
 
 
@@ -1137,6 +1147,20 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
+def run_and_exit(make_node: Callable[[], PlannerNode],
+                 args: Optional[Sequence[str]] = None) -> None:
+    """``run``, then ``exit_now`` with its code, whatever happens (an unexpected exception
+    is printed and exits 1 rather than waiting for threads still loading or planning)."""
+    try:
+        code = run(make_node, args=args)
+    except BaseException:  # noqa: BLE001 - the process must end now, with a trace
+        import traceback
+
+        traceback.print_exc()
+        code = 1
+    exit_now(code)
+
+
 def main(args: Optional[Sequence[str]] = None) -> int:
     """Console script ``planner_node`` (what ``ros2 run offroad_vla_planner planner_node`` runs);
     ``--lifecycle`` (before ``--ros-args``) runs the managed node."""
@@ -1145,14 +1169,13 @@ def main(args: Optional[Sequence[str]] = None) -> int:
         else '--lifecycle' in argv
     if lifecycle:
         argv.remove('--lifecycle')
-    exit_now(run(LifecyclePlannerNode if lifecycle else PlannerNode, args=argv))
+    run_and_exit(LifecyclePlannerNode if lifecycle else PlannerNode, args=argv)
     return 0  # not reached
 
 
 def lifecycle_main(args: Optional[Sequence[str]] = None) -> int:
     """Console script ``planner_lifecycle_node``: the managed node."""
-    argv = list(sys.argv if args is None else args)
-    exit_now(run(LifecyclePlannerNode, args=argv))
+    run_and_exit(LifecyclePlannerNode, args=list(sys.argv if args is None else args))
     return 0  # not reached
 
 

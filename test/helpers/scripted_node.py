@@ -17,7 +17,7 @@ sys.path.insert(0, HERE)  # scripted_planner, beside this file
 sys.path.insert(1, os.path.dirname(os.path.dirname(HERE)))  # the repo, when not installed
 
 from offroad_vla_planner.planner_node import (LifecyclePlannerNode, PlannerNode,  # noqa: E402
-                                              exit_now, run)
+                                              run_and_exit)
 from rclpy.utilities import remove_ros_args  # noqa: E402
 from scripted_planner import ScriptedPlanner  # noqa: E402
 
@@ -40,14 +40,14 @@ def main(argv=None) -> int:
 
     if opts.load_delay is None and not opts.lifecycle:
         given = planner()
-        return run(lambda: cls(planner=given), args=argv)
+        return run_and_exit(lambda: cls(planner=given), args=argv)
 
     def factory(params):
         time.sleep(opts.load_delay or 0.0)  # the "model load"
         return planner()
 
-    return run(lambda: cls(planner_factory=factory), args=argv)
+    return run_and_exit(lambda: cls(planner_factory=factory), args=argv)
 
 
 if __name__ == '__main__':
-    exit_now(main())
+    main()
