@@ -60,7 +60,8 @@ def _extras(repo_root):
     tree = ast.parse((repo_root / 'setup.py').read_text())
     scope = {}
     for node in tree.body:
-        if isinstance(node, ast.Assign) and node.targets[0].id in ('OPENCV', 'EXTRAS'):
+        if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name) \
+                and node.targets[0].id in ('OPENCV', 'EXTRAS'):
             exec(compile(ast.Module(body=[node], type_ignores=[]), 'setup.py', 'exec'), scope)
     call = next(n for n in ast.walk(tree) if isinstance(n, ast.Call)
                 and getattr(n.func, 'id', '') == 'setup')
