@@ -57,12 +57,11 @@ def test_mono16_is_rounded_not_truncated():
 
 
 def test_bag_reader_tolerates_trailing_bytes_the_node_does_not():
-    from offroad_vla_training import bags
-
     rgb = _photo(4, 5)
     msg = Image(height=4, width=5, encoding='rgb8', step=15,
                 data=array.array('B', rgb.tobytes() + b'\x00' * 7))
-    np.testing.assert_array_equal(bags.image_to_rgb(msg), rgb)
+    # (what the bag reader calls)
+    np.testing.assert_array_equal(pixels.image_to_rgb(msg, exact_size=False), rgb)
     with pytest.raises(InvalidImageError) as info:
         messages.image_to_rgb(msg)
     assert info.value.kind == 'data_size'
@@ -111,11 +110,25 @@ def test_every_fuzz_kind_is_classified_as_the_fuzzer_expects():
                 assert round(float(rgb[:8, :8].mean())) in fuzz.GOOD_MARKERS
 
 
+def _extract_like_the_bag_reader(msg, msgtype, stem):
+    """The image file the bag reader writes for a frame (bag_images.write_image, or the
+    older bags.extract_image)."""
+    try:
+        from offroad_vla_training.bag_images import image_file, write_image
+    except ImportError:
+        from offroad_vla_training import bags
+
+        return bags.extract_image(msg, msgtype, stem)
+    compressed = msgtype.endswith('CompressedImage')
+    path = image_file(msg, compressed, str(stem))
+    write_image(msg, compressed, path)
+    return path
+
+
 def test_the_node_sees_what_training_saw(tmp_path):
     """Training: the bag reader writes CompressedImage bytes as they are and raw frames as
     PNG of ``image_to_rgb``; the collator opens the file with Pillow and fits the pixel budget.
     The node: ``decode_compressed`` / ``raw_to_rgb``, then the planner's ``model_image``."""
-    from offroad_vla_training import bags
     from offroad_vla_training.collate import load_image
 
     rgb = _photo(240, 320)
@@ -125,7 +138,7 @@ def test_the_node_sees_what_training_saw(tmp_path):
     raw = messages.rgb_to_image(rgb, encoding='bgr8')
     for name, msg, msgtype in (('jpeg', jpeg, 'sensor_msgs/msg/CompressedImage'),
                                ('raw', raw, 'sensor_msgs/msg/Image')):
-        path = bags.extract_image(msg, msgtype, tmp_path / name)
+        path = _extract_like_the_bag_reader(msg, msgtype, tmp_path / name)
         trained = np.asarray(load_image(str(path), budget))
         if name == 'jpeg':
             seen = pixels.decode_compressed(bytes(msg.data))
