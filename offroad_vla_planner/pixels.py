@@ -143,12 +143,19 @@ def check_raw(height: int, width: int, encoding: str, step: int, size: int,
 
 
 def raw_to_rgb(layout: RawLayout, data) -> np.ndarray:
-    """Convert raw pixel data laid out as ``layout`` to a contiguous (H, W, 3) uint8 RGB array.
+    """Convert raw pixel data laid out as ``layout`` to a contiguous, writeable (H, W, 3) uint8
+    RGB array.
 
-    ``data``: bytes, bytearray, memoryview, array.array or a uint8 numpy array (not copied
-    beyond what the conversion needs). Alpha is dropped; mono16 is scaled with rounding,
+    ``data``: bytes, bytearray, memoryview, array.array or a uint8 numpy array. Writeable
+    packed rgb8 data is returned as a view (no copy); read-only data (bytes, a bag's CDR
+    buffer) is copied. Alpha is dropped; mono16 is scaled with rounding,
     ``(v * 255 + 32767) // 65535``.
     """
+    rgb = _raw_to_rgb(layout, data)
+    return rgb if rgb.flags.writeable else rgb.copy()
+
+
+def _raw_to_rgb(layout: RawLayout, data) -> np.ndarray:
     buf = data if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
     h, w, enc = layout.height, layout.width, layout.encoding
     rows = buf[:layout.step * h].reshape(h, layout.step)

@@ -47,6 +47,16 @@ def test_encodings_are_the_union_of_the_node_and_the_bag_reader_case_insensitive
     assert info.value.kind == 'size'
 
 
+def test_the_result_is_writeable_even_from_read_only_data():
+    """A bag's CDR buffer is read-only; the RGB array handed on must not be."""
+    rgb = _photo(4, 6)
+    for data in (np.frombuffer(rgb.tobytes(), np.uint8), rgb.tobytes()):
+        layout = pixels.check_raw(4, 6, 'rgb8', 18, len(data))
+        out = pixels.raw_to_rgb(layout, data)
+        assert out.flags.writeable and out.flags.c_contiguous
+        np.testing.assert_array_equal(out, rgb)
+
+
 def test_mono16_is_rounded_not_truncated():
     values = np.array([[0, 128, 129, 32767, 32896, 65300, 65535]], '<u2')
     msg = Image(height=1, width=7, encoding='mono16', step=14,
