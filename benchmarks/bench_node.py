@@ -5,7 +5,8 @@
 (a) node: a 640x480 frame (rgb8 Image, then JPEG CompressedImage) is published to the real
     PlannerNode (test/helpers/scripted_node.py: a planner double that returns at once) and
     the time until its Path arrives back is taken, minus the planner's own time (from the
-    node's diagnostics);
+    node's diagnostics); this includes the callback's checks, the worker's decoding
+    (offroad_vla_planner.pixels) and the reasoning and marker messages published with it;
 (b) floor: the same message goes to a bare rclpy echo (same QoS, same transport) that answers
     with an empty Path carrying the image header.
 Trials alternate between the cases so machine load hits all of them alike; the report gives
