@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
-from offroad_vla_training.forked import map_parts
 from offroad_vla_training.frames import Frame, SkipReport
 from offroad_vla_training.records import (add_source_arguments, atomic_output,
                                           check_arguments, chunks, drop, dumps, progress,
-                                          progress_bar, sft_record, source_from_args,
-                                          targets_of_frames, write_report)
+                                          sft_record, source_from_args, targets_of_frames,
+                                          write_report)
 from offroad_vla_training.refine import MotionPool
 
 
@@ -37,12 +36,6 @@ class Describer:
 
     def needs_refiner(self) -> bool:
         return self.mode == 'reason' and self.language == 'refined'
-
-    def fork_safe(self) -> bool:
-        """Whether the text is a pure function of the frame, which a forked process can
-        compute (the offline refiner; not the LLM refiner, whose calls and fallbacks are
-        counted here)."""
-        return not self.needs_refiner() or getattr(self.refiner, 'name', None) == 'offline'
 
     def __call__(self, frame: Frame) -> Tuple[Optional[str], Dict[str, object]]:
         """``(text, meta)``; text None with meta['reason'] when the frame has no usable text."""
@@ -91,79 +84,41 @@ def make_describer(args: argparse.Namespace, source, show_progress: bool) -> Des
 
 
 def sft_lines(frames: Sequence[Frame], describer: Describer, decimals: int = 2,
-              limit: Optional[int] = None, bar=None) -> Tuple[str, List[Tuple[str, str]], int]:
-    """The records of ``frames`` as JSON lines (one string), the ``(key, reason)`` of frames
-    without a usable text, and how many records; at most ``limit`` records."""
+              limit: Optional[int] = None) -> Tuple[str, List[Tuple[str, str]], int]:
+    """The records of ``frames`` as JSON lines (one string), the ``(key, reason)`` of the
+    frames without a usable text, and how many records; at most ``limit`` records."""
     lines: List[str] = []
     dropped: List[Tuple[str, str]] = []
-    for chunk in chunks(frames):
-        for frame, (text, meta) in zip(chunk, describer.many(chunk)):
-            if text is None:
-                dropped.append((frame.key, meta['reason']))
-                continue
-            record = sft_record(frame, text, mode=describer.mode, decimals=decimals, **meta)
-            lines.append(dumps(record) + '\n')
-            if limit is not None and len(lines) >= limit:
-                return ''.join(lines), dropped, len(lines)
-        if bar is not None:
-            bar.update(len(chunk))
+    for frame, (text, meta) in zip(frames, describer.many(frames)):
+        if text is None:
+            dropped.append((frame.key, meta['reason']))
+            continue
+        record = sft_record(frame, text, mode=describer.mode, decimals=decimals, **meta)
+        lines.append(dumps(record) + '\n')
+        if limit is not None and len(lines) >= limit:
+            break
     return ''.join(lines), dropped, len(lines)
-
-
-# From this many frames held in memory on, records are made in one process per CPU (forking
-# costs a few ms; below it one process is done sooner).
-PARALLEL_MIN = 512
-
-
-def record_batches(source, render: Callable, describer: Describer, report: SkipReport,
-                   limit: Optional[int], show_progress: bool, desc: str) -> Iterator[tuple]:
-    """``render(frames, limit, bar)`` over the source's frames, batch by batch, in order.
-
-    Frames a source holds in memory (a bag after its first pass) are split across forked
-    processes (``offroad_vla_training.forked``) when the describer is a pure function of the
-    frame; other sources stream, a chunk at a time.
-    """
-    held = getattr(source, 'held_frames', None)
-    if held is not None and limit is None and describer.fork_safe():
-        frames = held(report)
-        bar = progress_bar(len(frames), show_progress, desc)
-        try:
-            for batch in map_parts(lambda part, first: render(part, None, bar if first else None),
-                                   frames, min_part=PARALLEL_MIN // 2):
-                yield batch
-        finally:
-            if bar is not None:
-                bar.update(len(frames) - bar.n)
-                bar.close()
-        return
-    left = limit
-    for chunk in chunks(progress(source.iter_frames(report=report), show_progress, desc)):
-        batch = render(chunk, left, None)
-        yield batch
-        if left is not None:
-            left -= batch[-1]
-            if left <= 0:
-                return
 
 
 def build_sft(source, out, describer: Describer, decimals: int = 2,
               limit: Optional[int] = None, report: Optional[SkipReport] = None,
               show_progress: bool = True) -> Dict[str, object]:
-    """The source's frames as SFT records at ``out`` (written atomically)."""
+    """The source's frames as SFT records at ``out`` (written atomically), streamed a chunk
+    of frames at a time."""
     report = report if report is not None else SkipReport()
     written = 0
     start = time.perf_counter()
-
-    def render(frames, left, bar):
-        return sft_lines(frames, describer, decimals, left, bar)
-
+    frames = progress(source.iter_frames(report=report), show_progress, 'sft records')
     with atomic_output(out) as handle:
-        for text, dropped, count in record_batches(source, render, describer, report, limit,
-                                                   show_progress, 'sft records'):
+        for chunk in chunks(frames):
+            text, dropped, count = sft_lines(chunk, describer, decimals,
+                                             None if limit is None else limit - written)
             handle.write(text)
             for key, reason in dropped:
                 drop(report, key, reason)
             written += count
+            if limit is not None and written >= limit:
+                break
     return {'records': written, 'seconds': time.perf_counter() - start, 'out': str(out),
             'source': source.describe(), 'skips': report.as_dict()}
 

@@ -12,12 +12,8 @@ the sparse ``(N, 4)`` voxel-index + label form.
 - ``elevation_consistency`` (S_z, lower is better) on z profiles sampled by XY arc length.
 - ``MetricsAccumulator``: the dataset-level summary with counts and every parameter used.
 
-Clearances are exact (equal to ``scipy.ndimage.distance_transform_edt`` of the traversable
-mask, read at the sample cells) but only the sampled cells are evaluated: by brute force over
-the boundary cells of the non-traversable set (the nearest non-traversable cell is always one of
-them) or, when there are many, with the separable form of the transform (a 1-D
-nearest-obstacle pass along y, then the minimum over columns of dx^2 + dy^2). Both are
-checked against the whole-grid transform in the tests; ``clearance_map`` gives the full map.
+Clearances are ``scipy.ndimage.distance_transform_edt`` of the traversable mask (exact
+Euclidean distances to the nearest non-traversable cell), read at the path's sample cells.
 """
 from __future__ import annotations
 
@@ -262,7 +258,8 @@ def load_occupancy(path, shape: Sequence[int] = GRID_SHAPE,
     path = os.fspath(path)
     suffix = os.path.splitext(path)[1].lower()
     if suffix == '.npy':
-        array = np.load(path, allow_pickle=False)
+        # Mapped, not read: a caller that needs a few rows of the grid reads only those.
+        array = np.load(path, mmap_mode='r', allow_pickle=False)
     elif suffix == '.npz':
         with np.load(path, allow_pickle=False) as data:
             key = next((k for k in _NPZ_KEYS if k in data.files), None)
@@ -280,25 +277,6 @@ def load_occupancy(path, shape: Sequence[int] = GRID_SHAPE,
         raise ValueError(f'{path}: {exc}') from None
 
 
-def _label_runs(labels: Sequence[int]) -> Tuple[Tuple[int, int], ...]:
-    """Sorted labels as inclusive runs of consecutive values: (2, 3, 4, 5, 7) -> (2, 5), (7, 7)."""
-    runs: List[List[int]] = []
-    for value in sorted(set(int(v) for v in labels)):
-        if runs and value == runs[-1][1] + 1:
-            runs[-1][1] = value
-        else:
-            runs.append([value, value])
-    return tuple((lo, hi) for lo, hi in runs)
-
-
-def _bev_reference(occupancy: np.ndarray, empty_label: int,
-                   labels: Sequence[int]) -> np.ndarray:
-    occupied = occupancy != empty_label
-    lowest = occupied.argmax(axis=2)
-    label = np.take_along_axis(occupancy, lowest[..., None], axis=2)[..., 0]
-    return np.isin(label, list(labels)) & occupied.any(axis=2)
-
-
 def bev_nontraversable(occupancy, empty_label: int = EMPTY_LABEL,
                        non_traversable_labels: Sequence[int] = NON_TRAVERSABLE_LABELS
                        ) -> np.ndarray:
@@ -312,34 +290,19 @@ def bev_nontraversable(occupancy, empty_label: int = EMPTY_LABEL,
     occ = np.asarray(occupancy)
     if occ.ndim != 3:
         raise ValueError(f'occupancy must be a dense [x, y, z] grid, got shape {occ.shape}')
-    nx, ny, nz = occ.shape
-    runs = _label_runs(non_traversable_labels)
-    if (occ.dtype != np.uint8 or nz != 16 or not 0 <= empty_label <= 255 or not runs
-            or runs[0][0] < 0 or runs[-1][1] > 255):
-        return _bev_reference(occ, empty_label, [v for lo, hi in runs
-                                                 for v in range(lo, hi + 1)])
-    # Fast path for uint8 grids 16 voxels high: one uint16 bit mask per column for "occupied"
-    # and one for "non-traversable label"; the column is non-traversable when the lowest
-    # occupied bit is also set in the label mask.
-    flat = np.ascontiguousarray(occ).reshape(-1)
-    bad = None
-    for lo, hi in runs:
-        # uint8 wrap-around turns lo <= v <= hi into one comparison.
-        hit = (flat - np.uint8(lo)) <= np.uint8(hi - lo)
-        bad = hit if bad is None else np.logical_or(bad, hit, out=bad)
-    occupied = np.packbits(flat != empty_label, bitorder='little').view('<u2')
-    bad_bits = np.packbits(bad, bitorder='little').view('<u2')
-    lowest = occupied & (~occupied + np.uint16(1))
-    return (bad_bits & lowest).astype(bool).reshape(nx, ny)
+    occupied = occ != empty_label
+    lowest = occupied.argmax(axis=2)
+    label = np.take_along_axis(occ, lowest[..., None], axis=2)[..., 0]
+    return np.isin(label, list(non_traversable_labels)) & occupied.any(axis=2)
 
 
 # ----------------------------------------------------------------------------- clearance
 
 def clearance_map(nontraversable, resolution: float = GRID_RESOLUTION) -> np.ndarray:
-    """Full clearance map (m): the EDT of the traversable mask times the resolution.
+    """Clearance (m) of every cell of a BEV non-traversable mask: the Euclidean distance
+    transform of the traversable mask times the resolution.
 
     0 on non-traversable cells; +inf everywhere when the grid has no non-traversable cell.
-    (The whole-grid transform; ``clearance_at`` gives the same values at chosen cells only.)
     """
     from scipy import ndimage
 
@@ -347,105 +310,6 @@ def clearance_map(nontraversable, resolution: float = GRID_RESOLUTION) -> np.nda
     if not nt.any():
         return np.full(nt.shape, np.inf)
     return ndimage.distance_transform_edt(~nt) * resolution
-
-
-def _column_distance(nt: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """For each column x and each query row, |dy| to the nearest non-traversable cell in x.
-
-    Columns without one get a distance larger than any real one in the grid.
-    """
-    nx, ny = nt.shape
-    big = np.int32(2 * (nx + ny) + 4)
-    index = _index_range(ny)
-    prev = np.where(nt, index, -big)
-    np.maximum.accumulate(prev, axis=1, out=prev)
-    nxt = np.where(nt[:, ::-1], index[::-1], ny + big)
-    np.minimum.accumulate(nxt, axis=1, out=nxt)
-    return np.minimum(rows - prev[:, rows], nxt[:, ny - 1 - rows] - rows)
-
-
-@lru_cache(maxsize=8)
-def _index_range(n: int) -> np.ndarray:
-    index = np.arange(n, dtype=np.int32)
-    index.setflags(write=False)
-    return index
-
-
-def _boundary_cells(nt: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Non-traversable cells with a traversable 4-neighbour inside the grid.
-
-    From a traversable cell the nearest non-traversable cell is always one of these: a
-    non-traversable cell whose in-grid neighbours are all non-traversable has a neighbour one
-    step closer to any in-grid query.
-    """
-    interior = nt.copy()
-    interior[1:] &= nt[:-1]
-    interior[:-1] &= nt[1:]
-    interior[:, 1:] &= nt[:, :-1]
-    interior[:, :-1] &= nt[:, 1:]
-    bx, by = np.divmod(np.flatnonzero(nt ^ interior).astype(np.int32), np.int32(nt.shape[1]))
-    return bx, by
-
-
-# Above this many (query, boundary cell) pairs the column pass is cheaper than brute force.
-_BRUTE_FORCE_PAIRS = 40_000
-
-
-def _clearance_cells(nt: np.ndarray, ix: np.ndarray, iy: np.ndarray,
-                     resolution: float) -> np.ndarray:
-    """Exact clearances at in-grid cells (int32 arrays), +inf when nothing is non-traversable."""
-    if not nt.any():
-        return np.full(ix.shape, np.inf)
-    nx, ny = nt.shape
-    # Consecutive path samples often share a cell: evaluate each run of equal cells once.
-    code = ix * np.int32(ny) + iy
-    starts = np.empty(code.size, dtype=bool)
-    starts[0] = True
-    np.not_equal(code[1:], code[:-1], out=starts[1:])
-    uix, uiy = ix[starts], iy[starts]
-    bx, by = _boundary_cells(nt)
-    if bx.size == 0:  # every cell is non-traversable
-        return np.zeros(ix.shape)
-    if uix.size * bx.size <= _BRUTE_FORCE_PAIRS:
-        dx = uix[:, None] - bx
-        dx *= dx
-        dy = uiy[:, None] - by
-        dy *= dy
-        dx += dy
-        d2 = dx.min(axis=1)
-        d2[nt[uix, uiy]] = 0  # on a non-traversable cell (maybe not a boundary one)
-    else:
-        dy = _column_distance(nt, uiy)
-        dx = _index_range(nx)[:, None] - uix
-        dx *= dx
-        dy *= dy
-        dx += dy
-        d2 = dx.min(axis=0)
-    clear = np.sqrt(d2.astype(np.float64))
-    clear *= resolution
-    return clear[np.cumsum(starts) - 1]
-
-
-def clearance_at(nontraversable, ix, iy, resolution: float = GRID_RESOLUTION) -> np.ndarray:
-    """Exact clearance (m) at the cells (ix, iy) of a BEV non-traversable mask.
-
-    Equals ``clearance_map(nontraversable, resolution)[ix, iy]`` (+inf when there is no
-    non-traversable cell at all) but only evaluates the queried cells: the squared distance
-    to the nearest non-traversable cell, taken over the boundary cells of the obstacles or,
-    when there are many, in the separable form min over columns x' of (x - x')^2 + dy(x')^2.
-
-    Raises:
-        IndexError: if a queried cell is outside the mask.
-    """
-    nt = np.asarray(nontraversable, dtype=bool)
-    ix = np.asarray(ix, dtype=np.int32).reshape(-1)
-    iy = np.asarray(iy, dtype=np.int32).reshape(-1)
-    if ix.size == 0:
-        return np.empty(0)
-    nx, ny = nt.shape
-    if ix.min() < 0 or ix.max() >= nx or iy.min() < 0 or iy.max() >= ny:
-        raise IndexError(f'queried cells must lie in the {nt.shape} grid')
-    return _clearance_cells(nt, ix, iy, resolution)
 
 
 # ----------------------------------------------------------------------------- S_trav
@@ -476,7 +340,7 @@ def _trav_core(poly: np.ndarray, cum: np.ndarray, nt: np.ndarray, origin, resolu
         nan = math.nan
         return dict(s_trav=nan, risk=nan, s_base=nan, r_bad=[nan] * len(thresholds),
                     penalty=nan, num_samples=0, length=0.0, min_clearance=nan)
-    inner = _clearance_cells(nt, ins[0], ins[1], resolution)
+    inner = clearance_map(nt, resolution)[ins[0], ins[1]]
     lowest = inner if n_inside <= k else np.partition(inner, k - 1)[:k]
     risk = float(np.exp(-alpha * lowest).mean())
     s_base = min(max(1.0 - risk, 0.0), 1.0)
@@ -578,14 +442,8 @@ def _elevation_from_diff(diff: np.ndarray, step: float, center: bool,
         # Centring both profiles is centring their difference.
         diff = diff - diff.mean()
     mse_z = float(diff @ diff) / n
-    # numpy.gradient is linear, so the slope error is the gradient of the height error;
-    # written out (central differences inside, one-sided at the ends, as numpy.gradient with
-    # edge_order=1) because it runs once per frame.
-    slope = np.empty(n)
-    np.subtract(diff[2:], diff[:-2], out=slope[1:-1])
-    slope[1:-1] *= 0.5
-    slope[0] = diff[1] - diff[0]
-    slope[-1] = diff[-1] - diff[-2]
+    # numpy.gradient is linear, so the slope error is the gradient of the height error.
+    slope = np.gradient(diff)
     mse_dz = float(slope @ slope) / (n * step * step)
     rmse_z = math.sqrt(mse_z)
     w1, w2, w3 = weights

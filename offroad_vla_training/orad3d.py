@@ -31,7 +31,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from offroad_vla_training.frames import Calibration, Frame, SkipReport
-from offroad_vla_training.metrics import load_occupancy  # noqa: F401  (re-exported reader)
 
 SPLITS = ('training', 'validation', 'testing')
 TARGETS = ('poses', 'local_path')
@@ -166,24 +165,6 @@ class Poses:
         return len(self.ts_ms)
 
 
-def _poses_if_clean(lines: List[str]) -> Optional[Poses]:
-    """The common case in one vectorised parse: every non-empty line has 7 fields, an integer
-    timestamp first, finite numbers and increasing stamps. None sends the file through the
-    line-by-line parser of :func:`read_poses`, which names each problem."""
-    rows = [line.replace(',', ' ').split() for line in lines if line.strip()]
-    if not rows or any(len(row) != len(_POSE_FIELDS) or not row[0].isdigit() for row in rows):
-        return None
-    try:
-        array = np.asarray([row[1:] for row in rows], dtype=np.float64)
-    except ValueError:
-        return None
-    ts_ms = np.asarray([int(row[0]) for row in rows], dtype=np.int64)
-    if not np.all(np.isfinite(array)) or np.any(np.diff(ts_ms) <= 0):
-        return None
-    return Poses(ts_ms=ts_ms, xyz=array[:, :3], rpy_deg=array[:, 3:],
-                 bad_ms=np.zeros(0, dtype=np.int64), problems=[])
-
-
 def read_poses(path) -> Poses:
     """Parse ``poses.txt``: ``ts,x,y,z,roll,pitch,yaw`` per line (commas or whitespace).
 
@@ -197,9 +178,6 @@ def read_poses(path) -> Poses:
     """
     with open(path, 'r', encoding='utf-8', errors='replace') as handle:
         lines = handle.read().splitlines()
-    clean = _poses_if_clean(lines)
-    if clean is not None:
-        return clean
     rows: List[List[float]] = []
     stamps: List[int] = []
     bad: List[Tuple[int, Optional[int]]] = []  # (index among good rows, ts or None)

@@ -33,11 +33,6 @@ from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_DT, DEFAUL
                                             format_completion)
 from offroad_vla_training.frames import Frame, SkipReport
 
-try:
-    import orjson as _orjson
-except ImportError:  # optional: the stdlib encoder gives the same lines, slower
-    _orjson = None
-
 LANGUAGES = ('raw', 'refined')
 
 
@@ -162,9 +157,9 @@ def targets_of_frames(frames: Iterable[Frame]) -> Iterator[Tuple[str, List[str],
 class BagSource:
     """Frames of a rosbag2/MCAP log (``offroad_vla_training.bags.iter_bag_frames``).
 
-    Images are extracted once into ``image_dir``; the frames (metadata only) are kept after
-    the first pass so a second pass does not read the bag again. ``png_level`` and ``workers``
-    (PNG settings and encoding threads for raw images) go to ``iter_bag_frames``.
+    Each pass reads the bag again, streaming; images are extracted into ``image_dir`` on the
+    first full pass and reused after. ``png_level`` and ``workers`` (PNG setting and encoding
+    threads for raw images) go to ``iter_bag_frames``.
     """
 
     def __init__(self, bag, image_dir, image_topic: Optional[str] = None,
@@ -180,8 +175,6 @@ class BagSource:
         self.image_topic, self.pose_topic = image_topic, pose_topic
         self.num_waypoints, self.dt, self.split = num_waypoints, dt, split
         self.png_level, self.workers = png_level, workers
-        self._frames: Optional[List[Frame]] = None
-        self._report: Optional[SkipReport] = None
 
     def describe(self) -> Dict[str, object]:
         return {'source': 'bag', 'bag': str(self.bag), 'image_dir': str(self.image_dir),
@@ -189,37 +182,13 @@ class BagSource:
 
     def iter_frames(self, report: Optional[SkipReport] = None, light: bool = False
                     ) -> Iterator[Frame]:
-        report = report if report is not None else SkipReport()
-        for frame in self._load(report):
-            report.keep()
-            yield frame
-
-    def held_frames(self, report: Optional[SkipReport] = None) -> List[Frame]:
-        """All frames, as the list this source holds (the bag is read on the first call),
-        counted as kept in ``report``. The builders split the list across processes
-        (``offroad_vla_training.forked``)."""
-        report = report if report is not None else SkipReport()
-        frames = self._load(report)
-        report.kept += len(frames)
-        return frames
-
-    def _load(self, report: SkipReport) -> List[Frame]:
-        """The frames, read on the first call; the first pass's skips go into ``report``."""
+        """The bag's frames (``light``: geometry only, no image written)."""
         from offroad_vla_training.bags import iter_bag_frames
 
-        if self._frames is None:
-            first = SkipReport()
-            frames = list(iter_bag_frames(self.bag, self.image_dir, self.image_topic,
-                                          self.pose_topic, num_waypoints=self.num_waypoints,
-                                          dt=self.dt, report=first, split=self.split,
-                                          strict=False, png_level=self.png_level,
-                                          workers=self.workers))
-            self._frames, self._report = frames, first
-        # Replay the first pass's skips into this pass's report.
-        for reason, count in self._report.counts.items():
-            report.counts[reason] += count
-        report.examples.extend(self._report.examples[:max(0, 50 - len(report.examples))])
-        return self._frames
+        return iter_bag_frames(self.bag, self.image_dir, self.image_topic, self.pose_topic,
+                               num_waypoints=self.num_waypoints, dt=self.dt, report=report,
+                               split=self.split, strict=False, png_level=self.png_level,
+                               workers=self.workers, write_images=not light)
 
 
 def add_source_arguments(parser: argparse.ArgumentParser) -> None:
@@ -242,8 +211,8 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
                         '(default stored: lossless and fastest, the size of the pixels; fast '
                         'or 1..9 give smaller files for one zlib pass per frame)')
     parser.add_argument('--workers', type=int, metavar='N',
-                        help='--bag: PNG encoding threads (default: min(4, CPUs); 0: none, '
-                        'and JPEG frames written without the writer process)')
+                        help='--bag with raw Image: PNG encoding threads (default 2; 0: '
+                        'encode in the reading thread)')
     parser.add_argument('--out', required=True, metavar='FILE.jsonl')
     parser.add_argument('--language', choices=LANGUAGES, default='refined',
                         help='raw scene_data captions or refined action-aligned text')
@@ -283,7 +252,7 @@ def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     if args.workers is not None and args.workers < 0:
         parser.error(f'--workers must be >= 0, got {args.workers}')
     if args.bag:  # the PNG settings only matter for a bag (no bag reader import otherwise)
-        from offroad_vla_training.bags import parse_png_level
+        from offroad_vla_training.bag_images import parse_png_level
 
         try:
             args.png_level = parse_png_level(args.png_level)
@@ -318,15 +287,7 @@ def atomic_output(path):
 
 
 def dumps(record: dict) -> str:
-    """One compact JSON line. orjson when installed (the ``data`` extra): the stdlib encoder
-    was the largest single cost of writing records. Both write UTF-8 without spaces and
-    shortest round-trip floats, so a line parses to the same values either way (only the
-    exponent spelling of tiny or huge floats differs: ``1e-7`` against ``1e-07``)."""
-    if _orjson is not None:
-        try:
-            return _orjson.dumps(record).decode()
-        except TypeError:
-            pass  # e.g. a numpy scalar a caller left in: the stdlib path converts it below
+    """One compact JSON line (UTF-8 text, no spaces, shortest round-trip floats)."""
     return json.dumps(record, ensure_ascii=False, separators=(',', ':'), default=_plain)
 
 

@@ -23,7 +23,6 @@ an OpenAI-compatible chat endpoint lives in :mod:`offroad_vla_training.refine_ll
 """
 from __future__ import annotations
 
-import functools
 import hashlib
 import math
 import re
@@ -181,103 +180,6 @@ def motion_features(waypoints, config: RefineConfig = RefineConfig()) -> Motion:
                   float(grade), slope, merged, roughness)
 
 
-def motion_features_batch(waypoints, config: RefineConfig = RefineConfig()) -> List[Motion]:
-    """:func:`motion_features` of F paths of the same length at once ((F, N, 3) array).
-
-    The same quantities, computed with array operations over all paths instead of a dozen
-    small numpy calls per path (the per-call overhead dominates for 8-point paths). Paths
-    with non-finite points or a zero-length step (where ``np.interp`` needs the scalar code's
-    exact handling of repeated knots) go through :func:`motion_features`.
-    """
-    w = np.asarray(waypoints, dtype=np.float64)
-    if w.ndim != 3 or w.shape[-1] != 3:
-        raise ValueError(f'waypoints must be (F, N, 3), got shape {w.shape}')
-    F, N = w.shape[:2]
-    if F == 0:
-        return []
-    p = np.concatenate([np.zeros((F, 1, 3)), w], axis=1)  # (F, N+1, 3), ego origin first
-    seg = p[:, 1:, :2] - p[:, :-1, :2]
-    seg_len = np.hypot(seg[..., 0], seg[..., 1])
-    s = np.concatenate([np.zeros((F, 1)), np.cumsum(seg_len, axis=1)], axis=1)
-    length = s[:, -1]
-    x, z = p[..., 0], p[..., 2]
-    scalar = ~np.all(np.isfinite(w), axis=(1, 2)) | np.any(seg_len == 0.0, axis=1)
-    still = length < max(config.min_length, 1e-6)
-    safe_len = np.where(still | scalar, 1.0, length)
-    rows = np.arange(F)
-    lateral = x[rows, np.argmax(np.abs(x), axis=1)]
-    ratio = lateral / safe_len
-    moving = seg_len > 0.05
-    heading = np.degrees(np.arctan2(seg[..., 0], seg[..., 1]))
-    any_moving = moving.any(axis=1)
-    turn_deg = np.where(any_moving, np.max(np.where(moving, np.abs(heading), -np.inf), axis=1),
-                        0.0)
-    turning = (np.abs(ratio) >= config.straight_ratio) & any_moving
-    sign = np.where(ratio > 0, 1.0, -1.0)
-    reached = moving & (sign[:, None] * heading >= 0.2 * turn_deg[:, None])
-    first = np.argmax(reached, axis=1)
-    onset = np.where(reached.any(axis=1),
-                     s[rows, first + 1] / safe_len - seg_len[rows, first] / safe_len, 0.0)
-    counter = np.max(-sign[:, None] * x, axis=1) > np.maximum(
-        0.5 * np.abs(lateral), config.straight_ratio * safe_len)
-    dz = z[:, -1]
-    grade = dz / safe_len
-    # Linear interpolation of z at the thirds of the path (np.interp's formula, row-wise).
-    q = length[:, None] * np.linspace(0.0, 1.0, 4)[None, :]
-    q[:, -1] = length
-    j = np.clip(np.sum(s[:, None, :] <= q[:, :, None], axis=2) - 1, 0, N - 1)
-    s0, s1 = np.take_along_axis(s, j, 1), np.take_along_axis(s, j + 1, 1)
-    z0, z1 = np.take_along_axis(z, j, 1), np.take_along_axis(z, j + 1, 1)
-    with np.errstate(divide='ignore', invalid='ignore'):
-        thirds = (z1 - z0) / (s1 - s0) * (q - s0) + z0
-    thirds = np.where(q == s0, z0, thirds)
-    thirds[:, -1] = z[:, -1]
-    trend = (dz / safe_len)[:, None] * s
-    trend[:, -1] = dz
-    roughness = np.std(z - trend, axis=1)
-    slope = _slope_codes(dz, length, config.flat_grade, config.flat_dz)
-    phase = _slope_codes(np.diff(thirds, axis=1), (length / 3.0)[:, None], config.segment_grade,
-                         config.segment_dz)
-    turn_code = np.where(np.abs(ratio) >= config.straight_ratio, np.where(ratio > 0, 1, 0), 2)
-    onset = np.where(turning, np.maximum(onset, 0.0), 0.0)
-    counter = counter & turning
-    # Python scalars once for all rows (cheaper than float(array[i]) field by field).
-    rows_out = zip(scalar.tolist(), still.tolist(), length.tolist(), lateral.tolist(),
-                   ratio.tolist(), turn_code.tolist(), turn_deg.tolist(), onset.tolist(),
-                   counter.tolist(), dz.tolist(), grade.tolist(), slope.tolist(),
-                   phase.tolist(), roughness.tolist())
-    out = []
-    for i, (use_scalar, is_still, n, lat, rat, tc, deg, ons, ctr, z_end, gr, sl, ph,
-            rough) in enumerate(rows_out):
-        if use_scalar:
-            out.append(motion_features(w[i], config))
-        elif is_still:
-            out.append(Motion(n, 0.0, 0.0, 'still', 0.0, 0.0, False, z_end, 0.0, 'flat',
-                              ('flat',), 0.0))
-        else:
-            out.append(Motion(n, lat, rat, _TURN_OF_CODE[tc], deg, ons, ctr, z_end, gr,
-                              SLOPES[sl], _merged_phases(tuple(ph)), rough))
-    return out
-
-
-_TURN_OF_CODE = ('left', 'right', 'straight')
-
-
-@functools.lru_cache(maxsize=None)
-def _merged_phases(codes: Tuple[int, ...]) -> Tuple[str, ...]:
-    """Slope classes of the thirds (codes into SLOPES) with repeats merged."""
-    return tuple(SLOPES[c] for k, c in enumerate(codes) if k == 0 or c != codes[k - 1])
-
-
-def _slope_codes(dz: np.ndarray, length: np.ndarray, grade: float, min_dz: float) -> np.ndarray:
-    """:func:`_slope_class` as indices into SLOPES, element-wise."""
-    with np.errstate(divide='ignore', invalid='ignore'):
-        rel = dz / length
-    up = (dz > min_dz) & (rel > grade)
-    down = (dz < -min_dz) & (rel < -grade)
-    return np.where(length <= 0, 2, np.where(up, 0, np.where(down, 1, 2)))
-
-
 def _slope_class(dz: float, length: float, grade: float, min_dz: float) -> str:
     if length <= 0:
         return 'flat'
@@ -314,17 +216,6 @@ def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
 # Stage 2: strength relative to similar drives elsewhere
 
 
-def _k_nearest(dist: np.ndarray, k: int) -> np.ndarray:
-    """Column indices (rows, k) of the k smallest entries of each row of ``dist``, equal
-    distances taken in column order (the pool order): what a stable sort would pick.
-    Everything below the k-th distance, then the first entries tied with it."""
-    kth = np.partition(dist, k - 1, axis=1)[:, k - 1:k]
-    tied = dist == kth
-    need = k - np.sum(dist < kth, axis=1, keepdims=True)
-    chosen = (dist < kth) | (tied & (np.cumsum(tied, axis=1) <= need))
-    return np.nonzero(chosen)[1].reshape(len(dist), k)
-
-
 class MotionPool:
     """Motion of every frame of a dataset, for scene-relative strength words.
 
@@ -353,11 +244,8 @@ class MotionPool:
         return motion
 
     def add_many(self, sequence: str, waypoints) -> List[Motion]:
-        """Add F frames of one sequence ((F, N, 3) waypoints) with one vectorised pass."""
-        motions = motion_features_batch(np.asarray(waypoints, dtype=np.float64), self.config)
-        for motion in motions:
-            self.add_motion(sequence, motion)
-        return motions
+        """Add F frames of one sequence ((F, N, 3) waypoints)."""
+        return [self.add(sequence, w) for w in waypoints]
 
     def add_motion(self, sequence: str, motion: Motion) -> None:
         self._sequence.append(self._sequence_ids.setdefault(sequence, len(self._sequence_ids)))
@@ -405,12 +293,6 @@ class MotionPool:
         return {'turn': (turn_deg, np.stack([log_len, grade / 0.03], axis=1)),
                 'slope': (grade, np.stack([log_len, turn_deg / 30.0], axis=1))}
 
-    # Above this many pooled drives of a kind, neighbours come from a k-d tree (brute force
-    # costs O(pool) per frame: ~0.5 ms at 20,000 drives, i.e. minutes for a full split; the
-    # tree is already cheaper at a few hundred: describing a 560-frame bag took 30 instead
-    # of 51 us a frame, with the same text).
-    brute_force_max = 256
-
     def _percentiles(self, kind: str, values: np.ndarray, queries: np.ndarray, sequence: str
                      ) -> Optional[np.ndarray]:
         """Percentile of each value among the ``k`` nearest pooled drives (by the query's
@@ -427,36 +309,21 @@ class MotionPool:
         n = len(ref_values) - int(exclude.sum())
         if n <= k:
             ref = np.broadcast_to(ref_values[~exclude], (len(values), n))
-        elif len(ref_values) > self.brute_force_max:
-            ref = ref_values[self._tree_nearest(kind, queries, exclude, k)]
         else:
-            ref = ref_values[self._brute_nearest(space, queries, exclude, k)]
+            ref = ref_values[self._nearest(kind, queries, exclude, k)]
         v = values[:, None]
         return (np.sum(ref < v, axis=1) + 0.5 * np.sum(ref == v, axis=1)) / ref.shape[1]
 
-    @staticmethod
-    def _brute_nearest(space: np.ndarray, queries: np.ndarray, exclude: np.ndarray, k: int
-                       ) -> np.ndarray:
-        """(F, k) pool indices of the exact k nearest non-excluded drives of each query."""
-        candidates = np.flatnonzero(~exclude)
-        space = space[candidates]
-        out = np.empty((len(queries), k), dtype=np.int64)
-        rows = max(1, 65_536 // len(candidates))  # (rows x candidates) work arrays of ~1 MB
-        for a in range(0, len(queries), rows):
-            d = space[None, :, :] - queries[a:a + rows, None, :]
-            out[a:a + rows] = candidates[_k_nearest(np.einsum('fnk,fnk->fn', d, d), k)]
-        return out
+    def _nearest(self, kind: str, queries: np.ndarray, exclude: np.ndarray, k: int
+                 ) -> np.ndarray:
+        """(F, k) pool indices of the k nearest non-excluded drives of each query, by squared
+        distance in the retrieval space, equal distances in pool order.
 
-    def _tree_nearest(self, kind: str, queries: np.ndarray, exclude: np.ndarray, k: int
-                      ) -> np.ndarray:
-        """:meth:`_brute_nearest` through a k-d tree of the pool, with the same answer.
-
-        The tree returns the nearest ``2k`` drives; a query that has fewer than ``k`` left
-        once its own sequence is dropped asks again for four times as many. The squared
-        distances of what came back are recomputed as the brute force computes them and
-        ranked by (distance, pool index). A row whose k-th distance is not clearly below the
-        farthest one returned (a tie at the edge of what the tree gave back) is answered by
-        brute force.
+        From a k-d tree of the pool: it returns the nearest few; their squared distances are
+        recomputed exactly and ranked by (distance, pool index). The answer is final once the
+        k-th is clearly nearer than the farthest drive returned (so no drive left out can tie
+        with it); a query that falls short (its own sequence's drives are dropped, or a tie at
+        the edge) asks again for four times as many, up to the whole pool.
         """
         from scipy.spatial import cKDTree
 
@@ -467,26 +334,19 @@ class MotionPool:
             tree = arrays[f'{kind}_tree'] = cKDTree(space)
         total = len(space)
         out = np.empty((len(queries), k), dtype=np.int64)
-        # Twice k when drives of the own sequence may come back and be dropped; else one more
-        # than k is enough to see whether the k-th is tied with the next.
         pending, ask = np.arange(len(queries)), (2 * k if exclude.any() else k + 1)
         while pending.size:
             ask = min(total, ask)
             q = queries[pending]
             found = tree.query(q, k=ask)[1].reshape(len(pending), ask)
-            enough = np.count_nonzero(~exclude[found], axis=1) >= k
-            rows, found, q = pending[enough], found[enough], q[enough]
             d = space[found] - q[:, None, :]
             d2 = np.where(exclude[found], np.inf, np.einsum('fnk,fnk->fn', d, d))
             order = np.lexsort((found, d2), axis=-1)[:, :k]
-            out[rows] = np.take_along_axis(found, order, axis=1)
-            if ask < total and rows.size:
-                kth = np.take_along_axis(d2, order[:, -1:], axis=1)[:, 0]
-                far = space[found[:, -1]] - q
-                unsure = ~(kth < np.einsum('fk,fk->f', far, far) * (1.0 - 1e-9))
-                if unsure.any():
-                    out[rows[unsure]] = self._brute_nearest(space, q[unsure], exclude, k)
-            pending, ask = pending[~enough], 4 * ask
+            kth = np.take_along_axis(d2, order[:, -1:], axis=1)[:, 0]
+            far = space[found[:, -1]] - q
+            done = (kth < np.einsum('fk,fk->f', far, far) * (1.0 - 1e-9)) | (ask == total)
+            out[pending[done]] = np.take_along_axis(found, order, axis=1)[done]
+            pending, ask = pending[~done], 4 * ask
         return out
 
     def percentiles(self, motion: Motion, sequence: str
@@ -815,20 +675,16 @@ class OfflineRefiner:
         return self.describe_many([frame])[0]
 
     def describe_many(self, frames: Sequence[Frame]) -> List[Refinement]:
-        """:meth:`describe` of several frames: motion, Stage 2 percentiles and obstacles are
-        computed for all of them at once (array operations instead of per-frame calls)."""
+        """:meth:`describe` of several frames: the Stage 2 percentiles of a sequence's frames
+        and the obstacles of all frames are looked up together."""
         n = len(frames)
         motions: List[Optional[Motion]] = [None] * n
-        groups: Dict[Tuple[str, Tuple[int, ...]], List[int]] = {}
+        groups: Dict[str, List[int]] = {}
         for i, f in enumerate(frames):
-            groups.setdefault((f.sequence, np.shape(f.waypoints)), []).append(i)
+            groups.setdefault(f.sequence, []).append(i)
         pct: List[Tuple[Optional[float], Optional[float]]] = [(None, None)] * n
-        for (sequence, shape), index in groups.items():
-            if len(shape) == 2 and shape[1] == 3:
-                found = motion_features_batch(np.stack([frames[i].waypoints for i in index]),
-                                              self.config)
-            else:
-                found = [motion_features(frames[i].waypoints, self.config) for i in index]
+        for sequence, index in groups.items():
+            found = [motion_features(frames[i].waypoints, self.config) for i in index]
             if self.pool is not None:
                 for i, p in zip(index, self.pool.percentiles_many(found, sequence)):
                     pct[i] = p

@@ -9,8 +9,6 @@ this small the per-call overhead of numpy costs more than the work.
 """
 from __future__ import annotations
 
-import os
-import re
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -69,44 +67,21 @@ def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
                          ) -> List[Optional[List[Obstacle]]]:
     """:func:`obstacles_near_path` of many frames, each from its occupancy file.
 
-    A dense C-order uint8 ``.npy`` grid (how ORAD-3D and our world store it) is read with
-    positioned reads of just the x-rows the corridor reaches, a fraction of the file; any
-    other file goes through ``metrics.load_occupancy``. The geometry of all frames is then
-    done in one set of array operations (per-frame numpy calls on grids this small cost more
-    in overhead than in work). An entry is None where the file could not be read or is not an
-    occupancy grid.
+    Files are read with ``metrics.load_occupancy``, which maps a dense ``.npy`` grid (how
+    ORAD-3D and our world store it) instead of reading it, so only the x-rows the corridor
+    reaches are read from disk. The geometry of all frames is then done in one set of array
+    operations (per-frame numpy calls on grids this small cost more in overhead than in
+    work). An entry is None where the file could not be read or is not an occupancy grid.
     """
     finder = _ObstacleFinder(corridor, on_path, origin, resolution, labels)
     failed = set()
-    layout_cache: Dict[Tuple[bytes, int], Optional[Tuple[int, Tuple[int, int, int]]]] = {}
     for i, (geometry, path) in enumerate(zip(finder.geometry(waypoints), paths)):
         try:
-            if not finder.add_npy(i, geometry, path, layout_cache):
-                finder.add_grid(i, geometry, load_occupancy(path))
+            finder.add_grid(i, geometry, load_occupancy(path))
         except (OSError, ValueError):
             failed.add(i)
     found = finder.run(len(paths))
     return [None if i in failed else (found[i] or []) for i in range(len(paths))]
-
-
-_NPY_HEADER = re.compile(r"\{'descr': '\|u1', 'fortran_order': False, "
-                         r"'shape': \((\d+), (\d+), (\d+)\), \}")
-
-
-def _npy_layout(head: bytes, size: int) -> Optional[Tuple[int, Tuple[int, int, int]]]:
-    """``(data offset, shape)`` of a version-1 ``.npy`` holding a C-order uint8 3-D array of
-    exactly ``size`` bytes, from the file's first bytes; None for anything else (which then
-    goes through numpy's own reader)."""
-    if head[:6] != b'\x93NUMPY' or len(head) < 10 or head[6] != 1:
-        return None
-    length = int.from_bytes(head[8:10], 'little')
-    match = _NPY_HEADER.match(head[10:10 + length].decode('latin1'))
-    if match is None or len(head) < 10 + length:
-        return None
-    shape = tuple(int(v) for v in match.groups())
-    if 10 + length + shape[0] * shape[1] * shape[2] != size:
-        return None
-    return 10 + length, shape
 
 
 class _ObstacleFinder:
@@ -166,37 +141,8 @@ class _ObstacleFinder:
         box = self._clip(box, grid.shape)
         if box is not None:
             lo_ix, hi_ix, lo_iy, hi_iy = box
-            self._add(frame, polyline, lo_ix, lo_iy, grid[lo_ix:hi_ix, lo_iy:hi_iy])
-
-    def add_npy(self, frame: int, geometry, path, layout_cache: dict) -> bool:
-        """Read the corridor rows of a dense uint8 ``.npy``; False: not such a file."""
-        if not str(path).endswith('.npy'):
-            return False
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            head, size = os.pread(fd, 256, 0), os.fstat(fd).st_size
-            key = (head, size)
-            if key not in layout_cache:
-                layout_cache.clear()  # one entry: a sequence's files share one header
-                layout_cache[key] = _npy_layout(head, size)
-            layout = layout_cache[key]
-            if layout is None:
-                return False
-            offset, shape = layout
-            polyline, box = geometry
-            box = self._clip(box, shape)
-            if box is None:
-                return True
-            lo_ix, hi_ix, lo_iy, hi_iy = box
-            row = shape[1] * shape[2]
-            data = os.pread(fd, (hi_ix - lo_ix) * row, offset + lo_ix * row)
-        finally:
-            os.close(fd)
-        if len(data) != (hi_ix - lo_ix) * row:
-            raise ValueError(f'{path}: occupancy file is shorter than its header says')
-        slab = np.frombuffer(data, dtype=np.uint8).reshape(hi_ix - lo_ix, *shape[1:])
-        self._add(frame, polyline, lo_ix, lo_iy, slab[:, lo_iy:hi_iy])
-        return True
+            crop = np.ascontiguousarray(grid[lo_ix:hi_ix, lo_iy:hi_iy])
+            self._add(frame, polyline, lo_ix, lo_iy, crop)
 
     def run(self, count: int) -> List[Optional[List[Obstacle]]]:
         """Obstacles per frame index (None: nothing near, including frames never added)."""

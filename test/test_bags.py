@@ -1,7 +1,9 @@
 """rosbag2 / MCAP drives -> Frame records: geometry against closed-form motion, every pose source
-and storage, skips, image extraction, topic selection, truncated and corrupt bags."""
+and storage (stored, zstd and lz4 chunks, sqlite3, bare MCAP), skips, image extraction, topic
+selection, truncated and corrupt bags, and a pose memory that does not grow with the drive."""
 import os
 import shutil
+import struct
 import sys
 from pathlib import Path
 
@@ -15,9 +17,10 @@ from bag_drives import (analytic_future, base_image, image_for,  # noqa: E402
                         write_arc_bag)
 
 from offroad_vla_planner.trajectory import ros_to_model  # noqa: E402
-from offroad_vla_training.bags import (BagReadError, interpolate_poses,  # noqa: E402
-                                       iter_bag_frames, ms_timestamp, quat_rotate,
-                                       read_bag_frames, select_topics, slerp)
+from offroad_vla_training.bag_poses import PoseTrack, interpolate_poses  # noqa: E402
+from offroad_vla_training.bags import (BagReadError, iter_bag_frames,  # noqa: E402
+                                       ms_timestamp, open_bag, read_bag_frames,
+                                       select_topics)
 from offroad_vla_training.frames import SkipReport  # noqa: E402
 
 START_NS = 1_700_000_000_000_000_000
@@ -143,25 +146,54 @@ def test_topic_selection(bags):
         list(iter_bag_frames(bags['odom'], '/nonexistent', image_topic='/nope'))
 
 
-def test_slerp_interpolation_is_exact_on_uniform_rotation():
+def test_interpolation_is_linear_in_position_and_uniform_in_rotation():
     from scipy.spatial.transform import Rotation
 
-    stamps = np.array([0, 1_000_000_000])
-    quats = Rotation.from_euler('z', [[0.0], [1.0]]).as_quat()
-    p, q = interpolate_poses(stamps, [[0, 0, 0], [2, 4, 6]], quats, [250_000_000])
-    np.testing.assert_allclose(p[0], [0.5, 1.0, 1.5])
-    np.testing.assert_allclose(Rotation.from_quat(q[0]).as_euler('xyz')[2], 0.25)
-    # Against scipy on random rotations, including the sign-flipped (long-way) quaternion.
-    rng = np.random.default_rng(1)
-    a, b = Rotation.random(20, random_state=rng), Rotation.random(20, random_state=rng)
-    qb = b.as_quat() * np.where(rng.random(20) < 0.5, -1, 1)[:, None]
-    frac = rng.random(20)
-    got = slerp(a.as_quat(), qb, frac)
-    want = a * Rotation.from_rotvec((a.inv() * b).as_rotvec() * frac[:, None])
-    np.testing.assert_allclose((Rotation.from_quat(got).inv() * want).magnitude(), 0,
-                               atol=1e-9)
-    v = rng.normal(size=(20, 3))
-    np.testing.assert_allclose(quat_rotate(a.as_quat(), v), a.apply(v), atol=1e-12)
+    stamps = np.array([0, 1_000_000_000, 2_000_000_000])
+    quats = Rotation.from_euler('z', [[0.0], [1.0], [3.0]]).as_quat()
+    p, q = interpolate_poses(stamps, [[0, 0, 0], [2, 4, 6], [2, 4, 8]], quats,
+                             [250_000_000, 1_500_000_000])
+    np.testing.assert_allclose(p, [[0.5, 1.0, 1.5], [2.0, 4.0, 7.0]])
+    np.testing.assert_allclose(Rotation.from_quat(q).as_euler('xyz')[:, 2], [0.25, 2.0])
+
+
+def test_pose_track_checks_and_forgets_what_no_image_needs():
+    track = PoseTrack()
+    for i in range(100):
+        assert track.append(i * 20_000_000, (i * 0.1, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+    assert not track.append(5, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))  # backwards
+    assert not track.append(10**10, (np.nan, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+    assert not track.append(10**10, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert (track.out_of_order, track.invalid) == (1, 2)
+    times = np.array([[1_010_000_000, 1_510_000_000]])
+    before, _, problems = track.sample(times, 100_000_000)
+    assert problems == [None]
+    track.forget_before(1_010_000_000)
+    assert len(track.arrays()[0]) == 100 - 50  # from the pose at 1.00 s on
+    after, _, _ = track.sample(times, 100_000_000)
+    np.testing.assert_array_equal(after, before)
+    np.testing.assert_allclose(after[0, :, 0], [5.05, 7.55])
+    _, _, (problem,) = track.sample([[1_500_000_000, 2_500_000_000]], 100_000_000)
+    assert problem.category == 'not enough future'
+
+
+def test_long_drive_holds_a_few_seconds_of_poses(tmp_path, monkeypatch):
+    """The converter forgets poses as images are decided: the pose arrays never hold more
+    than the horizon and a batch of images of odometry, however long the drive."""
+    bag = tmp_path / 'long'
+    write_arc_bag(bag, duration=30.0, width=16, height=12)
+    held = []
+    original = PoseTrack.sample
+
+    def spy(self, times, max_gap):
+        held.append(len(self.arrays()[0]))
+        return original(self, times, max_gap)
+
+    monkeypatch.setattr(PoseTrack, 'sample', spy)
+    frames, report = _frames(bag, tmp_path / 'img')
+    assert len(frames) == 260 and report.counts == {'not enough future': 40}
+    # 4 s of horizon and a batch of 16 images (1.6 s) at 50 Hz, and the poses read since.
+    assert max(held) < 50 * (4 + 1.6 + 1) < 1501
 
 
 @pytest.mark.parametrize('damage', ['truncate', 'garbage'])
@@ -231,40 +263,87 @@ def test_synthetic_drive_as_orad3d_and_as_mcap_gives_the_same_trajectories(
     assert compared >= 4 * 25
 
 
-@pytest.mark.parametrize('little_endian', [True, False])
-def test_cdr_fast_paths_agree_with_full_deserialization(little_endian):
-    from offroad_vla_training.bag_writer import Messages
-    from offroad_vla_training.bags import (camera_info_from_cdr, compressed_payload,
-                                           pose_from_cdr)
+def _rewrite(src: Path, dst: Path, compression: str, chunk_size: int = 200_000,
+             order=None) -> None:
+    """The messages of ``src`` (an MCAP file) written again by the mcap library, with chunk
+    ``compression`` and checksums; ``order`` permutes the messages before writing."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
 
-    msgs = Messages()
-    store = msgs.store
-    for frame_id in ('', 'o', 'odom', 'odom_frame', 'a' * 13):
-        for child in ('', 'base_link', 'bl'):
-            odom = msgs.odometry(1_700_000_000_123_456_789, (1.5, -2.25, 3.0),
-                                 (0.1, 0.2, 0.3, 0.9), frame_id=frame_id, child=child)
-            data = store.serialize_cdr(odom, 'nav_msgs/msg/Odometry', little_endian=little_endian)
-            stamp, p, q = pose_from_cdr(data, 'nav_msgs/msg/Odometry')
-            assert stamp == 1_700_000_000_123_456_789
-            assert p == (1.5, -2.25, 3.0) and q == (0.1, 0.2, 0.3, 0.9)
-        ps = msgs.pose_stamped(5, (4.0, 5.0, 6.0), (0.0, 0.0, 1.0, 0.0), frame_id=frame_id)
-        data = store.serialize_cdr(ps, 'geometry_msgs/msg/PoseStamped',
-                                   little_endian=little_endian)
-        assert pose_from_cdr(data, 'geometry_msgs/msg/PoseStamped') == (
-            5, (4.0, 5.0, 6.0), (0.0, 0.0, 1.0, 0.0))
-        for fmt in ('jpeg', 'rgb8; jpeg compressed bgr8'):
-            payload = bytes(range(7)) + b'\xff\xd8\xff'
-            img = msgs.compressed_image(9, payload, fmt=fmt, frame_id=frame_id)
-            data = store.serialize_cdr(img, 'sensor_msgs/msg/CompressedImage',
-                                       little_endian=little_endian)
-            assert compressed_payload(data) == payload
-        for width in (64, 1280):
-            K = np.array([[700.5, 0, width / 2], [0, 701.25, 360.0], [0, 0, 1]])
-            info = msgs.camera_info(3, K, width, 720, frame_id=frame_id or 'c')
-            data = store.serialize_cdr(info, 'sensor_msgs/msg/CameraInfo',
-                                       little_endian=little_endian)
-            got_frame, got_k = camera_info_from_cdr(data)
-            assert got_frame == (frame_id or 'c')
-            np.testing.assert_array_equal(got_k, K)
-    assert pose_from_cdr(b'\x00\x01\x00\x00\x01', 'nav_msgs/msg/Odometry') is None
-    assert compressed_payload(b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\xff\xff\xff\x7f') is None
+    with open(src, 'rb') as stream:
+        records = list(make_reader(stream).iter_messages(log_time_order=False))
+    if order is not None:
+        records = [records[i] for i in order]
+    kind = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
+            '': CompressionType.NONE}[compression]
+    with open(dst, 'wb') as out:
+        writer = Writer(out, chunk_size=chunk_size, compression=kind, enable_crcs=True)
+        writer.start(profile='ros2', library='test')
+        schemas, channels = {}, {}
+        for schema, channel, message in records:
+            if schema.name not in schemas:
+                schemas[schema.name] = writer.register_schema(schema.name, schema.encoding,
+                                                              schema.data)
+            if channel.topic not in channels:
+                channels[channel.topic] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.name])
+            writer.add_message(channels[channel.topic], message.log_time, message.data,
+                               message.publish_time, message.sequence)
+        writer.finish()
+
+
+@pytest.fixture(scope='module')
+def chunked(tmp_path_factory):
+    """A drive whose 256x144 frames span many MCAP chunks."""
+    bag = tmp_path_factory.mktemp('chunked') / 'drive'
+    write_arc_bag(bag, duration=6.0, width=256, height=144)
+    return bag
+
+
+def _same_frames(got, reference):
+    assert [f.timestamp for f in got] == [f.timestamp for f in reference] and reference
+    for a, b in zip(got, reference):
+        np.testing.assert_array_equal(a.waypoints, b.waypoints)
+
+
+@pytest.mark.parametrize('layout', ['zstd', 'lz4', 'overlapping'])
+def test_compressed_and_overlapping_chunks_give_the_same_frames(chunked, tmp_path, layout):
+    """Chunks compressed by the mcap library's writer, with checksums; or chunks overlapping
+    in time (the last message moved to the front), which rosbags merges in log order."""
+    bag = tmp_path / layout
+    shutil.copytree(chunked, bag)
+    file = next(bag.glob('*.mcap'))
+    if layout == 'overlapping':
+        with open_bag(chunked) as source:
+            count = sum(1 for _ in source.messages())
+        _rewrite(next(chunked.glob('*.mcap')), file, '', chunk_size=50_000,
+                 order=[count - 1] + list(range(count - 1)))
+    else:
+        _rewrite(next(chunked.glob('*.mcap')), file, layout)
+    _same_frames(list(iter_bag_frames(bag, tmp_path / 'b')),
+                 list(iter_bag_frames(chunked, tmp_path / 'a')))
+
+
+def test_a_corrupt_chunk_inside_an_indexed_file_keeps_the_part_before_it(chunked, tmp_path):
+    """The index and footer are intact, a chunk late in the file is not: the frames before
+    it come through and the error names the file."""
+    from mcap.reader import make_reader
+
+    broken = tmp_path / 'broken'
+    shutil.copytree(chunked, broken)
+    file = next(broken.glob('*.mcap'))
+    data = bytearray(file.read_bytes())
+    with open(file, 'rb') as stream:
+        chunks = make_reader(stream).get_summary().chunk_indexes
+    start = sorted(c.chunk_start_offset for c in chunks)[int(len(chunks) * 0.85)]
+    # Inside the chunk (after opcode, length, start and end time, size, crc, compression and
+    # records length), the first record's length: far past the end of the chunk.
+    (name_length,) = struct.unpack_from('<I', data, start + 9 + 28)
+    at = start + 9 + 28 + 4 + name_length + 8
+    data[at + 1:at + 9] = struct.pack('<Q', 1 << 40)
+    file.write_bytes(bytes(data))
+    reference = list(iter_bag_frames(chunked, tmp_path / 'ref'))
+    got = read_bag_frames(broken, tmp_path / 'out')
+    assert isinstance(got.error, BagReadError) and str(broken) in str(got.error)
+    assert 0 < len(got.frames) < len(reference)
+    _same_frames(got.frames, reference[:len(got.frames)])

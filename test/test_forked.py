@@ -1,19 +1,12 @@
-"""Work split across forked processes: same results as one process, in order, whatever a child
-does; and ``build_sft --bag`` writes the same records split as in one process."""
-import json
+"""Work split across forked processes (``synthetic.generate_world(workers=...)``): same results as
+one process, in order, whatever a child does."""
 import logging
 import multiprocessing
 import os
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bag_drives import write_arc_bag  # noqa: E402
-
-from offroad_vla_training import build_sft, forked  # noqa: E402
+from offroad_vla_training import forked
 
 needs_fork = pytest.mark.skipif(not forked.can_fork(), reason='needs Linux and 2 CPUs')
 
@@ -94,37 +87,3 @@ def test_an_error_here_stops_the_children():
     with pytest.raises(KeyError):
         forked.map_parts(fn, list(range(600)), parts=2, min_part=100)
     assert not [p for p in multiprocessing.active_children() if p.is_alive()]
-
-
-@needs_fork
-def test_build_sft_bag_records_split_across_processes_are_the_same(tmp_path, monkeypatch):
-    bag = tmp_path / 'drive'
-    write_arc_bag(bag, duration=12.0)
-    out = {}
-    for name, parallel in (('one', False), ('split', True)):
-        calls = []
-
-        def spy(fn, items, real=forked.map_parts, **kw):
-            calls.append(len(items))
-            return real(fn, items, **kw) if parallel else [fn(items, True)]
-
-        monkeypatch.setattr(build_sft, 'map_parts', spy)
-        monkeypatch.setattr(build_sft, 'PARALLEL_MIN', 16)
-        path = tmp_path / name / 'sft.jsonl'
-        argv = ['--bag', str(bag), '--out', str(path), '--no-progress',
-                '--report', str(tmp_path / name / 'report.json')]
-        assert build_sft.main(argv) == 0
-        assert calls and calls[0] > 16
-        out[name] = (path.read_text().replace(f'/{name}/', '/X/'),
-                     json.loads((tmp_path / name / 'report.json').read_text())['skips'])
-    assert out['one'][0] == out['split'][0] and out['one'][0].count('\n') == calls[0]
-    assert out['one'][1] == out['split'][1]
-
-
-def test_the_llm_refiner_is_not_forked():
-    describer = build_sft.Describer('refined', 'reason')
-    describer.refiner = type('Llm', (), {'name': 'llm'})()
-    assert not describer.fork_safe()
-    describer.refiner = type('Offline', (), {'name': 'offline'})()
-    assert describer.fork_safe()
-    assert build_sft.Describer('raw', 'reason').fork_safe()

@@ -1,5 +1,6 @@
-"""Metrics of DESIGN.md section 5: hand-computed cases, invariants, the fast clearance against a
-straightforward reference, occupancy formats, and the real VLM answers against real GT."""
+"""Metrics of DESIGN.md section 5: hand-computed cases, invariants, the definitions written out
+plainly (BEV labels, clearances, S_trav, S_z), occupancy formats, and the real VLM answers
+against real GT."""
 import json
 import math
 
@@ -303,56 +304,37 @@ def test_s_trav_free_grid_outside_grid_and_errors():
         M.traversability_compliance(path, np.zeros((100, 100)))
 
 
-def test_fast_bev_and_clearance_equal_reference():
+def test_bev_and_clearance_follow_the_definition():
+    """The lowest occupied voxel decides a column; a cell's clearance is its Euclidean
+    distance to the nearest non-traversable cell (0 on one, +inf when there is none)."""
     rng = np.random.default_rng(1)
-    for _ in range(20):
+    for _ in range(10):
         occ = random_grid(rng)
-        nt = M.bev_nontraversable(occ)
-        assert np.array_equal(nt, reference_bev(occ))
-        assert np.array_equal(nt, M._bev_reference(occ, 255, M.NON_TRAVERSABLE_LABELS))
-        ix, iy = np.nonzero(np.ones(nt.shape, bool))
-        fast = M.clearance_at(nt, ix, iy)
-        assert np.array_equal(fast, (ndimage.distance_transform_edt(~nt) * 0.5)[ix, iy])
-    for _ in range(300):  # small odd shapes, sparse to dense, incl. no obstacle at all
+        assert np.array_equal(M.bev_nontraversable(occ), reference_bev(occ))
+        assert np.array_equal(M.bev_nontraversable(occ.astype(np.int64)), reference_bev(occ))
+    for _ in range(100):  # small odd shapes, sparse to dense, incl. no obstacle at all
         shape = tuple(int(v) for v in rng.integers(1, 25, size=2))
-        nt = rng.random(shape) < rng.choice([0.0, 0.01, 0.1, 0.5, 0.95])
-        ix, iy = np.nonzero(np.ones(shape, bool))
-        fast = M.clearance_at(nt, ix, iy, 0.5)
-        ref = M.clearance_map(nt, 0.5)
-        assert np.array_equal(fast, ref[ix, iy])
-        if not nt.any():
-            assert np.all(np.isinf(fast))
+        nt = rng.random(shape) < rng.choice([0.0, 0.01, 0.1, 0.5, 1.0])
+        got = M.clearance_map(nt, 0.5)
+        bad = np.argwhere(nt)
+        for cell in np.ndindex(shape):
+            expected = (0.5 * np.sqrt(((bad - cell) ** 2).sum(axis=1)).min() if len(bad)
+                        else np.inf)
+            assert got[cell] == expected
 
 
-@pytest.mark.parametrize('pairs', [0, 10**9])  # force the column pass, then brute force
-def test_both_clearance_strategies_equal_edt(monkeypatch, pairs):
-    monkeypatch.setattr(M, '_BRUTE_FORCE_PAIRS', pairs)
-    rng = np.random.default_rng(7)
-    for _ in range(60):
-        shape = tuple(int(v) for v in rng.integers(1, 40, size=2))
-        nt = rng.random(shape) < rng.choice([0.002, 0.05, 0.3, 0.9])
-        ix, iy = np.nonzero(np.ones(shape, bool))
-        order = rng.permutation(len(ix))  # queries in any order, repeated cells too
-        ix, iy = np.concatenate([ix[order], ix]), np.concatenate([iy[order], iy])
-        assert np.array_equal(M.clearance_at(nt, ix, iy, 0.4), M.clearance_map(nt, 0.4)[ix, iy])
-    full = np.ones((5, 7), bool)
-    assert np.array_equal(M.clearance_at(full, [0, 4], [6, 3]), [0.0, 0.0])
-    with pytest.raises(IndexError):
-        M.clearance_at(full, [5], [0])
-
-
-def test_fast_s_trav_equals_reference_on_random_grids_and_paths():
+def test_s_trav_equals_the_definition_on_random_grids_and_paths():
     rng = np.random.default_rng(2)
     checked = 0
     for trial in range(120):
         occ = random_grid(rng)
         path = random_path(rng)
-        fast = M.traversability_compliance(path, occ)
+        got = M.traversability_compliance(path, occ)
         ref = reference_trav(path, occ)
         if math.isnan(ref):
-            assert math.isnan(fast)
+            assert math.isnan(got)
             continue
-        assert fast == pytest.approx(ref, abs=1e-9), trial
+        assert got == pytest.approx(ref, abs=1e-9), trial
         checked += 1
     assert checked > 80
 
@@ -360,14 +342,14 @@ def test_fast_s_trav_equals_reference_on_random_grids_and_paths():
 def test_s_trav_other_grid_sizes_and_parameters():
     rng = np.random.default_rng(3)
     for _ in range(10):
-        occ = random_grid(rng, shape=(40, 60, 9))  # not the fast-path layout
+        occ = random_grid(rng, shape=(40, 60, 9))  # not the ORAD-3D layout
         path = random_path(rng)
         kw = dict(origin=(-10.0, 2.0, 0.0), resolution=0.4, alpha=1.5, k=7,
                   thresholds=(0.3, 0.8), lam=2.0)
-        fast = M.traversability_compliance(path, occ, **kw)
+        got = M.traversability_compliance(path, occ, **kw)
         ref = reference_trav(path, occ, origin=kw['origin'], res=0.4, alpha=1.5, k=7,
                              thresholds=(0.3, 0.8), lam=2.0)
-        assert (math.isnan(fast) and math.isnan(ref)) or fast == pytest.approx(ref, abs=1e-9)
+        assert (math.isnan(got) and math.isnan(ref)) or got == pytest.approx(ref, abs=1e-9)
 
 
 @settings(max_examples=40, deadline=None)
@@ -430,17 +412,17 @@ def test_s_z_identical_zero_and_undefined_when_short():
     assert math.isnan(M.elevation_terms([1.0], [0.0])['s_z'])
 
 
-def test_s_z_equals_reference_and_numpy_gradient():
+def test_s_z_equals_the_definition():
     rng = np.random.default_rng(4)
     for _ in range(60):
         pred, gt = random_path(rng), random_path(rng)
         for center in (False, True):
-            fast = M.elevation_consistency(pred, gt, center=center)
+            got = M.elevation_consistency(pred, gt, center=center)
             ref = reference_sz(pred, gt, center=center)
             if math.isnan(ref):
-                assert math.isnan(fast)
+                assert math.isnan(got)
             else:
-                assert fast == pytest.approx(ref, rel=1e-9, abs=1e-12)
+                assert got == pytest.approx(ref, rel=1e-9, abs=1e-12)
 
 
 @settings(max_examples=60, deadline=None)

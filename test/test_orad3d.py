@@ -231,27 +231,26 @@ def test_target_batches_equal_the_light_frames(mini):
                                   np.stack([f.waypoints for f in light]))
 
 
-def test_clean_poses_fast_path_equals_the_line_parser(mini, tmp_path):
+def test_poses_header_line_and_bad_lines(mini, tmp_path):
     root, _ = mini
     path = root / 'training' / 'y0613_1509' / 'poses.txt'
-    fast = orad3d.read_poses(path)
-    assert orad3d._poses_if_clean(path.read_text().splitlines()) is not None
-    # A header line sends the same numbers through the careful line-by-line parser.
-    slow_path = tmp_path / 'poses.txt'
-    slow_path.write_text('ts,x,y,z,roll,pitch,yaw\n' + path.read_text())
-    assert orad3d._poses_if_clean(slow_path.read_text().splitlines()) is None
-    slow = orad3d.read_poses(slow_path)
-    np.testing.assert_array_equal(fast.ts_ms, slow.ts_ms)
-    np.testing.assert_array_equal(fast.xyz, slow.xyz)
-    np.testing.assert_array_equal(fast.rpy_deg, slow.rpy_deg)
-    assert fast.problems == slow.problems == [] and len(fast.bad_ms) == len(slow.bad_ms) == 0
-    # Anything unusual goes to the careful parser, which names it.
+    clean = orad3d.read_poses(path)
+    assert clean.problems == [] and len(clean.bad_ms) == 0 and len(clean) > 10
+    # A header line is ignored: the same numbers.
+    other = tmp_path / 'poses.txt'
+    other.write_text('ts,x,y,z,roll,pitch,yaw\n' + path.read_text())
+    headed = orad3d.read_poses(other)
+    np.testing.assert_array_equal(headed.ts_ms, clean.ts_ms)
+    np.testing.assert_array_equal(headed.xyz, clean.xyz)
+    np.testing.assert_array_equal(headed.rpy_deg, clean.rpy_deg)
+    # A bad line is dropped and named, its timestamp kept when readable.
     lines = path.read_text().splitlines()
-    for bad in (lines[3].replace(',', ',x', 1), lines[3] + ',7', lines[2]):
-        text = '\n'.join(lines[:3] + [bad] + lines[4:])
-        assert orad3d._poses_if_clean(text.splitlines()) is None
-        slow_path.write_text(text)
-        assert len(orad3d.read_poses(slow_path).problems) == 1
+    for bad, kept_ts in ((lines[3].replace(',', ',x', 1), True), (lines[3] + ',7', True),
+                         (lines[2], True)):
+        other.write_text('\n'.join(lines[:3] + [bad] + lines[4:]))
+        poses = orad3d.read_poses(other)
+        assert len(poses.problems) == 1 and poses.problems[0].startswith('line 4: ')
+        assert len(poses) == len(clean) - 1 and len(poses.bad_ms) == int(kept_ts)
 
 
 def test_one_calibration_text_is_parsed_once_per_sequence(mini):

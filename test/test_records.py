@@ -66,8 +66,13 @@ def refined_records(synthetic_root, tmp_path_factory):
     return read_jsonl(out), json.loads(report.read_text())
 
 
+def _sequence_with_local_paths(split_dir):
+    """The sequence with the most local_path files (a slow drive may have none)."""
+    return max(sorted(split_dir.iterdir()), key=lambda s: len(list((s / 'local_path').iterdir())))
+
+
 def test_layout_matches_design_section_4(synthetic_root):
-    seq = sorted((synthetic_root / 'training').iterdir())[0]
+    seq = _sequence_with_local_paths(synthetic_root / 'training')
     stamps = sorted(p.stem for p in (seq / 'image_data').iterdir())
     assert stamps and all(re.fullmatch(r'\d{13}', s) for s in stamps)
     ts, poses = poses_file(seq / 'poses.txt')
@@ -158,7 +163,7 @@ def test_raw_trajectory_only_and_local_path_options(synthetic_root, tmp_path):
 
 def test_corrupt_inputs_produce_no_record(synthetic_root, tmp_path, capsys):
     root = tmp_path / 'ORAD-3D'
-    src = sorted((synthetic_root / 'training').iterdir())[0]
+    src = _sequence_with_local_paths(synthetic_root / 'training')
     seq = root / 'training' / src.name
     shutil.copytree(src, seq)
     # Early frames that have a local_path and 4 s of future.
@@ -233,19 +238,14 @@ def test_calib_fixture_text_is_the_design_format():
         ['cam_K', 'cam_RT', 'lidar_R', 'lidar_T']
 
 
-def test_record_lines_parse_the_same_with_either_encoder(refined_records, monkeypatch):
+def test_record_lines_are_compact_json_of_plain_values(refined_records):
     from offroad_vla_training import records
 
-    assert records._orjson is not None  # the data extra installs it
     rows = refined_records[0][:20]
-    fast = [records.dumps(r) for r in rows]
-    monkeypatch.setattr(records, '_orjson', None)
-    slow = [records.dumps(r) for r in rows]
-    assert [json.loads(line) for line in fast] == [json.loads(line) for line in slow] == rows
-    assert all('\n' not in line for line in fast + slow)
-    # Values a caller might leave in numpy form are written as plain numbers either way.
-    odd = {'x': np.float64(0.25), 'n': np.int64(3), 'a': np.arange(3), 'p': Path('/a/b')}
-    expected = {'x': 0.25, 'n': 3, 'a': [0, 1, 2], 'p': '/a/b'}
-    assert json.loads(records.dumps(odd)) == expected
-    monkeypatch.undo()
-    assert json.loads(records.dumps(odd)) == expected
+    lines = [records.dumps(r) for r in rows]
+    assert [json.loads(line) for line in lines] == rows
+    assert all('\n' not in line and ', ' not in line[:200] for line in lines)
+    # Values a caller might leave in numpy form are written as plain numbers; text is UTF-8.
+    odd = {'x': np.float64(0.25), 'n': np.int64(3), 'a': np.arange(3), 'p': Path('/a/b'),
+           't': 'naïve'}
+    assert records.dumps(odd) == '{"x":0.25,"n":3,"a":[0,1,2],"p":"/a/b","t":"naïve"}'

@@ -340,23 +340,6 @@ def _random_paths(rng, n=400):
     return paths
 
 
-def test_vectorised_motion_features_equal_the_scalar_ones(synthetic_frames):
-    rng = np.random.default_rng(7)
-    for paths in (np.stack([f.waypoints for f in synthetic_frames]), _random_paths(rng)):
-        batch = refine.motion_features_batch(paths)
-        assert len(batch) == len(paths)
-        for fast, path in zip(batch, paths):
-            slow = motion_features(path)
-            for name in fast.__dataclass_fields__:
-                a, b = getattr(fast, name), getattr(slow, name)
-                if isinstance(a, float):
-                    assert a == pytest.approx(b, rel=1e-12, abs=1e-12), name
-                else:
-                    assert a == b, name
-    assert {m.turn for m in refine.motion_features_batch(_random_paths(rng))} == set(
-        refine.TURNS)
-
-
 def _reference_percentile(rows, kind, motion, sequence, k=24):
     """The Stage 2 rule written out plainly: the k nearest pooled drives of other
     sequences (ties by pool order), then the share below the value (ties count half)."""
@@ -398,39 +381,39 @@ def test_batched_stage2_percentiles_equal_the_plain_rule(synthetic_frames):
         expected = (_reference_percentile(rows, 'turn', motion, sequence),
                     _reference_percentile(rows, 'slope', motion, sequence))
         assert pool.percentiles(motion, sequence) == pytest.approx(expected, abs=1e-12)
-    # A whole sequence at once (as describe_many does), also one the pool has never seen;
-    # by brute force and through the k-d tree that large pools use.
-    for brute_force_max in (10_000, 0):
-        pool.brute_force_max = brute_force_max
-        for sequence in ('s2', 's9', 'unseen'):
-            mine = [r for r in rows if r[0] == sequence] or rows[:30]
-            got = pool.percentiles_many([r[1] for r in mine], sequence)
-            assert len(got) == len(mine)
-            for (_, motion, _), pair in zip(mine, got):
-                assert pair == pytest.approx(
-                    (_reference_percentile(rows, 'turn', motion, sequence),
-                     _reference_percentile(rows, 'slope', motion, sequence)), abs=1e-12)
+    # A whole sequence at once (as describe_many does), also one the pool has never seen.
+    for sequence in ('s2', 's9', 'unseen'):
+        mine = [r for r in rows if r[0] == sequence] or rows[:30]
+        got = pool.percentiles_many([r[1] for r in mine], sequence)
+        assert len(got) == len(mine)
+        for (_, motion, _), pair in zip(mine, got):
+            assert pair == pytest.approx(
+                (_reference_percentile(rows, 'turn', motion, sequence),
+                 _reference_percentile(rows, 'slope', motion, sequence)), abs=1e-12)
 
 
-def test_tree_neighbours_equal_brute_force_with_ties():
+def test_nearest_drives_with_ties_are_taken_in_pool_order():
+    """The k nearest by squared distance, equal distances in pool order, the excluded
+    drives (the query's own sequence) never: also where ties sit at the edge of what the
+    k-d tree returns and where the own sequence fills the whole neighbourhood."""
     from offroad_vla_training.refine import MotionPool
 
     rng = np.random.default_rng(5)
     pool = MotionPool()
     # Coarse values: many drives at exactly the same place in the retrieval space.
     space = np.round(rng.normal(size=(3000, 2)), 1)
-    exclude = rng.random(3000) < 0.1
-    queries = np.round(rng.normal(size=(500, 2)), 1)
     pool._frozen = {'turn': (np.zeros(3000, dtype=np.int64), np.zeros(3000), space)}
-    # Also the query's own sequence filling its whole neighbourhood (the tree must ask again).
+    exclude = rng.random(3000) < 0.1
+    queries = np.round(rng.normal(size=(300, 2)), 1)
     crowded = np.linalg.norm(space, axis=1) < 1.0
-    near_queries = np.round(rng.normal(size=(200, 2)) * 0.3, 1)
-    nothing = np.zeros(3000, dtype=bool)  # one sequence (a bag): the tree asks for k + 1
+    near_queries = np.round(rng.normal(size=(100, 2)) * 0.3, 1)
+    nothing = np.zeros(3000, dtype=bool)  # one sequence (a bag)
     for k in (1, 24):
         for ex, q in ((exclude, queries), (crowded, near_queries), (nothing, queries)):
-            tree = pool._tree_nearest('turn', q, ex, k)
-            brute = pool._brute_nearest(space, q, ex, k)
-            np.testing.assert_array_equal(np.sort(tree, axis=1), np.sort(brute, axis=1))
+            d2 = ((space[None, :, :] - q[:, None, :]) ** 2).sum(axis=2)
+            d2[:, ex] = np.inf
+            expected = np.argsort(d2, axis=1, kind='stable')[:, :k]
+            np.testing.assert_array_equal(pool._nearest('turn', q, ex, k), expected)
 
 
 def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_frames,
@@ -513,12 +496,3 @@ def test_obstacles_equal_a_cell_by_cell_reference(synthetic_frames):
             assert o.along == pytest.approx(e[3], abs=1e-9)
         nonempty += bool(obstacles)
     assert nonempty >= 3
-
-
-def test_k_nearest_breaks_ties_in_pool_order():
-    rng = np.random.default_rng(11)
-    for k in (1, 3, 24):
-        dist = rng.integers(0, 6, size=(300, 40)).astype(float)  # many exact ties
-        idx = refine._k_nearest(dist, k)
-        expected = np.argsort(dist, axis=1, kind='stable')[:, :k]
-        assert [sorted(r) for r in idx.tolist()] == [sorted(r) for r in expected.tolist()]
