@@ -1,38 +1,30 @@
-"""Bag -> training frames speed against the floor of only iterating the bag with rosbags.
+"""An hour of driving -> SFT records and ORPO pairs, extrapolated from a few minutes of it.
 
-    .venv/bin/python benchmarks/bench_bags.py [--seconds 20] [--long 60 120]
-                                              [--width 640 --height 360] [--repeat 5]
-                                              [--workers N]
+    .venv/bin/python benchmarks/bench_bags.py [--minutes 1 3] [--width 640 --height 480]
+                                              [--kinds jpeg raw]
 
-Writes drives (camera at 10 Hz, Odometry at 50 Hz, CameraInfo; speed, curvature and grade
-varying along the drive) with ``CompressedImage`` JPEG and with raw ``Image`` rgb8. For each,
-side by side in one run:
+Writes drives of two lengths (camera at 10 Hz with CameraInfo, Odometry at 50 Hz; speed,
+curvature and grade varying along the drive), once with ``CompressedImage`` JPEG frames and
+once with raw ``Image`` bgr8 frames. For each drive, every run in a fresh process and a fresh
+output folder (so every image is written):
 
-- floor: ``rosbags.highlevel.AnyReader.messages()`` over every message (no decoding);
-- ours: ``records.BagSource.iter_frames`` (what ``build_sft --bag`` reads frames from, i.e.
-  ``bags.iter_bag_frames``) into a fresh image folder: poses read and interpolated,
-  8 waypoints per frame, every kept image written (JPEG bytes as they are, raw images as one
-  PNG encode each);
-- the whole ``build_sft --bag`` (frames, refined text from geometry, JSON records written).
+- floor: ``rosbags.rosbag2.Reader.messages()`` over every message, nothing decoded: the cost of
+  reading the bag at all, for context;
+- ``build_sft --bag`` (the defaults: refined language, so a geometry pass and a records pass);
+- ``build_orpo --bag`` (the defaults).
 
-Prints frames/s and the ratio ours/floor in wall time and in CPU time for a short drive
-(``--seconds``) and two long ones (``--long``), for raw images with the default stored
-(level 0) PNG and with ``--png-level fast``; then the cost of each extra frame: the longest
-drive minus the other long one. That is the steady state of a long bag, free of fixed costs
-(opening the bag, starting the JPEG writer process after its first 64 frames and the record
-processes from 512 frames, flushing the output), which the short drive shows instead. The
-targets (< 2 for CompressedImage, < 4 for raw) are wall-clock ratios. Floor and ours
-alternate, best of ``--repeat`` each, every one in a fresh forked process. JPEG writing runs
-in a child process and PNG encoding in worker threads, so the CPU ratio (this process only
-for the child's work, all threads for PNG) differs from the wall ratio; on a loaded machine
-wall times are noisy.
+It prints wall seconds, the cost per frame of the short drive and the cost of each extra frame
+of the long one (equal when the cost per frame is constant), the hour (36,000 frames)
+extrapolated from them, against the targets (SFT: JPEG < 2 min, raw < 5 min; ORPO < 2 min),
+and each run's peak memory (VmHWM) at both lengths, which must not grow with the drive.
+Bags are read from a warm page cache (an hour of raw frames, ~33 GB, would come from disk).
 """
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -40,16 +32,18 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 
 from offroad_vla_training.bag_writer import BagWriter, Messages  # noqa: E402
-from offroad_vla_training.bags import default_workers  # noqa: E402
-from offroad_vla_training.frames import SkipReport  # noqa: E402
-from offroad_vla_training.records import BagSource  # noqa: E402
+
+HOUR_FRAMES = 36_000
+TARGETS_S = {('sft', 'jpeg'): 120, ('sft', 'raw'): 300, ('orpo', 'jpeg'): 120,
+             ('orpo', 'raw'): None}
 
 
 def camera_images(n: int, width: int, height: int, seed: int = 0):
-    """Smooth, textured frames (PNG and JPEG cost like camera images, unlike pure noise)."""
+    """Smooth, textured frames (JPEG costs like camera images, unlike pure noise)."""
     import cv2
 
     rng = np.random.default_rng(seed)
@@ -60,7 +54,9 @@ def camera_images(n: int, width: int, height: int, seed: int = 0):
         yield np.roll(base, 3 * i, axis=1) + grain
 
 
-def write_drive(path: Path, seconds: float, width: int, height: int, compressed: bool) -> int:
+def write_drive(path: Path, seconds: float, width: int, height: int, kind: str) -> None:
+    """A drive whose speed, curvature and grade keep changing, so frames differ in motion as
+    on a real drive (a constant arc gives every frame the same motion)."""
     import cv2
 
     msgs = Messages()
@@ -68,9 +64,6 @@ def write_drive(path: Path, seconds: float, width: int, height: int, compressed:
     images = camera_images(n_img, width, height)
     K = [[0.8 * width, 0, width / 2], [0, 0.8 * width, height / 2], [0, 0, 1]]
     t0 = 1_700_000_000_000_000_000
-    # A drive whose speed, curvature and grade keep changing (so frames differ in motion, as
-    # on a real drive: a constant arc gives every frame the same motion, and the refiner's
-    # neighbour search then spends its time on exact ties).
     steps = int(seconds * 50) + 1
     t = np.arange(steps) / 50
     speed = 5.0 + 1.5 * np.sin(2 * np.pi * t / 17)
@@ -85,194 +78,107 @@ def write_drive(path: Path, seconds: float, width: int, height: int, compressed:
         for i in range(steps):
             ns = t0 + i * 20_000_000
             q = (0.0, 0.0, np.sin(yaw[i] / 2), np.cos(yaw[i] / 2))
-            p = tuple(xyz[i])
-            bag.write('/odom', 'nav_msgs/msg/Odometry', ns, msgs.odometry(ns, p, q))
+            bag.write('/odom', 'nav_msgs/msg/Odometry', ns, msgs.odometry(ns, tuple(xyz[i]), q))
             if i % 5 == 0 and next_img < n_img:
-                rgb = next(images)
+                bgr = next(images)
                 stamp = ns + 1_000_000
-                if compressed:
-                    ok, jpg = cv2.imencode('.jpg', rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+                if kind == 'jpeg':
+                    ok, jpg = cv2.imencode('.jpg', bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])
                     bag.write('/camera/image_raw/compressed', 'sensor_msgs/msg/CompressedImage',
                               stamp, msgs.compressed_image(stamp, jpg.tobytes()))
                 else:
                     bag.write('/camera/image_raw', 'sensor_msgs/msg/Image', stamp,
-                              msgs.image(stamp, rgb))
+                              msgs.image(stamp, bgr, encoding='bgr8'))
                 bag.write('/camera/camera_info', 'sensor_msgs/msg/CameraInfo', stamp,
                           msgs.camera_info(stamp, K, width, height))
                 next_img += 1
-    return n_img
 
 
-def _timed(fn):
-    wall, cpu = time.perf_counter(), time.process_time()
-    result = fn()
-    return time.perf_counter() - wall, time.process_time() - cpu, result
+FLOOR = '''
+from rosbags.rosbag2 import Reader
+with Reader({bag!r}) as reader:
+    n = sum(1 for _ in reader.messages())
+'''
+BUILD = '''
+import contextlib, io
+from offroad_vla_training import {module} as m
+with contextlib.redirect_stderr(io.StringIO()):
+    code = m.main({argv!r})
+assert code == 0, code
+'''
 
 
-def floor(path: Path) -> tuple:
-    """(wall s, CPU s) of iterating every message of the bag with rosbags."""
-    from rosbags.highlevel import AnyReader
-
-    def run():
-        with AnyReader([path]) as reader:
-            return sum(1 for _ in reader.messages())
-
-    wall, cpu, _ = _timed(run)
-    return wall, cpu
-
-
-def ours(path: Path, work: Path, png_level, workers) -> tuple:
-    """(wall s, CPU s, frames) of bag -> frames with images written to a fresh folder.
-
-    Through ``records.BagSource``, the frame source ``build_sft --bag`` reads (record text and
-    language refinement, which do not depend on where frames come from, are not included).
-    """
-    out = Path(tempfile.mkdtemp(dir=work))
-    report = SkipReport()
-    source = BagSource(path, out, png_level=png_level, workers=workers)
-    wall, cpu, frames = _timed(lambda: sum(1 for _ in source.iter_frames(report=report)))
-    shutil.rmtree(out)
-    return wall, cpu, frames
+def run_child(code: str) -> tuple:
+    """(wall s, peak RSS MB) of ``code`` in a fresh interpreter, imports not counted in the
+    time (they are done before the clock starts)."""
+    script = ('import time, offroad_vla_training.bags, offroad_vla_training.build_orpo\n'
+              't = time.perf_counter()\n' + code +
+              '\nprint(time.perf_counter() - t)\n'
+              "print([l.split()[1] for l in open('/proc/self/status') "
+              "if l.startswith('VmHWM')][0])\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    out = subprocess.run([sys.executable, '-c', script], env=env, capture_output=True,
+                         text=True, cwd=REPO)
+    if out.returncode:
+        raise RuntimeError(out.stderr[-2000:])
+    wall, rss = out.stdout.split()[-2:]
+    return float(wall), int(rss) / 1024
 
 
-def records(path: Path, work: Path, png_level, workers) -> tuple:
-    """(wall s, CPU s) of the whole ``build_sft --bag`` into a fresh folder."""
-    from offroad_vla_training import build_sft
-
-    out = Path(tempfile.mkdtemp(dir=work))
-    argv = ['--bag', str(path), '--out', str(out / 'sft.jsonl'), '--no-progress',
-            '--png-level', 'stored' if png_level == 0 else str(png_level)]
-    if workers is not None:
-        argv += ['--workers', str(workers)]
-    devnull = open(os.devnull, 'w')
-    stderr, sys.stderr = sys.stderr, devnull
-    try:
-        wall, cpu, code = _timed(lambda: build_sft.main(argv))
-    finally:
-        sys.stderr = stderr
-        devnull.close()
-    shutil.rmtree(out)
-    if code != 0:
-        raise RuntimeError(f'build_sft --bag {path} failed ({code})')
-    return wall, cpu
-
-
-def _preload() -> None:
-    """Import here what the measured code imports, so no child pays for imports."""
-    import multiprocessing.connection  # noqa: F401  (the JPEG writer and record processes)
-    import multiprocessing.popen_fork  # noqa: F401
-    import multiprocessing.sharedctypes  # noqa: F401
-    import multiprocessing.synchronize  # noqa: F401
-
-    import rosbags.highlevel  # noqa: F401
-    import rosbags.rosbag2  # noqa: F401
-
-    from offroad_vla_training import build_sft, mcap_chunks, orad3d, refine_llm  # noqa: F401
-
-
-def isolated(fn, *args):
-    """``fn(*args)`` in a child forked from this (clean) process: every measurement starts
-    from the same heap. In one long-lived process the floor of a raw bag varied 2x from run
-    to run (0.05-0.10 s for 20 s, CPU-bound: glibc's heap state decides whether each 700 kB
-    message read page-faults fresh memory)."""
-    context = multiprocessing.get_context('fork')
-    receive, send = context.Pipe(duplex=False)
-
-    def child():
-        try:
-            send.send((True, fn(*args)))
-        except BaseException as exc:  # reported in the parent
-            send.send((False, repr(exc)))
-
-    # Not a Pool: its workers are daemonic and may not start the JPEG writer process.
-    process = context.Process(target=child)
-    process.start()
-    ok, value = receive.recv()
-    process.join()
-    if not ok:
-        raise RuntimeError(f'{fn.__name__} failed: {value}')
-    return value
-
-
-def measure(bag: Path, work: Path, png_level, workers, repeat: int) -> dict:
-    """Best-of-``repeat`` wall and CPU seconds of the floor, bag -> frames and the records."""
-    base, runs, full = [], [], []
-    for _ in range(repeat):
-        base.append(isolated(floor, bag))
-        runs.append(isolated(ours, bag, work, png_level, workers))
-        full.append(isolated(records, bag, work, png_level, workers))
-    return {'floor': (min(b[0] for b in base), min(b[1] for b in base)),
-            'frames': (min(r[0] for r in runs), min(r[1] for r in runs)),
-            'records': (min(r[0] for r in full), min(r[1] for r in full)),
-            'count': runs[0][2]}
-
-
-def write_bag(path: Path, seconds: float, width: int, height: int, compressed: bool) -> None:
-    if path.exists():
-        return
-    # Written in a child process: writing leaves this process's malloc heap in a state where
-    # every 700 kB message read afterwards page-faults its memory anew (measured: the floor of
-    # a raw bag 0.09 s right after writing it in the same process, 0.05 s otherwise).
-    with multiprocessing.get_context('fork').Pool(1) as pool:
-        pool.apply(write_drive, (path, seconds, width, height, compressed))
-    # Flush it to disk now: write-back of a just-written bag of several 100 MB otherwise runs
-    # during the first measurements and slows the floor (measured up to 2x on raw bags).
-    os.sync()
-
-
-def _line(label: str, m: dict, target: float) -> str:
-    (fw, fc), (ow, oc), (rw, rc) = m['floor'], m['frames'], m['records']
-    return (f'  {label}: floor {fw:.3f} s; bag -> frames {ow:.3f} s ({m["count"] / ow:.0f} '
-            f'frames/s), ratio wall {ow / fw:.2f} (target < {target:g}), CPU {oc / fc:.2f}; '
-            f'build_sft --bag {rw:.3f} s, ratio wall {rw / fw:.2f}, CPU {rc / fc:.2f}')
+def measure(bag: Path, work: Path) -> dict:
+    found = {'floor': run_child(FLOOR.format(bag=str(bag)))}
+    for module in ('sft', 'orpo'):
+        out = Path(tempfile.mkdtemp(dir=work))
+        argv = ['--bag', str(bag), '--out', str(out / f'{module}.jsonl'), '--no-progress']
+        found[module] = run_child(BUILD.format(module=f'build_{module}', argv=argv))
+        shutil.rmtree(out)
+    return found
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--seconds', type=float, default=20.0, help='the short drive')
-    parser.add_argument('--long', type=float, nargs=2, default=(60.0, 120.0),
-                        metavar=('A', 'B'), help='two long drives: B minus A gives the cost '
-                        'per extra frame (0 0: none)')
+    parser.add_argument('--minutes', type=float, nargs=2, default=(1.0, 3.0),
+                        metavar=('SHORT', 'LONG'))
     parser.add_argument('--width', type=int, default=640)
-    parser.add_argument('--height', type=int, default=360)
-    parser.add_argument('--repeat', type=int, default=5)
-    parser.add_argument('--workers', type=int, default=None,
-                        help='PNG encoding threads (default: the converter\'s, min(4, CPUs)); '
-                        '0 also writes JPEG frames without the writer process')
+    parser.add_argument('--height', type=int, default=480)
+    parser.add_argument('--kinds', nargs='+', choices=('jpeg', 'raw'), default=['jpeg', 'raw'])
+    parser.add_argument('--work', help='folder for the drives (default: a temp folder)')
     args = parser.parse_args()
-    workers = default_workers() if args.workers is None else args.workers
-    _preload()
-    work = Path(tempfile.mkdtemp(prefix='bench_bags_'))
-    cases = (('CompressedImage', True, 0, 2.0), ('Image rgb8, stored PNG', False, 0, 4.0),
-             ('Image rgb8, fast PNG', False, 'fast', 4.0))
-    drives = [args.seconds] + [d for d in args.long if d > 0]
+    work = Path(args.work or tempfile.mkdtemp(prefix='bench_bags_'))
+    work.mkdir(parents=True, exist_ok=True)
+    print(f'{os.cpu_count()} CPUs; drives of {args.minutes[0]:g} and {args.minutes[1]:g} min, '
+          f'{args.width}x{args.height}, camera 10 Hz, odometry 50 Hz; an hour is '
+          f'{HOUR_FRAMES} frames')
     try:
-        print(f'drives of {", ".join(f"{d:g}" for d in drives)} s, {args.width}x{args.height}, '
-              f'camera 10 Hz, odometry 50 Hz; {os.cpu_count()} CPUs, {workers} PNG worker '
-              f'threads; best of {args.repeat} (floor and ours alternate). The targets are '
-              f'wall-clock ratios; CPU time counts this process and its threads.')
-        for label, compressed, png_level, target in cases:
-            kind = 'jpeg' if compressed else 'raw'
-            print(label)
-            found = {}
-            for seconds in drives:
-                bag = work / f'{kind}_{seconds:g}'
-                write_bag(bag, seconds, args.width, args.height, compressed)
+        for kind in args.kinds:
+            runs = {}
+            for minutes in args.minutes:
+                bag = work / f'{kind}_{minutes:g}min'
+                if not bag.exists():
+                    start = time.perf_counter()
+                    write_drive(bag, 60 * minutes, args.width, args.height, kind)
+                    print(f'  wrote {bag.name} in {time.perf_counter() - start:.0f} s')
                 size = sum(f.stat().st_size for f in bag.iterdir()) / 2**20
-                found[seconds] = m = measure(bag, work, png_level, workers, args.repeat)
-                print(_line(f'{seconds:g} s ({size:.0f} MiB, {m["count"]} frames)', m, target))
-            if len(drives) == 3:
-                a, b = found[drives[1]], found[drives[2]]
-                extra = b['count'] - a['count']
-                per = {k: 1e6 * (b[k][0] - a[k][0]) / extra
-                       for k in ('floor', 'frames', 'records')}
-                print(f'  per extra frame ({drives[1]:g} -> {drives[2]:g} s, wall): floor '
-                      f'{per["floor"]:.0f} us, bag -> frames {per["frames"]:.0f} us (ratio '
-                      f'{per["frames"] / per["floor"]:.2f}), build_sft --bag '
-                      f'{per["records"]:.0f} us (ratio {per["records"] / per["floor"]:.2f}; '
-                      f'target < {target:g})')
+                runs[minutes] = (int(600 * minutes), size, measure(bag, work))
+            (n_a, size_a, a), (n_b, size_b, b) = runs[args.minutes[0]], runs[args.minutes[1]]
+            label = 'CompressedImage JPEG' if kind == 'jpeg' else 'Image bgr8 (stored PNG)'
+            print(f'{label}: {n_a} frames ({size_a:.0f} MiB) and {n_b} frames ({size_b:.0f} '
+                  f'MiB)')
+            print(f'  {"":6s} {"short s":>8s} {"long s":>8s} {"ms/frame":>9s} '
+                  f'{"ms/extra":>9s} {"hour s":>8s} {"target":>11s} {"peak MB":>15s}')
+            for name in ('floor', 'sft', 'orpo'):
+                (ta, ma), (tb, mb) = a[name], b[name]
+                per = (tb - ta) / (n_b - n_a)
+                hour = ta + per * (HOUR_FRAMES - n_a)
+                target = TARGETS_S.get((name, kind))
+                mark = ''
+                if target is not None:
+                    mark = f'< {target} ' + ('ok' if hour < target else 'MISS')
+                print(f'  {name:6s} {ta:8.2f} {tb:8.2f} {1e3 * ta / n_a:9.2f} {1e3 * per:9.2f} '
+                      f'{hour:8.0f} {mark:>11s} {ma:7.0f} {mb:7.0f}')
     finally:
-        shutil.rmtree(work, ignore_errors=True)
+        if not args.work:
+            shutil.rmtree(work, ignore_errors=True)
     return 0
 
 

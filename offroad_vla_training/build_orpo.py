@@ -21,36 +21,65 @@ a second pair whose rejected trajectory is its z-flip (none for a flat ground tr
 
 The distribution of the negatives' dz and dxy (one per frame, the extra z-flips not counted)
 and the number of fallbacks are printed and written to the ``--report`` JSON (``negatives``).
-Frames are processed one sequence at a time: only that sequence's metadata (waypoints, text)
-is held, never images.
+Frames stream through one sequence at a time: while a sequence's negatives are searched its
+frames and texts wait in a temporary file, so memory holds only the sequence's trajectories
+and timestamps (about 200 bytes a frame), never frames, texts or images.
 """
 from __future__ import annotations
 
 import argparse
 import itertools
+import pickle
 import sys
+import tempfile
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from offroad_vla_training.build_sft import Describer, make_describer
-from offroad_vla_training.frames import SkipReport
+from offroad_vla_training.frames import Frame, SkipReport
 from offroad_vla_training.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
                                              DEFAULT_MIN_DZ, FLIP_PIVOTS, SCENE_WINDOW_S,
                                              distances, frame_times, negatives, z_flip)
 from offroad_vla_training.records import (add_source_arguments, atomic_output, check_arguments,
-                                          drop, dumps, preference_record, progress,
+                                          chunks, drop, dumps, preference_record, progress,
                                           source_from_args, write_report)
 
 
-def _negative_meta(negative_frame, kind: str, fallback: bool, score: float, dz: float,
-                   dxy: float, waypoints, **extra) -> Dict:
-    meta = {'kind': kind, 'fallback': fallback, 'sequence': negative_frame.sequence,
-            'timestamp': negative_frame.timestamp, 'score': float(score), 'dz': float(dz),
-            'dxy': float(dxy), 'waypoints': np.asarray(waypoints).tolist()}
+def _negative_meta(sequence: str, timestamp: str, kind: str, fallback: bool, score: float,
+                   dz: float, dxy: float, waypoints, **extra) -> Dict:
+    meta = {'kind': kind, 'fallback': fallback, 'sequence': sequence, 'timestamp': timestamp,
+            'score': float(score), 'dz': float(dz), 'dxy': float(dxy),
+            'waypoints': np.asarray(waypoints).tolist()}
     meta.update(extra)
     return meta
+
+
+def _spooled_sequences(frames: Iterable[Frame], describer: Describer, report: SkipReport,
+                       spool) -> Iterator[Tuple[List[str], np.ndarray, np.ndarray]]:
+    """For each sequence in turn: its frames with a usable text, described a chunk at a time
+    and pickled as ``(frame, text, meta)`` into ``spool`` (from its start), then
+    ``(timestamps, waypoints (n, N, 3), has_text (n,))`` of them. Frames without a text are
+    dropped from ``report``. A sequence ends at the first frame of the next (as it streams).
+    """
+    for _, group in itertools.groupby(frames, key=lambda f: (f.split, f.sequence)):
+        spool.seek(0)
+        spool.truncate()
+        stamps, waypoints, has_text = [], [], []
+        for chunk in chunks(group):
+            for frame, (text, meta) in zip(chunk, describer.many(chunk)):
+                if text is None:
+                    drop(report, frame.key, meta['reason'])
+                    continue
+                pickle.dump((frame, text, meta), spool, protocol=pickle.HIGHEST_PROTOCOL)
+                stamps.append(frame.timestamp)
+                waypoints.append(frame.waypoints)
+                # Trajectory-only records have no text; the text condition applies to reason
+                # mode.
+                has_text.append(bool(text) or describer.mode != 'reason')
+        if stamps:
+            yield stamps, np.stack(waypoints), np.array(has_text)
 
 
 def distribution(values: List[float]) -> Dict[str, Optional[float]]:
@@ -78,27 +107,15 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
     no_negative = (f'no negative (no candidate {exclude_s:g} s or more away reaches mean |dz| '
                    f'{min_dz:g} m, nor does the z-flip)')
     start = time.perf_counter()
-    frames_iter = progress(source.iter_frames(report=report), show_progress, 'orpo frames')
-    with atomic_output(out) as handle:
-        for _, group in itertools.groupby(frames_iter, key=lambda f: (f.split, f.sequence)):
-            frames, texts, metas = [], [], []
-            group = list(group)
-            for frame, (text, meta) in zip(group, describer.many(group)):
-                if text is None:
-                    drop(report, frame.key, meta['reason'])
-                    continue
-                frames.append(frame)
-                texts.append(text)
-                metas.append(meta)
-            if not frames:
-                continue
-            waypoints = np.stack([f.waypoints for f in frames])
-            # Trajectory-only records have no text; the text condition applies to reason mode.
-            has_text = np.array([bool(t) or describer.mode != 'reason' for t in texts])
-            found = negatives(waypoints, frame_times([f.timestamp for f in frames]),
-                              lambda_geo=lambda_geo, min_dz=min_dz, exclude_s=exclude_s,
-                              eligible=has_text, window_s=window_s, pivot=flip_pivot)
-            for i, frame in enumerate(frames):
+    frames = progress(source.iter_frames(report=report), show_progress, 'orpo frames')
+    with atomic_output(out) as handle, tempfile.TemporaryFile() as spool:
+        for stamps, waypoints, has_text in _spooled_sequences(frames, describer, report, spool):
+            found = negatives(waypoints, frame_times(stamps), lambda_geo=lambda_geo,
+                              min_dz=min_dz, exclude_s=exclude_s, eligible=has_text,
+                              window_s=window_s, pivot=flip_pivot)
+            spool.seek(0)
+            for i in range(len(stamps)):
+                frame, text, meta = pickle.load(spool)
                 kind = found.kind[i]
                 if not kind:
                     drop(report, frame.key, no_negative)
@@ -106,12 +123,11 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
                 extra = settings if kind == 'hard' else {'pivot': flip_pivot,
                                                          'min_dz': float(min_dz)}
                 record = preference_record(
-                    frame, texts[i], found.waypoints[i], mode=describer.mode,
-                    decimals=decimals,
-                    negative=_negative_meta(frames[found.index[i]], kind, kind == 'z_flip',
-                                            found.score[i], found.dz[i], found.dxy[i],
-                                            found.waypoints[i], **extra),
-                    **metas[i])
+                    frame, text, found.waypoints[i], mode=describer.mode, decimals=decimals,
+                    negative=_negative_meta(frame.sequence, stamps[found.index[i]], kind,
+                                            kind == 'z_flip', found.score[i], found.dz[i],
+                                            found.dxy[i], found.waypoints[i], **extra),
+                    **meta)
                 handle.write(dumps(record) + '\n')
                 written += 1
                 kinds[kind] += 1
@@ -122,11 +138,11 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
                     dz = distances(flipped, frame.waypoints)[0]
                     if dz >= min_dz:
                         record = preference_record(
-                            frame, texts[i], flipped, mode=describer.mode, decimals=decimals,
-                            negative=_negative_meta(frame, 'z_flip', False, dz, dz, 0.0,
-                                                    flipped, pivot=flip_pivot,
-                                                    min_dz=float(min_dz)),
-                            **metas[i])
+                            frame, text, flipped, mode=describer.mode, decimals=decimals,
+                            negative=_negative_meta(frame.sequence, frame.timestamp, 'z_flip',
+                                                    False, dz, dz, 0.0, flipped,
+                                                    pivot=flip_pivot, min_dz=float(min_dz)),
+                            **meta)
                         handle.write(dumps(record) + '\n')
                         written += 1
                     else:

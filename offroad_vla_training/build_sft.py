@@ -66,7 +66,7 @@ def fit_pool(source, refiner, show_progress: bool = True) -> MotionPool:
                else targets_of_frames(source.iter_frames(report=SkipReport(), light=True)))
     pool = MotionPool(config)
     for sequence, _, waypoints in progress(batches, show_progress, 'refiner statistics',
-                                           unit='sequence'):
+                                           unit='batch'):
         pool.add_many(sequence, waypoints)
     refiner.pool = pool
     return pool

@@ -146,8 +146,9 @@ def chunks(frames: Iterable[Frame], size: Optional[int] = 256) -> Iterator[List[
 
 
 def targets_of_frames(frames: Iterable[Frame]) -> Iterator[Tuple[str, List[str], np.ndarray]]:
-    """Group consecutive frames of one sequence (and waypoint count) into target batches."""
-    for chunk in chunks(frames, size=None):
+    """Consecutive frames of one sequence (and waypoint count) as target batches of at most
+    ``chunks``' size (a long bag streams through)."""
+    for chunk in chunks(frames):
         for _, group in itertools.groupby(chunk, key=lambda f: np.shape(f.waypoints)):
             group = list(group)
             yield (group[0].sequence, [f.key for f in group],
