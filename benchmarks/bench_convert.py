@@ -160,21 +160,17 @@ def main() -> int:
         t = timed(lambda: preference.negatives(paths, times), repeat=1)
         print(f'{frames:10d} {t:7.2f} {1e6 * t / frames:9.0f}')
 
-    # Stage 2 at the same scale: percentiles among 40,000 pooled drives in 100 sequences,
-    # through the k-d tree (what the refiner uses above MotionPool.brute_force_max) and by
-    # brute force, for one 400-frame sequence.
+    # Stage 2 at the same scale: percentiles among 40,000 pooled drives in 100 sequences for
+    # one 400-frame sequence (the k-d tree is built on the first query).
     pool = MotionPool()
     paths = np.cumsum(rng.normal(size=(40_000, 8, 3)) * [0.5, 2.0, 0.2], axis=1)
     for i, chunk in enumerate(np.array_split(paths, 100)):
         pool.add_many(f's{i}', chunk)
     motions = pool.add_many('probe', paths[:400])
-    pool.percentiles_many(motions[:10], 'probe')  # builds the trees
-    t_tree = timed(lambda: pool.percentiles_many(motions, 'probe'), repeat=3)
-    pool.brute_force_max = len(pool)
-    t_brute = timed(lambda: pool.percentiles_many(motions, 'probe'), repeat=1)
-    print(f'\nStage 2 percentiles, 40,400 pooled drives: k-d tree {1e6 * t_tree / 400:.0f} us per '
-          f'frame, brute force {1e6 * t_brute / 400:.0f} us (ratio {t_brute / t_tree:.1f}); '
-          f'a 40,000-frame split: ~{100 * t_tree:.1f} s')
+    pool.percentiles_many(motions[:10], 'probe')
+    t_pool = timed(lambda: pool.percentiles_many(motions, 'probe'), repeat=3)
+    print(f'\nStage 2 percentiles, 40,400 pooled drives: {1e6 * t_pool / 400:.0f} us per frame; '
+          f'a 40,000-frame split: ~{100 * t_pool:.1f} s')
     return 0
 
 

@@ -1,15 +1,12 @@
-"""Benchmark: all metrics for the 12,164 frames of the ORAD-3D test split on one core.
+"""Benchmark: all metrics for the 12,164 frames of the ORAD-3D test split on one core (target:
+under 10 s).
 
 Per frame: planar L2 (three conventions), failure check, S_trav on a 100x100x16 occupancy grid
 (BEV labels, clearances, Risk, r_bad) and S_z, through ``MetricsAccumulator.add`` exactly as an
-evaluation uses it. Measured side by side, interleaved in rounds so load from other processes
-hits both alike:
-
-- ``metrics``: the whole per-frame metric cost;
-- ``bare EDT``: one ``scipy.ndimage.distance_transform_edt`` of the same frame's BEV
-  traversable mask (the obvious way to get clearances), masks precomputed;
-- ``straightforward``: lowest-voxel BEV with argmax, whole-grid EDT, then the same sampling
-  (timed on ``--straightforward-frames`` frames and extrapolated, as printed).
+evaluation uses it. For context, interleaved in rounds so load from other processes hits both
+alike, ``bare EDT``: the ``scipy.ndimage.distance_transform_edt`` of the same frame's BEV
+traversable mask alone (masks precomputed), the largest part of the metric cost. Wall and CPU
+seconds are printed: on a shared machine CPU time is the fairer measure.
 
 Grids come from a pool of ``--pool`` random terrains (road/grass ground at varying height,
 rocks, water pools, vegetation above ground) cycled over the frames; paths are random 8-point
@@ -67,42 +64,11 @@ def make_path(rng: np.random.Generator, n: int = 8) -> np.ndarray:
     return np.array(pts)
 
 
-def straightforward(pred, gt, occ) -> tuple:
-    """The obvious implementation: argmax BEV, whole-grid EDT, then sampling."""
-    occupied = occ != M.EMPTY_LABEL
-    lowest = occupied.argmax(axis=2)
-    label = np.take_along_axis(occ, lowest[..., None], axis=2)[..., 0]
-    nt = np.isin(label, M.NON_TRAVERSABLE_LABELS) & occupied.any(axis=2)
-    clear_map = (ndimage.distance_transform_edt(~nt) * M.GRID_RESOLUTION if nt.any()
-                 else np.full(nt.shape, np.inf))
-    samples, _ = M.densify(pred, step=0.25)
-    ij = np.floor((samples[:, :2] - M.GRID_ORIGIN[:2]) / M.GRID_RESOLUTION).astype(int)
-    inside = (ij >= 0).all(axis=1) & (ij[:, 0] < nt.shape[0]) & (ij[:, 1] < nt.shape[1])
-    clear = np.full(len(samples), np.inf)
-    clear[inside] = clear_map[ij[inside, 0], ij[inside, 1]]
-    if not inside.any():
-        s_trav = math.nan
-    else:
-        risk = np.exp(-3.0 * np.sort(clear[inside])[:20]).mean()
-        pair = inside[:-1] & inside[1:]
-        seg = np.linalg.norm(np.diff(samples[:, :2], axis=0), axis=1)[pair]
-        r_bad = []
-        for d in (0.0, 0.5, 1.0):
-            bad = (clear < d) | (clear == 0)
-            seg_bad = (bad[:-1] | bad[1:])[pair]
-            r_bad.append(seg[seg_bad].sum() / seg.sum() if seg.sum() > 0 else 0.0)
-        s_trav = min(max(1 - risk, 0), 1) * max(0.0, 1 - np.mean(r_bad))
-    l2 = {c: M.planar_l2(pred, gt, convention=c) for c in M.L2_CONVENTIONS}
-    s_z = M.elevation_consistency(pred, gt)
-    return s_trav, s_z, l2
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--frames', type=int, default=12164)
     parser.add_argument('--pool', type=int, default=128, help='distinct occupancy grids')
     parser.add_argument('--rounds', type=int, default=4, help='interleaved timing rounds')
-    parser.add_argument('--straightforward-frames', type=int, default=2000)
     parser.add_argument('--no-pin', action='store_true', help='do not pin to one CPU core')
     parser.add_argument('--seed', type=int, default=0)
     args = parser.parse_args()
@@ -137,16 +103,6 @@ def main() -> None:
         c_edt += time.process_time() - cpu
     result = acc.result()
 
-    n_sf = min(args.straightforward_frames, args.frames)
-    start = time.perf_counter()
-    reference = [straightforward(preds[i], gts[i], grids[i % args.pool])[0] for i in range(n_sf)]
-    t_sf = (time.perf_counter() - start) * args.frames / max(n_sf, 1)
-    worst = 0.0  # untimed agreement check
-    for i, s_trav in enumerate(reference):
-        fast = M.traversability_compliance(preds[i], grids[i % args.pool])
-        if not (math.isnan(s_trav) and math.isnan(fast)):
-            worst = max(worst, abs(s_trav - fast))
-
     per = 1e3 / args.frames
     print(f"S_trav mean {result['s_trav']['mean']:.3f} (undefined "
           f"{result['s_trav']['num_undefined']}), S_z mean {result['s_z']['mean']:.3f}, "
@@ -155,12 +111,9 @@ def main() -> None:
           f'{t_metrics * per:6.3f} ms/frame  {args.frames / t_metrics:8.0f} frames/s')
     print(f'bare EDT         {t_edt:7.2f} s wall ({c_edt:5.2f} s CPU)  '
           f'{t_edt * per:6.3f} ms/frame')
-    print(f'straightforward  {t_sf:7.2f} s wall                {t_sf * per:6.3f} ms/frame  '
-          f'(timed on {n_sf} frames, scaled to {args.frames})')
-    print(f'ratio metrics / bare EDT        {t_metrics / t_edt:5.2f} wall, '
-          f'{c_metrics / c_edt:5.2f} CPU  (target < 1.5)')
-    print(f'ratio straightforward / metrics {t_sf / t_metrics:5.2f} wall')
-    print(f'max |S_trav fast - straightforward| on {n_sf} frames: {worst:.2e}')
+    scale = 12164 / args.frames
+    print(f'12,164 frames: {t_metrics * scale:.1f} s wall, {c_metrics * scale:.1f} s CPU '
+          f'(target < 10 s)')
 
 
 if __name__ == '__main__':

@@ -290,10 +290,9 @@ def bev_nontraversable(occupancy, empty_label: int = EMPTY_LABEL,
     occ = np.asarray(occupancy)
     if occ.ndim != 3:
         raise ValueError(f'occupancy must be a dense [x, y, z] grid, got shape {occ.shape}')
-    occupied = occ != empty_label
-    lowest = occupied.argmax(axis=2)
+    lowest = (occ != empty_label).argmax(axis=2)  # 0 in an empty column
     label = np.take_along_axis(occ, lowest[..., None], axis=2)[..., 0]
-    return np.isin(label, list(non_traversable_labels)) & occupied.any(axis=2)
+    return np.isin(label, list(non_traversable_labels)) & (label != empty_label)
 
 
 # ----------------------------------------------------------------------------- clearance
