@@ -40,7 +40,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -51,12 +51,18 @@ STAGES = ('world', 'records', 'base', 'adapters', 'evaluate', 'node', 'report')
 # The generic pretraining task: a caption, not a plan.
 PRETRAIN_SYSTEM = 'You are a helpful assistant that describes images.'
 PRETRAIN_USER = 'Describe this image: the place, the weather, the ground and what is in view.'
-OCCUPANCY_NAMES = {2: 'a parked car', 3: 'people', 4: 'water', 5: 'snow', 7: 'rocks'}
 
 
 @dataclass(frozen=True)
 class DemoScale:
-    """Sizes of one demo run; ``full`` is the README's demo, ``tiny`` the test suite's."""
+    """Sizes of one demo run; ``full`` is the README's demo, ``tiny`` the test suite's.
+
+    ``frames`` is the number of image frames of a training drive and ``eval_drive_frames``
+    that of a validation or testing drive (many short drives, so a model must read the image
+    rather than recognise the drive); ``node_drives`` longer drives of ``node_drive_frames``
+    are written as bags for the node stage. Every arm sees ``adapter_steps`` x
+    ``batch_size`` supervised examples (an ORPO step holds ``batch_size`` pairs).
+    """
 
     train_scenes: int
     val_scenes: int
@@ -77,31 +83,46 @@ class DemoScale:
     node_frames: int
     model: Dict[str, object]
     seed: int = 0
+    eval_drive_frames: int = 4
+    frame_ms: int = 200
+    pose_tail_s: float = 8.6
+    node_drives: int = 2
+    node_drive_frames: int = 20
+    pretrain_per_frame: int = 2
+    pretrain_batch_size: int = 16
+    seeds: int = 1
+
+    def __post_init__(self) -> None:
+        if self.orpo_steps != self.adapter_steps:
+            raise ValueError(f'equal budgets: orpo_steps ({self.orpo_steps}) must equal '
+                             f'adapter_steps ({self.adapter_steps})')
 
 
 SCALES = {
     'full': DemoScale(
-        train_scenes=8, val_scenes=1, test_scenes=2, frames=200, width=256, height=192,
+        train_scenes=96, val_scenes=32, test_scenes=40, frames=16, eval_drive_frames=3,
+        width=256, height=192,
         image_max_pixels=128 * 96, decimals=1, pretrain_steps=200, adapter_steps=250,
-        orpo_steps=200, batch_size=16, learning_rate=2e-3, pretrain_learning_rate=1e-3,
+        orpo_steps=250, batch_size=16, learning_rate=2e-3, pretrain_learning_rate=1e-3,
         lora_r=32, eval_frames=120, node_frames=40,
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
                    num_key_value_heads=2, head_dim=32, text_intermediate_size=384,
                    mrope_section=(8, 4, 4), vision_depth=2, vision_hidden_size=64,
                    vision_heads=2, vision_intermediate_size=128, patch_size=16,
-                   spatial_merge_size=1, num_position_embeddings=64,
+                   spatial_merge_size=2, num_position_embeddings=64, rope_theta=10_000.0,
                    deepstack_visual_indexes=(1,), min_pixels=1024, max_pixels=128 * 96,
-                   byte_merges=400)),
+                   byte_merges=1000)),
     'tiny': DemoScale(
-        train_scenes=1, val_scenes=0, test_scenes=1, frames=56, width=128, height=96,
+        train_scenes=2, val_scenes=0, test_scenes=2, frames=12, eval_drive_frames=2,
+        width=128, height=96, node_drives=1, node_drive_frames=4,
         image_max_pixels=128 * 96, decimals=1, pretrain_steps=2, adapter_steps=2,
         orpo_steps=2, batch_size=2, learning_rate=1e-3, pretrain_learning_rate=1e-3,
-        lora_r=8, eval_frames=4, node_frames=3,
+        lora_r=8, eval_frames=4, node_frames=3, pretrain_batch_size=2,
         model=dict(text_hidden_size=64, text_layers=1, num_attention_heads=2,
                    num_key_value_heads=1, head_dim=32, text_intermediate_size=128,
                    mrope_section=(8, 4, 4), vision_depth=1, vision_hidden_size=32,
                    vision_heads=2, vision_intermediate_size=64, patch_size=16,
-                   spatial_merge_size=1, num_position_embeddings=64,
+                   spatial_merge_size=2, num_position_embeddings=64, rope_theta=10_000.0,
                    deepstack_visual_indexes=(0,), min_pixels=1024, max_pixels=128 * 96,
                    byte_merges=100)),
 }
@@ -128,6 +149,11 @@ class Layout:
         return self.out / 'world' / 'bags'
 
     @property
+    def node_root(self) -> Path:
+        """The longer held-out drives replayed into the node (their own ORAD-3D root)."""
+        return self.out / 'world' / 'node' / 'ORAD-3D'
+
+    @property
     def records(self) -> Path:
         return self.out / 'records'
 
@@ -148,8 +174,15 @@ class Layout:
         return self.out / 'stages'
 
 
+# Stages whose results do not depend on how many times each arm is trained.
+SEED_FREE_STAGES = ('world', 'records', 'base')
+
+
 def _settings_hash(stage: str, scale: DemoScale) -> str:
-    text = json.dumps({'stage': stage, **dataclasses.asdict(scale)}, sort_keys=True, default=str)
+    settings = dataclasses.asdict(scale)
+    if stage in SEED_FREE_STAGES:
+        settings.pop('seeds')
+    text = json.dumps({'stage': stage, **settings}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -284,11 +317,40 @@ def stage_world(layout: Layout, scale: DemoScale) -> dict:
         shutil.rmtree(layout.root.parent)
     scenes = {'training': scale.train_scenes, 'validation': scale.val_scenes,
               'testing': scale.test_scenes}
-    generate_world(layout.root, scenes={k: v for k, v in scenes.items() if v}, frames=scale.frames,
-                   seed=scale.seed, width=scale.width, height=scale.height,
-                   bags_dir=layout.bags, progress=True)
+    scenes = {k: v for k, v in scenes.items() if v}
+    frames = {'training': scale.frames, 'validation': scale.eval_drive_frames,
+              'testing': scale.eval_drive_frames}
+    common = dict(seed=scale.seed, width=scale.width, height=scale.height,
+                  frame_ms=scale.frame_ms, pose_tail_s=scale.pose_tail_s, progress=True,
+                  workers=2)
+    generate_world(layout.root, scenes=scenes, frames={k: frames[k] for k in scenes},
+                   splits=tuple(scenes), **common)
+    # The node's drives: other seeds, longer, held out like the testing split, also as bags.
+    generate_world(layout.node_root, scenes={'testing': scale.node_drives},
+                   frames=scale.node_drive_frames, splits=('testing',), bags_dir=layout.bags,
+                   **{**common, 'seed': scale.seed + 1_000_003})
     bags = sorted(str(p) for p in (layout.bags / 'testing').iterdir())
-    return {'scenes': scenes, 'testing_bags': bags}
+    return {'scenes': scenes, 'frames_per_drive': {k: frames[k] for k in scenes},
+            'frame_ms': scale.frame_ms, 'pose_tail_s': scale.pose_tail_s,
+            'turns_and_slopes': _world_balance(layout.root, scenes),
+            'testing_bags': bags}
+
+
+def _world_balance(root: Path, scenes: Dict[str, int]) -> Dict[str, Dict[str, int]]:
+    """Clear left/right turns and climbs/descents of each split's frames (4 s ahead)."""
+    from offroad_vla_training.orad3d import OradDataset
+
+    out = {}
+    for split in scenes:
+        ends = np.array([f.waypoints[-1] for f in OradDataset(root).iter_frames(
+            split, light=True)])
+        if not len(ends):
+            continue
+        out[split] = {'frames': int(len(ends)), 'left': int(np.sum(ends[:, 0] < -1.5)),
+                      'right': int(np.sum(ends[:, 0] > 1.5)),
+                      'climb': int(np.sum(ends[:, 2] > 0.4)),
+                      'descent': int(np.sum(ends[:, 2] < -0.4))}
+    return out
 
 
 def _records_jobs(layout: Layout, scale: DemoScale) -> List[Job]:
@@ -308,42 +370,194 @@ def _records_jobs(layout: Layout, scale: DemoScale) -> List[Job]:
     return jobs
 
 
-def pretrain_records(sft_raw_path: Path, out_path: Path) -> int:
-    """Generic caption records (raw caption + obstacle classes in view) from raw SFT records."""
-    from offroad_vla_training.metrics import load_occupancy
+# ---- generic pretraining tasks of the demo base (never the plan) ----
+#
+# A real VLM reads where things are in an image and writes numbers before any adapter is
+# trained. The from-scratch demo base learns that here, from what the synthetic world knows
+# about each image: the track mask (``gt_image``) and the obstacles (``synthetic_world.json``).
+# Image positions are percent of the width / height (0 top-left), distances metres in the
+# vehicle frame (x right, y ahead). None of them is the trajectory or the driving text.
+PRETRAIN_TASKS = {
+    'caption': 'a caption of the scene (the raw caption) and the obstacle classes in view',
+    'track_edges': 'the left and right edge of the track (percent of the width) at 3-5 '
+                   'image rows (percent of the height)',
+    'track_top': 'the highest image row (percent of the height) the track reaches',
+    'locate': 'where the nearest rock, puddle, car or person is, in metres (x right, y '
+              'ahead), or that there is none',
+    'count': 'how many rocks (or obstacles of any kind) are in view within 25 m',
+}
+# The caption share, then the weights of the questions asked beside the track edges.
+TASK_MIX = {'caption': 0.15, 'track_edges': 1.0, 'track_top': 0.35, 'locate': 0.45,
+            'count': 0.2}
+EDGE_ROWS = tuple(range(55, 100, 5))
+KIND_WORDS = {'rock': ('rock', 'rocks'), 'water': ('puddle', 'puddles'),
+              'car': ('car', 'cars'), 'person': ('person', 'people')}
+VIEW_RANGE_M = 25.0
 
-    lines = []
+
+def _pretrain_record(image: str, question: str, answer: str, meta: dict) -> dict:
+    return {'prompt': [{'role': 'system', 'content': [{'type': 'text', 'text': PRETRAIN_SYSTEM}]},
+                       {'role': 'user', 'content': [{'type': 'image'},
+                                                    {'type': 'text', 'text': question}]}],
+            'completion': [{'role': 'assistant', 'content': [{'type': 'text', 'text': answer}]}],
+            'images': [image], 'meta': meta}
+
+
+class _Sequence:
+    """What the generic tasks read of one synthetic sequence: poses, calibration, obstacles."""
+
+    def __init__(self, folder: Path):
+        from offroad_vla_training.orad3d import pose_matrix, read_calib, read_poses
+
+        poses = read_poses(folder / 'poses.txt')
+        self.T = dict(zip((str(t) for t in poses.ts_ms), pose_matrix(poses.xyz, poses.rpy_deg)))
+        calib = read_calib(next((folder / 'calib').iterdir()))
+        self.K, self.RT = calib.K, calib.RT
+        world = json.loads((folder / 'synthetic_world.json').read_text())
+        self.obstacles = world['obstacles']
+        self.folder = folder
+
+    def visible(self, timestamp: str, width: int, height: int) -> List[dict]:
+        """Obstacles ahead within VIEW_RANGE_M whose middle projects into the image, nearest
+        first, with their position in this frame."""
+        inv = np.linalg.inv(self.T[timestamp])
+        out = []
+        for ob in self.obstacles:
+            p = inv[:3, :3] @ np.asarray(ob['centre']) + inv[:3, 3]
+            if not 1.0 < p[1] < VIEW_RANGE_M:
+                continue
+            c = self.RT[:3, :3] @ (p + [0.0, 0.0, max(ob['height'], 0.0) / 2]) + self.RT[:3, 3]
+            if c[2] <= 0:
+                continue
+            u, v = (self.K @ (c / c[2]))[:2]
+            if 0 <= u < width and 0 <= v < height:
+                out.append({**ob, 'local': p, 'distance': float(np.hypot(p[0], p[1]))})
+        return sorted(out, key=lambda o: o['distance'])
+
+
+def _edges(mask: np.ndarray, row_pct: int) -> Optional[Tuple[int, int]]:
+    h, w = mask.shape
+    row = mask[min(h - 1, int(round(row_pct / 100.0 * h)))]
+    cols = np.nonzero(row > 0)[0]
+    if cols.size == 0:
+        return None
+    return (int(round(100.0 * cols.min() / w)), int(round(100.0 * (cols.max() + 1) / w)))
+
+
+def generic_tasks(frame: dict, seq: _Sequence, rng: np.random.Generator, task: str
+                  ) -> Optional[Tuple[str, str]]:
+    """(question, answer) of one generic task for one frame, or None when it does not apply."""
+    import cv2
+
+    ts = frame['timestamp']
+    mask = cv2.imread(str(seq.folder / 'gt_image' / f'{ts}_fillcolor.png'), cv2.IMREAD_GRAYSCALE)
+    h, w = mask.shape
+    if task == 'caption':
+        seen = sorted({KIND_WORDS[o['kind']][1] for o in seq.visible(ts, w, h)
+                       if o['kind'] in KIND_WORDS})
+        extra = ('In view: ' + ', '.join(seen) + '.') if seen else 'Nothing else in view.'
+        return PRETRAIN_USER, f'{frame["caption"]} {extra}'
+    if task == 'track_edges':
+        rows = sorted(rng.choice(EDGE_ROWS, size=int(rng.integers(3, 6)), replace=False),
+                      reverse=True)
+        parts = []
+        for r in rows:
+            e = _edges(mask, int(r))
+            parts.append('none' if e is None else f'[{e[0]},{e[1]}]')
+        question = ('Where are the left and right edges of the track in the image rows at '
+                    + ', '.join(str(int(r)) for r in rows)
+                    + ' percent of the height? Answer in percent of the width.')
+        return question, ','.join(parts)
+    if task == 'track_top':
+        rows = np.nonzero((mask > 0).any(axis=1))[0]
+        answer = 'none' if rows.size == 0 else str(int(round(100.0 * rows.min() / h)))
+        return 'How high up the image does the track reach, in percent of the height?', answer
+    visible = [o for o in seq.visible(ts, w, h) if o['kind'] in KIND_WORDS]
+    if task == 'locate':
+        kind = str(rng.choice(sorted(KIND_WORDS)) if rng.random() < 0.3 or not visible
+                   else visible[0]['kind'])
+        word = KIND_WORDS[kind][0]
+        question = (f'Where is the nearest {word}? Answer [x,y] in metres, x to the right and '
+                    'y ahead.')
+        hits = [o for o in visible if o['kind'] == kind]
+        if not hits:
+            return question, f'There is no {word} in view.'
+        x, y = hits[0]['local'][:2]
+        return question, f'[{x:.1f},{y:.1f}]'
+    if task == 'count':
+        if rng.random() < 0.5:
+            n = sum(o['kind'] == 'rock' for o in visible)
+            return f'How many rocks are in view within {VIEW_RANGE_M:g} m?', str(n)
+        return (f'How many obstacles (rocks, puddles, cars, people) are in view within '
+                f'{VIEW_RANGE_M:g} m?', str(len(visible)))
+    raise ValueError(f'unknown generic task {task!r}')
+
+
+def pretrain_records(sft_raw_path: Path, out_path: Path, per_frame: int = 2, seed: int = 0,
+                     bundle: int = 3) -> Dict[str, object]:
+    """Generic pretraining records for the frames of the raw SFT records, ``per_frame`` per
+    frame: a caption (share ``TASK_MIX['caption']``) or ``bundle`` questions about the one
+    image, answered line by line (the track edges always, then others drawn by ``TASK_MIX``):
+    several answers per image make each pretraining step read the image more. Returns
+    counts per task and one example per task."""
+    rng = np.random.default_rng([seed, 17])
+    sequences: Dict[str, _Sequence] = {}
+    others = sorted(n for n in TASK_MIX if n not in ('caption', 'track_edges'))
+    weights = np.array([TASK_MIX[n] for n in others])
+    lines, counts, examples = [], {n: 0 for n in TASK_MIX}, {}
     with open(sft_raw_path) as handle:
         for line in handle:
             record = json.loads(line)
-            text = record['completion'][0]['content'][0]['text']
-            caption = text.split('\n<trajectory>')[0].strip()
             meta = record['meta']
-            occ_path = (Path(record['images'][0]).parents[1] / 'occupancy'
-                        / f'{meta["timestamp"]}.npy')
-            seen = []
-            if occ_path.is_file():
-                labels = set(np.unique(load_occupancy(occ_path)).tolist())
-                seen = [name for label, name in OCCUPANCY_NAMES.items() if label in labels]
-            extra = ('In view: ' + ', '.join(seen) + '.') if seen else 'Nothing else in view.'
-            lines.append(json.dumps({
-                'prompt': [{'role': 'system', 'content': [{'type': 'text',
-                                                           'text': PRETRAIN_SYSTEM}]},
-                           {'role': 'user', 'content': [{'type': 'image'},
-                                                        {'type': 'text', 'text': PRETRAIN_USER}]}],
-                'completion': [{'role': 'assistant',
-                                'content': [{'type': 'text', 'text': f'{caption} {extra}'}]}],
-                'images': record['images'], 'meta': {**meta, 'task': 'caption'}}))
+            image = record['images'][0]
+            folder = Path(image).parents[1]
+            seq = sequences.get(str(folder))
+            if seq is None:
+                seq = sequences[str(folder)] = _Sequence(folder)
+            text = record['completion'][0]['content'][0]['text']
+            frame = {'timestamp': meta['timestamp'],
+                     'caption': text.split('\n<trajectory>')[0].strip()}
+            for _ in range(per_frame):
+                if rng.random() < TASK_MIX['caption']:
+                    tasks = ['caption']
+                else:
+                    tasks = ['track_edges'] + [str(n) for n in rng.choice(
+                        others, size=min(max(bundle - 1, 0), len(others)), replace=False,
+                        p=weights / weights.sum())]
+                    tasks = tasks[:max(bundle, 1)]
+                qas = [(task, generic_tasks(frame, seq, rng, task)) for task in tasks]
+                qas = [(task, qa) for task, qa in qas if qa is not None]
+                if not qas:
+                    continue
+                for task, qa in qas:
+                    counts[task] += 1
+                    examples.setdefault(task, {'question': qa[0], 'answer': qa[1]})
+                if len(qas) == 1:
+                    question, answer = qas[0][1]
+                else:
+                    question = 'Answer each question on its own line.\n' + '\n'.join(
+                        f'{i + 1}. {qa[0]}' for i, (_, qa) in enumerate(qas))
+                    answer = '\n'.join(f'{i + 1}. {qa[1]}' for i, (_, qa) in enumerate(qas))
+                lines.append(json.dumps(_pretrain_record(
+                    image, question, answer,
+                    {'split': meta['split'], 'sequence': meta['sequence'],
+                     'timestamp': meta['timestamp'], 'task': qas[0][0] if len(qas) == 1
+                     else 'questions', 'tasks': [task for task, _ in qas]})))
+    rng.shuffle(lines)
     atomic_write(out_path, '\n'.join(lines) + '\n')
-    return len(lines)
+    return {'records': len(lines), 'tasks': counts, 'examples': examples,
+            'per_frame': per_frame, 'questions_per_record': bundle,
+            'taught': {n: PRETRAIN_TASKS[n] for n in TASK_MIX if counts[n]}}
 
 
 def stage_records(layout: Layout, scale: DemoScale) -> dict:
     seconds = run_jobs(_records_jobs(layout, scale), parallel=2)
-    n = pretrain_records(layout.records / 'sft_raw_train.jsonl',
-                         layout.records / 'pretrain_train.jsonl')
+    pretrain = pretrain_records(layout.records / 'sft_raw_train.jsonl',
+                                layout.records / 'pretrain_train.jsonl',
+                                per_frame=scale.pretrain_per_frame, seed=scale.seed)
     counts = {p.name: sum(1 for _ in open(p)) for p in sorted(layout.records.glob('*.jsonl'))}
-    return {'jobs': seconds, 'counts': counts, 'pretrain_records': n}
+    return {'jobs': seconds, 'counts': counts, 'pretrain_records': pretrain['records'],
+            'pretrain': pretrain}
 
 
 def _corpus(layout: Layout) -> List[str]:
@@ -353,13 +567,19 @@ def _corpus(layout: Layout) -> List[str]:
     texts = [SYSTEM_PROMPT, PRETRAIN_SYSTEM, PRETRAIN_USER] * 50
     texts += [user_prompt(m, 8, 0.5, d) for m in ('reason', 'trajectory_only')
               for d in (1, 2)] * 50
+    questions = set()
     for name in ('sft_raw_train.jsonl', 'sft_refined_train.jsonl', 'pretrain_train.jsonl'):
         with open(layout.records / name) as handle:
             for i, line in enumerate(handle):
-                if i >= 400:
+                if i >= 600:
                     break
-                text = json.loads(line)['completion'][0]['content'][0]['text']
+                record = json.loads(line)
+                text = record['completion'][0]['content'][0]['text']
                 texts.append(text.split('\n<trajectory>')[0])
+                questions.add(record['prompt'][-1]['content'][-1]['text'])
+    # Questions of the generic tasks (their numbers stay digits: the tokenizer never merges
+    # digits).
+    texts += sorted(questions) * 10
     return texts
 
 
@@ -387,65 +607,112 @@ def stage_base(layout: Layout, scale: DemoScale) -> dict:
     build_tiny_model(untrained, seed=scale.seed, tokenizer='byte', corpus=_corpus(layout),
                      **scale.model)
     base = layout.models / 'base'
-    seconds = run_jobs([Job('pretrain base (full, captions)', _train_argv(
+    seconds = run_jobs([Job('pretrain base (full, generic tasks)', _train_argv(
         'sft', untrained, layout.records / 'pretrain_train.jsonl', base, scale,
-        scale.pretrain_steps, scale.pretrain_learning_rate, 'full'),
+        scale.pretrain_steps, scale.pretrain_learning_rate, 'full',
+        ['--per_device_train_batch_size', scale.pretrain_batch_size]),
         layout.logs / 'pretrain.log', threads=2)], parallel=1)
-    return {'jobs': seconds}
+    records = (stage_done(layout, 'records', scale) or {}).get('pretrain') or {}
+    return {'jobs': seconds, 'steps': scale.pretrain_steps,
+            'batch_size': scale.pretrain_batch_size,
+            'examples_seen': scale.pretrain_steps * scale.pretrain_batch_size,
+            'taught': records.get('taught', {}), 'task_records': records.get('tasks', {}),
+            'task_examples': records.get('examples', {})}
 
 
+# name: (trainer, training records, adapter it starts from or None for the base model)
 ADAPTERS = {
-    'sft_raw': ('sft', 'sft_raw_train.jsonl'),
-    'sft_refined': ('sft', 'sft_refined_train.jsonl'),
-    'orpo': ('orpo', 'orpo_train.jsonl'),
+    'sft_raw': ('sft', 'sft_raw_train.jsonl', None),
+    'sft_refined': ('sft', 'sft_refined_train.jsonl', None),
+    'orpo': ('orpo', 'orpo_train.jsonl', None),
+    'orpo_from_sft': ('orpo', 'orpo_train.jsonl', 'sft_refined'),
 }
 
 
+def adapter_dir(layout: Layout, name: str, seed_index: int = 0) -> Path:
+    """Where arm ``name`` of training seed ``seed_index`` is saved (seed 0: ``models/<name>``)."""
+    return layout.models / (name if seed_index == 0 else f'{name}_seed{seed_index}')
+
+
+def _adapter_job(layout: Layout, scale: DemoScale, name: str, k: int) -> Job:
+    kind, records, init = ADAPTERS[name]
+    # Equal budgets: every arm sees adapter_steps x batch_size supervised (chosen) examples;
+    # an ORPO step of batch_size pairs scores 2 x batch_size rows.
+    extra = ['--seed', scale.seed + k]
+    if init:
+        extra += ['--init_adapter', adapter_dir(layout, init, k)]
+    return Job(adapter_dir(layout, name, k).name, _train_argv(
+        kind, layout.models / 'base', layout.records / records, adapter_dir(layout, name, k),
+        scale, scale.adapter_steps, scale.learning_rate, 'lora', extra),
+        layout.logs / f'train_{adapter_dir(layout, name, k).name}.log')
+
+
 def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
-    base = layout.models / 'base'
-    jobs = []
-    for name, (kind, records) in ADAPTERS.items():
-        steps = scale.orpo_steps if kind == 'orpo' else scale.adapter_steps
-        # An ORPO pair is two rows (chosen and rejected): half the pairs per step keeps the
-        # rows per step, and so the cost per step, equal to SFT's.
-        extra = (['--per_device_train_batch_size', max(1, scale.batch_size // 2)]
-                 if kind == 'orpo' else [])
-        jobs.append(Job(name, _train_argv(kind, base, layout.records / records,
-                                          layout.models / name, scale, steps,
-                                          scale.learning_rate, 'lora', extra),
-                        layout.logs / f'train_{name}.log'))
-    return {'jobs': run_jobs(jobs, parallel=2)}
+    seeds = max(1, scale.seeds)
+    first = [n for n, spec in ADAPTERS.items() if spec[2] is None and spec[0] == 'sft']
+    later = [n for n in ADAPTERS if n not in first]
+    seconds = {}
+    # SFT arms first (ORPO from the SFT-refined adapter needs it), then both ORPO arms.
+    for wave in (first, later):
+        seconds.update(run_jobs([_adapter_job(layout, scale, n, k) for k in range(seeds)
+                                 for n in wave], parallel=2))
+    return {'jobs': seconds, 'seeds': seeds,
+            'examples_per_arm': scale.adapter_steps * scale.batch_size,
+            'arms': {n: {'trainer': kind, 'records': rec, 'init': init or 'base model',
+                         'folders': [str(adapter_dir(layout, n, k)) for k in range(seeds)]}
+                     for n, (kind, rec, init) in ADAPTERS.items()}}
 
 
 EVAL_RUNS = {
-    # name in the tables: (adapter, baseline in-context demos)
+    # name in the tables: (adapter, baseline in-context demos[, model folder under models/])
+    'Untrained model (random weights)': (None, False, 'untrained'),
     'Base model + in-context demos': (None, True),
     'Base model (no adapter)': (None, False),
     'SFT, raw language': ('sft_raw', False),
     'SFT, refined language': ('sft_refined', False),
     'Terrain-aware ORPO': ('orpo', False),
+    'ORPO from SFT-refined adapter': ('orpo_from_sft', False),
 }
 
 
-def _eval_dir(layout: Layout, name: str) -> Path:
-    return layout.evals / name.lower().replace(' ', '_').replace(',', '').replace('+', 'plus')
+def _eval_dir(layout: Layout, name: str, seed_index: int = 0) -> Path:
+    folder = name.lower().replace(' ', '_').replace(',', '').replace('+', 'plus')
+    folder = folder.replace('(', '').replace(')', '')
+    return layout.evals / (folder if seed_index == 0 else f'{folder}_seed{seed_index}')
+
+
+def _evaluate_options() -> set:
+    from offroad_vla_training.evaluate import build_parser
+
+    return {o for action in build_parser()._actions for o in action.option_strings}
 
 
 def stage_evaluate(layout: Layout, scale: DemoScale) -> dict:
-    jobs = []
-    for name, (adapter, baseline) in EVAL_RUNS.items():
-        argv = ['--dataset', layout.root, '--split', 'testing', '--model',
-                layout.models / 'base', '--out', _eval_dir(layout, name), '--name', name,
-                '--max-frames', scale.eval_frames, '--batch-size', 8, '--plots', 6,
-                '--decimals', scale.decimals,
-                '--device', 'cpu', '--no-progress']
-        if adapter:
-            argv += ['--adapter', layout.models / adapter]
-        if baseline:
-            argv += ['--baseline', layout.records / 'sft_refined_train.jsonl']
-        jobs.append(Job(f'evaluate {name}', module('offroad_vla_training.evaluate', *argv),
-                        layout.logs / f'eval_{_eval_dir(layout, name).name}.log'))
-    return {'jobs': run_jobs(jobs, parallel=2)}
+    jobs, runs = [], {}
+    options = _evaluate_options()
+    for name, spec in EVAL_RUNS.items():
+        adapter, baseline = spec[0], spec[1]
+        model = layout.models / (spec[2] if len(spec) > 2 else 'base')
+        for k in range(max(1, scale.seeds) if adapter else 1):
+            out = _eval_dir(layout, name, k)
+            runs.setdefault(name, []).append(str(out))
+            argv = ['--dataset', layout.root, '--split', 'testing', '--model', model,
+                    '--out', out, '--name', name if k == 0 else f'{name} (seed {k})',
+                    '--max-frames', scale.eval_frames, '--batch-size', 8, '--plots', 6,
+                    '--device', 'cpu', '--no-progress']
+            if adapter:
+                argv += ['--adapter', adapter_dir(layout, adapter, k)]
+            else:
+                # No adapter, no contract file: the settings the adapters are trained with.
+                argv += ['--decimals', scale.decimals]
+                if '--image-max-pixels' in options:
+                    argv += ['--image-max-pixels', scale.image_max_pixels]
+            if baseline:
+                argv += ['--baseline', layout.records / 'sft_refined_train.jsonl']
+            jobs.append(Job(f'evaluate {out.name}', module('offroad_vla_training.evaluate',
+                                                           *argv),
+                            layout.logs / f'eval_{out.name}.log'))
+    return {'jobs': run_jobs(jobs, parallel=2), 'runs': runs, 'seeds': max(1, scale.seeds)}
 
 
 def stage_node(layout: Layout, scale: DemoScale) -> dict:
@@ -456,7 +723,6 @@ def stage_node(layout: Layout, scale: DemoScale) -> dict:
         argv = ['--bag', bag, '--through-node', '--model', layout.models / 'base',
                 '--adapter', layout.models / 'orpo', '--out', layout.evals / f'node_{bag.name}',
                 '--name', name, '--max-frames', scale.node_frames, '--plots', 4,
-                '--decimals', scale.decimals,
                 '--device', 'cpu', '--no-progress']
         jobs.append(Job(name, module('offroad_vla_training.evaluate', *argv),
                         layout.logs / f'node_{bag.name}.log', threads=2))
@@ -476,9 +742,16 @@ STAGE_FUNCS = {'world': stage_world, 'records': stage_records, 'base': stage_bas
 
 
 def run_demo(out: Path, scale_name: str = 'full', force: Sequence[str] = (),
-             fresh: bool = False) -> Path:
-    """Run (or resume) every stage; returns the report path. Raises StageFailed."""
-    scale = SCALES[scale_name]
+             fresh: bool = False, seeds: int = 1) -> Path:
+    """Run (or resume) every stage; returns the report path. Raises StageFailed.
+
+    ``seeds`` > 1 trains (and evaluates) every arm that many times, with training seeds
+    ``seed, seed + 1, ...``; seed k > 0 lives in ``models/<arm>_seed<k>`` and
+    ``eval/<run>_seed<k>``.
+    """
+    if int(seeds) < 1:
+        raise ValueError(f'seeds must be >= 1, got {seeds}')
+    scale = dataclasses.replace(SCALES[scale_name], seeds=int(seeds))
     layout = Layout(Path(out).resolve())
     if fresh and layout.out.exists():
         shutil.rmtree(layout.out)
@@ -517,11 +790,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--force', nargs='*', default=[], choices=STAGES, metavar='STAGE',
                         help=f'redo these stages (and those after them); one of {STAGES}')
     parser.add_argument('--fresh', action='store_true', help='delete OUT and start over')
+    parser.add_argument('--seeds', type=int, default=1, metavar='N',
+                        help='train and evaluate every arm N times (training seeds 0..N-1); '
+                             'world, records and base are shared')
     args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f'--seeds must be >= 1, got {args.seeds}')
     # SIGTERM unwinds like Ctrl-C, so running stages stop their child processes.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        run_demo(Path(args.out), args.scale, args.force, args.fresh)
+        run_demo(Path(args.out), args.scale, args.force, args.fresh, args.seeds)
     except StageFailed as exc:
         print(f'\n[demo] FAILED: {exc}', file=sys.stderr, flush=True)
         return 1

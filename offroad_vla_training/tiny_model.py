@@ -156,16 +156,21 @@ def _byte_tokenizer(merges: int = 0, corpus: Optional[Sequence[str]] = None):
     from transformers import PreTrainedTokenizerFast
 
     alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
+    # Every digit stays its own token, as in the real Qwen vocabulary: merges learnt from
+    # text never glue digits together (or to a sign or bracket), so numbers are written
+    # digit by digit whatever the corpus held.
+    pre = pre_tokenizers.Sequence([pre_tokenizers.Digits(individual_digits=True),
+                                   pre_tokenizers.ByteLevel(add_prefix_space=False)])
     if merges > 0:
         core = Tokenizer(models.BPE())
-        core.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+        core.pre_tokenizer = pre
         trainer = trainers.BpeTrainer(vocab_size=len(alphabet) + merges, initial_alphabet=alphabet,
                                       special_tokens=[], show_progress=False, min_frequency=2)
         core.train_from_iterator(list(corpus or ()) + _byte_corpus(), trainer=trainer)
     else:
         vocab = {symbol: i for i, symbol in enumerate(alphabet)}
         core = Tokenizer(models.BPE(vocab=vocab, merges=[]))
-        core.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+        core.pre_tokenizer = pre
     core.decoder = decoders.ByteLevel()
     core.add_special_tokens(list(SPECIAL_TOKENS))
     return PreTrainedTokenizerFast(

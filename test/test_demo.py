@@ -1,4 +1,5 @@
 """The demo pipeline at tiny sizes, end to end: every stage's outputs exist and feed the next."""
+import dataclasses
 import json
 from pathlib import Path
 
@@ -27,13 +28,15 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     # world -> records: records point at images of the training split of this world.
     sequences = sorted(p.name for p in (layout.root / 'training').iterdir())
     assert len(sequences) == scale.train_scenes
+    assert len(list((layout.root / 'testing').iterdir())) == scale.test_scenes
     bags = sorted((layout.bags / 'testing').iterdir())
-    assert len(bags) == scale.test_scenes and all((b / 'metadata.yaml').is_file() for b in bags)
+    assert len(bags) == scale.node_drives and all((b / 'metadata.yaml').is_file() for b in bags)
     raw = _lines(layout.records / 'sft_raw_train.jsonl')
     refined = _lines(layout.records / 'sft_refined_train.jsonl')
     pairs = _lines(layout.records / 'orpo_train.jsonl')
     pretrain = _lines(layout.records / 'pretrain_train.jsonl')
-    assert raw and len(raw) == len(refined) == len(pretrain)
+    assert raw and len(raw) == len(refined)
+    assert len(pretrain) == scale.pretrain_per_frame * len(raw)
     for record in raw + refined + pairs:
         image = Path(record['images'][0])
         assert image.is_file() and image.parts[-3] in sequences
@@ -41,20 +44,26 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     assert [r['meta']['waypoints'] for r in raw] == [r['meta']['waypoints'] for r in refined]
     assert raw[0]['completion'] != refined[0]['completion']
     assert all('<trajectory>' not in r['completion'][0]['content'][0]['text'] for r in pretrain)
+    # Generic tasks, never the plan; the base stage says what it was taught.
+    assert {t for r in pretrain for t in r['meta']['tasks']} <= set(demo.PRETRAIN_TASKS)
+    base_info = json.loads((layout.stages / 'base.json').read_text())
+    assert base_info['taught'] and set(base_info['taught']) <= set(demo.PRETRAIN_TASKS)
     assert all(p['chosen'] != p['rejected'] for p in pairs)
 
     # records -> base -> adapters: the base is a full model, adapters are LoRA on it.
     assert (layout.models / 'base' / 'model.safetensors').is_file()
-    for name in demo.ADAPTERS:
+    for name, (kind, _, init) in demo.ADAPTERS.items():
         config = json.loads((layout.models / name / 'adapter_config.json').read_text())
         assert Path(config['base_model_name_or_path']).resolve() == (layout.models / 'base')
         log = json.loads((layout.models / name / 'training_log.json').read_text())
-        expected = scale.orpo_steps if name == 'orpo' else scale.adapter_steps
-        assert log['global_step'] == expected
+        # Equal budgets: same steps and supervised (chosen) examples per step for every arm.
+        assert log['global_step'] == scale.adapter_steps
+        assert log['config']['per_device_train_batch_size'] == scale.batch_size
+        assert bool(log['config'].get('init_adapter')) == bool(init)
 
     # adapters -> evaluate: every run scored the same held-out frames with its own model.
     keys = None
-    for name, (adapter, _) in demo.EVAL_RUNS.items():
+    for name, (adapter, *_) in demo.EVAL_RUNS.items():
         folder = demo._eval_dir(layout, name)
         content = json.loads((folder / 'metrics.json').read_text())
         assert content['metrics']['num_frames'] == scale.eval_frames
@@ -68,7 +77,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
 
     # node: the ORPO adapter answered over DDS for the replayed bag frames.
     node_dirs = sorted(layout.evals.glob('node_*'))
-    assert len(node_dirs) == scale.test_scenes
+    assert len(node_dirs) == scale.node_drives
     node = json.loads((node_dirs[0] / 'metrics.json').read_text())
     assert node['run']['through_node'] and node['metrics']['num_frames'] == scale.node_frames
     # The node's answer is its Path (the String may be empty for a barely trained model).
@@ -96,3 +105,21 @@ def test_failing_stage_stops_with_its_name(tmp_path, monkeypatch):
     with pytest.raises(demo.StageFailed, match='stage world failed: ValueError: no drives'):
         demo.run_demo(tmp_path / 'demo', 'tiny')
     assert not (tmp_path / 'demo' / 'stages' / 'world.json').exists()
+
+
+def test_equal_budgets_and_seed_folders(tmp_path):
+    for scale in demo.SCALES.values():
+        assert scale.orpo_steps == scale.adapter_steps
+    with pytest.raises(ValueError, match='equal budgets'):
+        dataclasses.replace(demo.SCALES['tiny'], orpo_steps=3)
+    layout = demo.Layout(tmp_path)
+    assert demo.adapter_dir(layout, 'orpo', 0) == tmp_path / 'models' / 'orpo'
+    assert demo.adapter_dir(layout, 'orpo', 2) == tmp_path / 'models' / 'orpo_seed2'
+    assert demo._eval_dir(layout, 'SFT, raw language', 1).name == 'sft_raw_language_seed1'
+    # More seeds redo the arms, not the world, records or base.
+    one, three = demo.SCALES['tiny'], dataclasses.replace(demo.SCALES['tiny'], seeds=3)
+    for stage in demo.STAGES:
+        same = demo._settings_hash(stage, one) == demo._settings_hash(stage, three)
+        assert same == (stage in demo.SEED_FREE_STAGES), stage
+    with pytest.raises(SystemExit):
+        demo.main(['--seeds', '0'])

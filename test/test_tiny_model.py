@@ -131,3 +131,19 @@ def test_cli_writes_a_loadable_model(tmp_path, capsys):
     assert load_model(out, device='cpu').config.text_config.num_hidden_layers == 1
     with pytest.raises(SystemExit):
         main(['--out', str(out), '--set', 'no_such=1'])
+
+
+def test_byte_tokenizer_merges_never_glue_digits(tmp_path):
+    from offroad_vla_training.tiny_model import build_tiny_model
+
+    corpus = ['Where is the nearest rock 12 m 0.5 s [10,90],[23,70] 100 percent'] * 50
+    out = build_tiny_model(tmp_path / 'merged', seed=1, tokenizer='byte', byte_merges=200,
+                           corpus=corpus)
+    tokenizer = load_processor(out).tokenizer
+    text = 'the nearest rock [-1.25,13.0,0.07],[10,90] 100'
+    ids = tokenizer(text)['input_ids']
+    pieces = [tokenizer.decode([i]) for i in ids]
+    assert tokenizer.decode(ids) == text
+    assert len(ids) < len(text.encode())                  # words are merged ...
+    assert all(not any(c.isdigit() for c in p) or p.strip() in '0123456789'
+               for p in pieces)                           # ... digits never
