@@ -19,7 +19,7 @@ from offroad_vla_training.frames import Calibration
 
 # Raw images are extracted as stored PNGs by default: lossless, at memory speed (no zlib
 # pass), the size of the raw pixels. 'fast' or a zlib level trades one zlib pass per frame for
-# files 25-55 % smaller.
+# smaller files.
 STORED_PNG = 0
 FAST_PNG = 'fast'
 DEFAULT_PNG = STORED_PNG
@@ -52,8 +52,8 @@ def png_params(png_level) -> List[int]:
     import cv2
 
     if png_level == FAST_PNG:
-        # Huffman-only after the 'up' filter: a third of the time of zlib level 1 for a few
-        # % more bytes.
+        # The cheapest setting that still compresses camera images: Huffman coding only,
+        # after the 'up' filter (neighbouring rows are alike).
         return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
                 cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
     if not isinstance(png_level, int) or not 0 <= png_level <= 9:

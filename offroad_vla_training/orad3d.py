@@ -69,15 +69,6 @@ def png_problem(path) -> Optional[str]:
     return None
 
 
-def png_size(path) -> Tuple[int, int]:
-    """(width, height) from the IHDR chunk, without decoding the image."""
-    with open(path, 'rb') as handle:
-        head = handle.read(24)
-    if len(head) < 24 or not head.startswith(_PNG_SIGNATURE):
-        raise ValueError(f'{path}: not a PNG')
-    return int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
-
-
 def read_calib(path) -> Calibration:
     """Parse ``calib/<ts>.txt`` (``cam_K: 9 values``, ``cam_RT: 16``, ``lidar_R: 9``,
     ``lidar_T: 3``; spaces or commas between values).

@@ -374,14 +374,6 @@ class MotionPool:
         return [(None if np.isnan(t) else float(t),
                  None if slope is None else float(slope[i])) for i, t in enumerate(turn)]
 
-    def turn_percentile(self, motion: Motion, sequence: str) -> Optional[float]:
-        """Percentile of the turn among retrieved turning drives of other sequences."""
-        return self.percentiles(motion, sequence)[0]
-
-    def slope_percentile(self, motion: Motion, sequence: str) -> Optional[float]:
-        """Percentile of |grade| among retrieved sloped drives of other sequences."""
-        return self.percentiles(motion, sequence)[1]
-
 
 def _band(value: float, bands: Tuple[float, float], words: Tuple[str, str, str]) -> str:
     return words[0] if value < bands[0] else (words[1] if value < bands[1] else words[2])

@@ -145,7 +145,6 @@ def test_png_check_is_structural(tmp_path):
     good = tmp_path / 'a.png'
     good.write_bytes(data)
     assert orad3d.png_problem(good) is None
-    assert orad3d.png_size(good) == (40, 20)
     cut = tmp_path / 'b.png'
     cut.write_bytes(data[:len(data) // 2])
     assert 'truncated' in orad3d.png_problem(cut)
