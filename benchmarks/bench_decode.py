@@ -1,23 +1,30 @@
-"""Decoding cost side by side: tokens per answer, seconds per plan, constrained-decoding overhead.
+"""Plans per second side by side: today's step-by-step generate vs the jump-forward decode loop.
 
-    .venv/bin/python benchmarks/bench_decode.py                       # CPU, a few minutes
-    .venv/bin/python benchmarks/bench_decode.py --device cuda --dtype bfloat16
+    .venv/bin/python benchmarks/bench_decode.py                # CPU: 1/28 layers, ~4 minutes
+    .venv/bin/python benchmarks/bench_decode.py --device cuda  # GPU: the full 2B in bf16
 
-What it measures, all in one run:
+One run, one model, one machine, every figure measured side by side (variants interleaved,
+best of ``--repeats``):
 
-1. Token counts with the real Qwen3 tokenizer: an 8-point trajectory at 1 / 2 / 3 decimals,
-   the refined descriptions of the real ORAD-3D samples (``test/data/orad3d_real``), and
-   what a ``reason`` answer costs against a ``trajectory_only`` one.
-2. Seconds per plan on the tiny Qwen3-VL for paper-format text without constraints, the same
-   with the trajectory grammar, and ``trajectory_only`` with the grammar. An untrained model
-   writes nothing sensible, so every run is teacher-forced to the same real answer (a forcing
-   processor after ours): the runs generate identical tokens and differ only in the work of
+1. Tokens with the real Qwen3 tokenizer for the real ORAD-3D samples (8 waypoints): answer
+   tokens per mode and decimals, the share the token grammar forces (the marker, ``.`` after a
+   leading ``0``, the closing ``]``, end of sequence) and so the decoder passes an answer needs.
+2. A randomly initialised Qwen3-VL with the real 2B architecture (``Qwen/Qwen3-VL-2B-Instruct``
+   dimensions; bf16 on GPU; on CPU the same layers at reduced depth, ``--text-layers`` /
+   ``--vision-depth``), teacher-forced to real answers (random weights would write nothing of
+   real length): per mode, vision / prefill / decode milliseconds per plan, plans per second,
+   decoder passes per plan and the forced share, for
+   - ``today``: ``model.generate`` one token per pass with the step-by-step logits processor,
+   - the decode loop step by step (``jump_forward=False``), with jump-forward, with a static
+     cache, and with torch.compile over it (default on CUDA; ``--compile on`` on CPU, where
+     compiling takes minutes),
+   and the decode-phase ratio of each against today's (on CPU the 151,936-row output layer
+   is most of a reduced-depth step).
+3. Batched evaluation throughput (left-padded batch of ``--batch`` images, trajectory_only):
+   today's batched generate, the loop one plan at a time, the loop batched.
+4. Constrained-decoding overhead per token: the loop step by step with the grammar (the
+   row of section 2) vs without any constraint on the very same tokens, and the time inside
    the constraint.
-3. Per-token overhead of the constrained processor: time spent inside it, and the end-to-end
-   difference, per generated token.
-4. The same per-token figures on a randomly initialised model with the real Qwen3-VL-2B
-   architecture (dimensions of the public ``Qwen/Qwen3-VL-2B-Instruct`` config, no weights):
-   decode time per token from generate(n) - generate(1), so the prefill cancels.
 """
 from __future__ import annotations
 
@@ -29,7 +36,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -52,6 +59,7 @@ QWEN3_VL_2B_VISION = dict(depth=24, hidden_size=1024, intermediate_size=4096, nu
                           patch_size=16, spatial_merge_size=2, temporal_patch_size=2,
                           out_hidden_size=2048, num_position_embeddings=2304,
                           deepstack_visual_indexes=[5, 11, 17], hidden_act='gelu_pytorch_tanh')
+MODES = ('trajectory_only', 'reason')
 
 
 def real_samples(limit: int, num_waypoints: int = 8):
@@ -72,246 +80,46 @@ def real_samples(limit: int, num_waypoints: int = 8):
     return out[:limit]
 
 
-def section_token_counts(tokenizer, samples) -> dict:
-    from offroad_vla_planner.trajectory import TRAJECTORY_MARKER, format_trajectory
-
-    def count(text):
-        return len(tokenizer(text, add_special_tokens=False)['input_ids'])
-
-    print('\n== 1. Tokens with the real Qwen3 tokenizer (8 waypoints) ==')
-    rows = {}
-    for decimals in (1, 2, 3):
-        counts = [count(format_trajectory(p, decimals)) for _, p in samples]
-        rows[decimals] = counts
-        print(f'  trajectory at {decimals} decimals: mean {statistics.mean(counts):6.1f}  '
-              f'min {min(counts):4d}  max {max(counts):4d} tokens')
-    desc = [count(d) for d, _ in samples]
-    print(f'  refined description ({len(desc)} real samples): mean '
-          f'{statistics.mean(desc):.1f}  max {max(desc)} tokens')
-    marker = count('\n' + TRAJECTORY_MARKER + '\n')
-    reason = statistics.mean(desc) + marker + statistics.mean(rows[2]) + 1
-    only = count(TRAJECTORY_MARKER + '\n') + statistics.mean(rows[2]) + 1
-    print(f'  answer incl. EOS at 2 decimals: reason {reason:.1f}, trajectory_only {only:.1f} '
-          f'tokens -> {reason / only:.2f}x fewer in trajectory_only')
-    return {'reason': reason, 'trajectory_only': only}
-
-
-class ForceTarget:
-    """Teacher forcing inside generate: row i emits targets[i] then EOS (runs after ours)."""
-
-    def __init__(self, targets: Sequence[Sequence[int]], eos: int, start: int):
-        self.targets = [list(t) + [eos] for t in targets]
-        self.start = start
-
-    def __call__(self, input_ids, scores):
-        step = input_ids.shape[1] - self.start
-        low = float('-inf')
-        for row, target in enumerate(self.targets):
-            token = target[min(step, len(target) - 1)]
-            keep = scores[row, token].clone()
-            scores[row].fill_(low)
-            scores[row, token] = keep if bool(keep > low) else 0.0
-        return scores
-
-
-class Timed:
-    """Wraps a logits processor and sums the wall time spent in it."""
-
-    def __init__(self, inner, device):
-        self.inner = inner
-        self.seconds = 0.0
-        self.calls = 0
-        self.per_call: List[float] = []
-        self.cuda = str(device).startswith('cuda')
-
-    def __call__(self, input_ids, scores):
-        import torch
-
-        if self.cuda:
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        out = self.inner(input_ids, scores)
-        if self.cuda:
-            torch.cuda.synchronize()
-        self.calls += 1
-        self.per_call.append(time.perf_counter() - t0)
-        self.seconds += self.per_call[-1]
-        return out
-
-
-class StepClock:
-    """Last processor of the list: stamps each decoding step, so per-token time is robust."""
-
-    def __init__(self, device):
-        self.stamps: List[float] = []
-        self.cuda = str(device).startswith('cuda')
-
-    def __call__(self, input_ids, scores):
-        if self.cuda:
-            import torch
-
-            torch.cuda.synchronize()
-        self.stamps.append(time.perf_counter())
-        return scores
-
-    def step_seconds(self) -> List[float]:
-        return [b - a for a, b in zip(self.stamps, self.stamps[1:])]
-
-
-def generate_forced(model, inputs, target_ids, eos, grammar=None, mode='reason',
-                    max_new_tokens=None, device='cpu', clock=False):
-    """One forced generate.
-
-    Returns (new token ids, total seconds, median seconds per call inside the grammar
-    processor, per-step seconds between consecutive decoding steps (empty unless ``clock``)).
-    """
-    import torch
-
-    from offroad_vla_planner.decoding import TrajectoryLogitsProcessor
-
-    start = inputs['input_ids'].shape[1]
-    processors = []
-    timed = None
-    budget = max_new_tokens or len(target_ids) + 1
-    if grammar is not None:
-        # A budget this large never triggers the processor's marker forcing mid-target.
-        timed = Timed(TrajectoryLogitsProcessor(
-            grammar, mode=mode,
-            max_new_tokens=budget + grammar.max_trajectory_tokens + 32), device)
-        processors.append(timed)
-    processors.append(ForceTarget([target_ids], eos, start))
-    stepper = StepClock(device) if clock else None
-    if stepper is not None:
-        processors.append(stepper)
-    if str(device).startswith('cuda'):
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    with torch.inference_mode():
-        out = model.generate(**inputs, max_new_tokens=budget, do_sample=False,
-                             logits_processor=processors, pad_token_id=eos)
-    if str(device).startswith('cuda'):
-        torch.cuda.synchronize()
-    seconds = time.perf_counter() - t0
-    steps = stepper.step_seconds() if stepper is not None else []
-    inside = statistics.median(timed.per_call) if timed and timed.per_call else 0.0
-    return out[0, start:].tolist(), seconds, inside, steps
-
-
-def prepare(processor, mode, image, device, dtype, num_waypoints=8, decimals=2):
-    from offroad_vla_planner.model_io import render_prompt
-    from offroad_vla_planner.prompting import prompt_messages
-
-    text = render_prompt(processor, prompt_messages(mode, num_waypoints, 0.5, decimals))
-    inputs = processor(text=[text], images=[image], return_tensors='pt').to(device)
-    inputs['pixel_values'] = inputs['pixel_values'].to(dtype)
-    return inputs
-
-
-def section_tiny(model_dir, samples, device, dtype_name, repeats) -> None:
-    from offroad_vla_planner.decoding import GrammarConfig, grammar_for
-    from offroad_vla_planner.model_io import load_model, load_processor, resolve_dtype
-    from offroad_vla_planner.trajectory import format_completion, parse_trajectory
-
-    processor = load_processor(model_dir)
-    model = load_model(model_dir, dtype=dtype_name, device=device)
-    dtype = resolve_dtype(dtype_name, device)
-    tokenizer = processor.tokenizer
-    eos = tokenizer.eos_token_id
-    grammar = grammar_for(tokenizer, GrammarConfig(8, 2))
-    image = np.random.default_rng(0).integers(0, 256, (144, 256, 3), dtype=np.uint8)
-    inputs = {m: prepare(processor, m, image, device, dtype)
-              for m in ('reason', 'trajectory_only')}
-    runs = (('unconstrained, paper format', 'reason', False),
-            ('constrained, reason', 'reason', True),
-            ('constrained, trajectory_only', 'trajectory_only', True))
-    print(f'\n== 2. Seconds per plan, tiny Qwen3-VL ({device}, {dtype}), teacher-forced to '
-          f'{len(samples)} real answers ==')
-    print(f'  {"":32s} {"tokens/plan":>11s} {"s/plan":>8s} {"ms/token":>9s} '
-          f'{"in grammar ms/call":>18s} {"parsed":>7s}')
-    # Interleaved (sample, repeat, mode) so that load changes on a shared machine hit every
-    # mode alike; the best of the repeats counts per sample and mode.
-    best = {}
-    for index, (description, points) in enumerate(samples):
-        targets = {mode: tokenizer(format_completion(description if mode == 'reason' else '',
-                                                     points, 2),
-                                   add_special_tokens=False)['input_ids']
-                   for mode in ('reason', 'trajectory_only')}
-        for _ in range(repeats):
-            for label, mode, constrained in runs:
-                run = generate_forced(model, inputs[mode], targets[mode], eos,
-                                      grammar if constrained else None, mode, device=device,
-                                      clock=True)
-                key = (label, index)
-                if key not in best or run[1] < best[key][1]:
-                    best[key] = run
-    results = {}
-    for label, mode, constrained in runs:
-        tokens, seconds, inside, steps, parsed = [], [], [], [], 0
-        for index in range(len(samples)):
-            ids, secs, in_grammar, step_s = best[(label, index)]
-            tokens.append(len(ids))
-            seconds.append(secs)
-            inside.append(in_grammar)
-            steps.append(statistics.median(step_s))
-            try:
-                parse_trajectory(tokenizer.decode(ids, skip_special_tokens=True), 8)
-                parsed += 1
-            except ValueError:
-                pass
-        per_token = statistics.median(steps)
-        results[label] = (statistics.mean(tokens), statistics.mean(seconds), per_token)
-        print(f'  {label:32s} {statistics.mean(tokens):11.1f} {statistics.mean(seconds):8.3f} '
-              f'{1e3 * per_token:9.2f} {1e3 * statistics.mean(inside):18.3f} '
-              f'{parsed:4d}/{len(samples)}')
-    free = results['unconstrained, paper format']
-    cons = results['constrained, reason']
-    only = results['constrained, trajectory_only']
-    print('  (ms/token: median time between decoding steps; same tokens in every row)')
-    print(f'  constrained vs unconstrained per token: {100 * (cons[2] / free[2] - 1):+.1f} % '
-          f'(per plan: {100 * (cons[1] / free[1] - 1):+.1f} %)')
-    print(f'  trajectory_only vs constrained reason: {cons[0] / only[0]:.2f}x fewer tokens, '
-          f'{cons[1] / only[1]:.2f}x faster per plan')
-
-
-def section_processor_alone(tokenizer, samples, device) -> None:
-    """The constrained processor by itself on real-size (151,936-wide) logits, per step."""
-    import torch
-
-    from offroad_vla_planner.decoding import (GrammarConfig, TrajectoryLogitsProcessor,
-                                              grammar_for)
+def answer_ids(tokenizer, mode: str, description: str, points, decimals: int = 2) -> List[int]:
+    """The answer as training tokenizes it (one string), end of sequence excluded."""
     from offroad_vla_planner.trajectory import format_completion
 
-    t0 = time.perf_counter()
-    grammar = grammar_for(tokenizer, GrammarConfig(8, 2))
-    # grammar_for caches; a fresh one shows the one-off build cost.
-    fresh = type(grammar)(tokenizer, GrammarConfig(8, 3))
-    build = time.perf_counter() - t0
-    print(f'\n== 3. Constrained processor alone ({device}, logits 151,936 wide) ==')
-    print(f'  grammar tables: {fresh.chars.num_states} DFA states, built in {build:.2f} s '
-          f'(once per tokenizer; vocabulary decoded once)')
-    description, points = samples[0]
-    target = tokenizer(format_completion(description, points, 2),
-                       add_special_tokens=False)['input_ids']
-    for batch in (1, 8):
-        processor = TrajectoryLogitsProcessor(grammar, 'reason', 10_000)
-        ids = torch.zeros((batch, 4), dtype=torch.long, device=device)
-        base = torch.randn((batch, 151_936), device=device)
-        times = {'description': [], 'trajectory': []}
-        for token in target:
-            scores = base.clone()
-            if str(device).startswith('cuda'):
-                torch.cuda.synchronize()
-            t1 = time.perf_counter()
-            processor(ids, scores)
-            if str(device).startswith('cuda'):
-                torch.cuda.synchronize()
-            phase = ('trajectory' if grammar.is_grammar(processor.states()[0])
-                     else 'description')
-            times[phase].append(time.perf_counter() - t1)
-            ids = torch.cat([ids, torch.full((batch, 1), token, device=device)], dim=1)
-        print(f'  batch {batch}: ' + ', '.join(
-            f'{phase} {1e6 * statistics.median(v):.0f} us/step (median of {len(v)})'
-            for phase, v in times.items() if v))
+    text = format_completion(description if mode == 'reason' else '', points, decimals)
+    return tokenizer(text, add_special_tokens=False)['input_ids']
+
+
+def forced_count(grammar, mode: str, ids: Sequence[int]) -> int:
+    """Tokens of this answer (+ EOS) the grammar forces: no decoder pass of their own."""
+    state = grammar.reason_start if mode == 'reason' else grammar.marker_start
+    forced = 0
+    for token_id in list(ids) + [grammar.eos_token_id]:
+        allowed = grammar.allowed(state)
+        forced += int(allowed is not None and len(allowed) == 1)
+        state = grammar.advance(state, token_id)
+    return forced
+
+
+def section_tokens(tokenizer, samples) -> dict:
+    from offroad_vla_planner.decoding import GrammarConfig, TrajectoryGrammar
+
+    print('\n== 1. Answer tokens with the real Qwen3 tokenizer (8 waypoints, real samples) ==')
+    print(f'  {"":28s} {"tokens":>8s} {"forced":>8s} {"share":>7s} {"passes":>8s}')
+    out = {}
+    for decimals in (1, 2, 3):
+        grammar = TrajectoryGrammar(tokenizer, GrammarConfig(8, decimals))
+        for mode in MODES:
+            tokens, forced = [], []
+            for description, points in samples:
+                ids = answer_ids(tokenizer, mode, description, points, decimals)
+                tokens.append(len(ids) + 1)
+                forced.append(forced_count(grammar, mode, ids))
+            mean_t, mean_f = statistics.mean(tokens), statistics.mean(forced)
+            out[(mode, decimals)] = (mean_t, mean_f)
+            print(f'  {mode + f", {decimals} decimals":28s} {mean_t:8.1f} {mean_f:8.1f} '
+                  f'{100 * mean_f / mean_t:6.1f}% {mean_t - mean_f:8.1f}')
+    print('  (tokens incl. end of sequence; passes = decoder forward passes with jump-forward, '
+          'prefill included; step by step it is one per token)')
+    return out
 
 
 def cpu_supports_bf16() -> bool:
@@ -322,32 +130,25 @@ def cpu_supports_bf16() -> bool:
     return 'avx512_bf16' in flags or 'amx_bf16' in flags
 
 
-def section_2b(tokenizer_dir, device, dtype_name, tokens, repeats) -> None:
+def build_2b(tokenizer, device: str, dtype, text_layers: int, vision_depth: int):
+    """The Qwen3-VL-2B architecture with random weights (``text_layers`` / ``vision_depth``
+    of 28 / 24 layers)."""
     import torch
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
-
-    from offroad_vla_planner.decoding import GrammarConfig, grammar_for
-    from offroad_vla_planner.model_io import load_processor, resolve_dtype
-    from offroad_vla_planner.trajectory import format_completion
-
-    if dtype_name == 'auto':
-        dtype = (torch.bfloat16 if str(device).startswith('cuda') or cpu_supports_bf16()
-                 else torch.float32)
-    else:
-        dtype = resolve_dtype(dtype_name, device)
-    processor = load_processor(tokenizer_dir)
-    tokenizer = processor.tokenizer
-    ids = {t: tokenizer.convert_tokens_to_ids(t) for t in
-           ('<|image_pad|>', '<|video_pad|>', '<|vision_start|>', '<|vision_end|>')}
-    config = Qwen3VLConfig(
-        text_config={**QWEN3_VL_2B_TEXT, 'eos_token_id': tokenizer.eos_token_id,
-                     'pad_token_id': tokenizer.pad_token_id},
-        vision_config=QWEN3_VL_2B_VISION, image_token_id=ids['<|image_pad|>'],
-        video_token_id=ids['<|video_pad|>'], vision_start_token_id=ids['<|vision_start|>'],
-        vision_end_token_id=ids['<|vision_end|>'], tie_word_embeddings=True)
     from transformers.initialization import no_init_weights
 
-    t0 = time.perf_counter()
+    ids = {t: tokenizer.convert_tokens_to_ids(t) for t in
+           ('<|image_pad|>', '<|video_pad|>', '<|vision_start|>', '<|vision_end|>')}
+    deepstack = sorted({min(vision_depth - 1, i * vision_depth // 24) for i in (5, 11, 17)})
+    config = Qwen3VLConfig(
+        text_config={**QWEN3_VL_2B_TEXT, 'num_hidden_layers': text_layers,
+                     'eos_token_id': tokenizer.eos_token_id,
+                     'pad_token_id': tokenizer.pad_token_id},
+        vision_config={**QWEN3_VL_2B_VISION, 'depth': vision_depth,
+                       'deepstack_visual_indexes': deepstack},
+        image_token_id=ids['<|image_pad|>'], video_token_id=ids['<|video_pad|>'],
+        vision_start_token_id=ids['<|vision_start|>'], vision_end_token_id=ids['<|vision_end|>'],
+        tie_word_embeddings=True)
     previous = torch.get_default_dtype()
     torch.set_default_dtype(dtype)
     try:
@@ -366,71 +167,364 @@ def section_2b(tokenizer_dir, device, dtype_name, tokens, repeats) -> None:
             else:
                 param.zero_()
     model.tie_weights()
-    params = sum(p.numel() for p in model.parameters())
-    print(f'\n== 4. Random Qwen3-VL-2B architecture ({params / 1e9:.2f} B parameters, {device}, '
-          f'{dtype}; built in {time.perf_counter() - t0:.0f} s) ==')
-    eos = tokenizer.eos_token_id
-    grammar = grammar_for(tokenizer, GrammarConfig(8, 2))
-    image = np.random.default_rng(1).integers(0, 256, (128, 224, 3), dtype=np.uint8)
-    inputs = prepare(processor, 'trajectory_only', image, device, dtype)
-    _, points = real_samples(1)[0]
-    target = tokenizer(format_completion('', points, 2), add_special_tokens=False)['input_ids']
-    target = target[:tokens]
-    n = len(target)
+    model.generation_config.eos_token_id = [tokenizer.eos_token_id,
+                                            tokenizer.convert_tokens_to_ids('<|endoftext|>')]
+    model.generation_config.pad_token_id = tokenizer.pad_token_id
+    return model
 
-    generate_forced(model, inputs, target[:2], eos, None, max_new_tokens=2, device=device)
-    best = {}
+
+class ForceHook:
+    """Teacher forcing inside the decode loop: row i writes targets[i] then EOS (the target's
+    score is raised above every other, so any constraint that admits it picks it)."""
+
+    def __init__(self, targets: Sequence[Sequence[int]], eos: int):
+        self.targets = [list(t) + [eos] for t in targets]
+
+    def __call__(self, generated, scores):
+        import torch
+
+        top = torch.finfo(scores.dtype).max
+        for row, target in enumerate(self.targets):
+            scores[row, target[min(len(generated[row]), len(target) - 1)]] = top
+        return scores
+
+
+class ForceTarget:
+    """Teacher forcing inside ``generate``: row i emits targets[i] then EOS (after ours)."""
+
+    def __init__(self, targets: Sequence[Sequence[int]], eos: int, start: int):
+        self.hook = ForceHook(targets, eos)
+        self.start = start
+
+    def __call__(self, input_ids, scores):
+        step = input_ids.shape[1] - self.start
+        return self.hook([[0] * step] * input_ids.shape[0], scores)
+
+
+class StepClock:
+    """Last processor of ``generate``: stamps each choice (one per forward pass)."""
+
+    def __init__(self, device):
+        self.stamps: List[float] = []
+        self.cuda = str(device).startswith('cuda')
+
+    def __call__(self, input_ids, scores):
+        if self.cuda:
+            import torch
+
+            torch.cuda.synchronize()
+        self.stamps.append(time.perf_counter())
+        return scores
+
+    def step_seconds(self) -> List[float]:
+        return [b - a for a, b in zip(self.stamps, self.stamps[1:])]
+
+
+class TimedConstraint:
+    """A constraint whose ``choose`` time is summed (its per-token work on the logits)."""
+
+    def __init__(self, inner, device):
+        self.inner = inner
+        self.seconds = 0.0
+        self.cuda = str(device).startswith('cuda')
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def choose(self, scores):
+        import torch
+
+        if self.cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        out = self.inner.choose(scores)
+        if self.cuda:
+            torch.cuda.synchronize()
+        self.seconds += time.perf_counter() - t0
+        return out
+
+
+class Bench:
+    def __init__(self, model, processor, device):
+        self.model = model
+        self.processor = processor
+        self.device = device
+        self.decoders: Dict[object, object] = {}
+        self.planners: Dict[str, object] = {}
+
+    def planner(self, mode: str):
+        from offroad_vla_planner.policy import VlaPlanner
+
+        if mode not in self.planners:
+            self.planners[mode] = VlaPlanner(self.model, processor=self.processor, mode=mode,
+                                             num_waypoints=8, decimals=2)
+        return self.planners[mode]
+
+    def inputs(self, mode, images):
+        planner = self.planner(mode)
+        inputs = planner.model_inputs(images).to(self.device)
+        inputs['pixel_values'] = inputs['pixel_values'].to(self.model.dtype)
+        return inputs
+
+    def loop(self, mode, images, targets, options, constrained=True) -> dict:
+        from offroad_vla_planner.generation import Decoder, FreeConstraint
+
+        planner = self.planner(mode)
+        decoder = self.decoders.get(options)
+        if decoder is None:
+            decoder = self.decoders[options] = Decoder(self.model, options)
+        inner = (planner.constraint(len(images)) if constrained
+                 else FreeConstraint(len(images)))
+        constraint = TimedConstraint(inner, self.device)
+        eos = planner.tokenizer.eos_token_id
+        result = decoder.generate(self.inputs(mode, images), constraint,
+                                  planner.max_new_tokens, planner.eos_token_ids(),
+                                  planner.tokenizer.pad_token_id,
+                                  hooks=[ForceHook(targets, eos)])
+        for row, target in zip(result.tokens, targets):
+            assert row == list(target) + [eos], 'teacher forcing failed'
+        t = result.timings
+        steps = result.step_seconds
+        step = statistics.median(steps) if steps else 0.0
+        return dict(vision=t['vision_s'], prefill=t['prefill_s'], wall=t['decode_s'],
+                    step=step, decode=step * len(steps), passes=result.forward_passes,
+                    forced=sum(result.forced_tokens), tokens=sum(len(r) for r in result.tokens),
+                    inside=constraint.seconds, rows=len(images))
+
+    def today(self, mode, images, targets, max_new_tokens=None) -> dict:
+        """model.generate + the step-by-step logits processor (what plan_batch did before)."""
+        import torch
+
+        planner = self.planner(mode)
+        inputs = self.inputs(mode, images)
+        eos = planner.tokenizer.eos_token_id
+        start = inputs['input_ids'].shape[1]
+        clock = StepClock(self.device)
+        processors = [planner._logits_processor(), ForceTarget(targets, eos, start), clock]
+        sync = torch.cuda.synchronize if str(self.device).startswith('cuda') else (lambda: None)
+        sync()
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            out = self.model.generate(**inputs, max_new_tokens=max_new_tokens or max(
+                len(t) for t in targets) + 1, do_sample=False, logits_processor=processors,
+                pad_token_id=planner.tokenizer.pad_token_id)
+        sync()
+        seconds = time.perf_counter() - t0
+        new = out[:, start:].tolist()
+        if max_new_tokens is None:
+            for row, target in zip(new, targets):
+                assert row[:len(target) + 1] == list(target) + [eos], 'teacher forcing failed'
+        steps = clock.step_seconds()
+        step = statistics.median(steps) if steps else 0.0
+        return dict(generate=seconds, tokens=sum(len(t) + 1 for t in targets),
+                    passes=max(len(t) for t in targets) + 1, rows=len(images), step=step,
+                    decode=step * len(steps))
+
+
+def best(runs: List[dict], key: str) -> dict:
+    return min(runs, key=lambda r: r[key])
+
+
+def section_modes(bench, tokenizer, samples, images, variants, repeats) -> dict:
+    results = {}
+    for mode in MODES:
+        targets = [answer_ids(tokenizer, mode, d, p) for d, p in samples]
+        runs: Dict[str, List[List[dict]]] = {name: [[] for _ in samples] for name, _ in variants}
+        runs['today'] = [[] for _ in samples]
+        runs['today prefill'] = [[] for _ in samples]
+        for _ in range(repeats):
+            for index, (image, target) in enumerate(zip(images, targets)):
+                runs['today'][index].append(bench.today(mode, [image], [target]))
+                runs['today prefill'][index].append(
+                    bench.today(mode, [image], [target], max_new_tokens=1))
+                for name, options in variants:
+                    runs[name][index].append(bench.loop(mode, [image], [target], options))
+        rows = {}
+        n = len(samples)
+
+        def mean(items, key):
+            return sum(r[key] for r in items) / n
+
+        today = [best(r, 'decode') for r in runs['today']]
+        first = [best(r, 'generate') for r in runs['today prefill']]
+        rows['today'] = dict(tokens=mean(today, 'tokens'), passes=mean(today, 'passes'),
+                             forced=0.0, vision=None, prefill=mean(first, 'generate'),
+                             step=mean(today, 'step'), decode=mean(today, 'decode'),
+                             wall=mean(today, 'generate') - mean(first, 'generate'))
+        for name, _ in variants:
+            got = [best(r, 'decode') for r in runs[name]]
+            if mode == 'trajectory_only' and name == 'loop, step by step':
+                results['stepped'] = got[0]
+            rows[name] = {key: mean(got, key) for key in
+                          ('tokens', 'passes', 'forced', 'vision', 'prefill', 'step', 'decode',
+                           'wall')}
+        for row in rows.values():
+            row['total'] = (row['vision'] or 0.0) + row['prefill'] + row['decode']
+        results[mode] = rows
+        print(f'\n  -- {mode} (teacher-forced to {n} real answer(s)) --')
+        print(f'  {"":37s} {"tokens":>6s} {"passes":>6s} {"forced":>6s} {"vision":>7s} '
+              f'{"prefill":>7s} {"ms/pass":>7s} {"decode":>8s} {"(wall)":>8s} {"plans/s":>7s} '
+              f'{"decode x":>8s}')
+        base = rows['today']['decode']
+        for name, row in rows.items():
+            vision = '   (in)' if row['vision'] is None else f'{1e3 * row["vision"]:7.0f}'
+            label = ('today: generate + step processor' if name == 'today' else name)
+            print(f'  {label:37s} {row["tokens"]:6.1f} {row["passes"]:6.1f} '
+                  f'{100 * row["forced"] / row["tokens"]:5.1f}% {vision} '
+                  f'{1e3 * row["prefill"]:7.0f} {1e3 * row["step"]:7.1f} '
+                  f'{1e3 * row["decode"]:8.0f} {1e3 * row["wall"]:8.0f} '
+                  f'{1 / row["total"]:7.3f} {base / row["decode"]:7.2f}x')
+    print('  (ms per plan. decode = decode passes x the median ms per pass, robust to load on '
+          'a shared machine; (wall) = as timed. today\'s prefill = a one-token generate, '
+          'vision included. plans/s from vision + prefill + decode; decode x = today\'s '
+          'decode / this row\'s)')
+    return results
+
+
+def section_batched(bench, tokenizer, samples, batch, options, repeats) -> dict:
+    mode = 'trajectory_only'
+    rng = np.random.default_rng(7)
+    sizes = ((256, 256), (192, 320), (224, 288), (240, 272))
+    images = [rng.integers(0, 256, (*sizes[i % 4], 3), dtype=np.uint8) for i in range(batch)]
+    targets = [answer_ids(tokenizer, mode, *samples[i % len(samples)]) for i in range(batch)]
+    runs = {'today, batched generate': [], 'loop, one plan at a time': [],
+            'loop, batched': []}
+
+    def plan_seconds(r):
+        return r['vision'] + r['prefill'] + r['decode']
+
     for _ in range(repeats):
-        # Alternating, so that both see the same machine load.
-        for constrained in (False, True):
-            run = generate_forced(model, inputs, target, eos, grammar if constrained else None,
-                                  'trajectory_only', max_new_tokens=n, device=device,
-                                  clock=True)
-            step = statistics.median(run[3])
-            if constrained not in best or step < best[constrained][0]:
-                best[constrained] = (step, run[2], run[1])
-    free_step, _, free_total = best[False]
-    cons_step, inside, cons_total = best[True]
-    print(f'  prompt {inputs["input_ids"].shape[1]} tokens; {n} forced trajectory tokens; '
-          f'per token = median time between decoding steps (best of {repeats})')
-    print(f'  unconstrained: {1e3 * free_step:9.2f} ms/token   generate {free_total:.2f} s')
-    print(f'  constrained:   {1e3 * cons_step:9.2f} ms/token   generate {cons_total:.2f} s   '
-          f'(inside the processor {1e3 * inside:.3f} ms/token = '
-          f'{100 * inside / free_step:.2f} % of a token)')
-    print(f'  constrained overhead per token: {100 * (cons_step / free_step - 1):+.2f} % '
-          f'(whole generate: {100 * (cons_total / free_total - 1):+.2f} %; target < 5 %)')
+        first = bench.today(mode, images, targets, max_new_tokens=1)['generate']
+        runs['today, batched generate'].append(first + bench.today(mode, images,
+                                                                   targets)['decode'])
+        runs['loop, one plan at a time'].append(sum(
+            plan_seconds(bench.loop(mode, [img], [t], options))
+            for img, t in zip(images, targets)))
+        runs['loop, batched'].append(plan_seconds(bench.loop(mode, images, targets, options)))
+    out = {name: batch / min(v) for name, v in runs.items()}
+    print(f'\n== 3. Batched evaluation throughput ({batch} images, left-padded, {mode}, '
+          f'loop = {options_label(options)}) ==')
+    base = out['today, batched generate']
+    for name, rate in out.items():
+        print(f'  {name:30s} {rate:8.3f} plans/s   {rate / base:5.2f}x')
+    print('  (decode timed as passes x median ms per pass, as in section 2)')
+    return out
+
+
+def section_overhead(bench, tokenizer, samples, images, repeats, stepped: dict) -> dict:
+    """``stepped``: the grammar-constrained step-by-step trajectory_only row of section 2."""
+    from offroad_vla_planner.generation import DecodeOptions
+
+    mode = 'trajectory_only'
+    target = answer_ids(tokenizer, mode, *samples[0])
+    free = best([bench.loop(mode, images[:1], [target], DecodeOptions(jump_forward=False),
+                            constrained=False) for _ in range(repeats)], 'decode')
+    cons = stepped
+    per_free, per_cons = free['step'], cons['step']
+    inside = cons['inside'] / cons['passes']
+    print('\n== 4. Constrained-decoding overhead per token (loop step by step, same tokens) ==')
+    print(f'  no constraint:   {1e3 * per_free:9.2f} ms/token (median pass)')
+    print(f'  token grammar:   {1e3 * per_cons:9.2f} ms/token   (inside the constraint '
+          f'{1e3 * inside:.3f} ms/token = {100 * inside / per_free:.2f} % of a token)')
+    print(f'  overhead per token: {100 * (per_cons / per_free - 1):+.2f} % end to end, '
+          f'{100 * inside / per_free:.2f} % measured inside (target < 5 %)')
+    return dict(free_ms=1e3 * per_free, grammar_ms=1e3 * per_cons, inside_ms=1e3 * inside)
+
+
+def options_label(options) -> str:
+    parts = ['jump-forward' if options.jump_forward else 'step by step']
+    if options.compile:
+        parts.append('static + compile')
+    elif options.static_cache:
+        parts.append('static cache')
+    return ', '.join(parts)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--model', default=None,
-                        help='tiny model folder (default: build one with the real tokenizer)')
     parser.add_argument('--device', default='cpu')
-    parser.add_argument('--dtype', default='auto',
-                        help="'auto', 'bfloat16', 'float16' or 'float32'")
-    parser.add_argument('--samples', type=int, default=8, help='real answers to force')
-    parser.add_argument('--repeats', type=int, default=3, help='best of N timings')
-    parser.add_argument('--arch2b-tokens', type=int, default=12,
-                        help='forced tokens on the 2B architecture (0 skips it)')
+    parser.add_argument('--dtype', default='auto', help="'auto', 'bfloat16' or 'float32'")
+    parser.add_argument('--text-layers', type=int, default=None,
+                        help='decoder layers of 28 (default: 28 on CUDA, 1 on CPU)')
+    parser.add_argument('--vision-depth', type=int, default=None,
+                        help='vision blocks of 24 (default: 24 on CUDA, 2 on CPU)')
+    parser.add_argument('--samples', type=int, default=None,
+                        help='real answers per mode (default: 2 on CUDA, 1 on CPU)')
+    parser.add_argument('--repeats', type=int, default=1, help='best of N timings')
+    parser.add_argument('--batch', type=int, default=None,
+                        help='batched-evaluation images (default: 16 on CUDA, 2 on CPU)')
+    parser.add_argument('--compile', default='auto', choices=('auto', 'on', 'off'),
+                        help='add the torch.compile variant (auto: on CUDA only)')
+    parser.add_argument('--json', default=None, help='also write the figures here')
     args = parser.parse_args(argv)
 
     import torch
 
-    from offroad_vla_planner.model_io import load_tokenizer
+    from offroad_vla_planner.generation import DecodeOptions
+    from offroad_vla_planner.model_io import load_processor
     from offroad_vla_training.tiny_model import build_tiny_model
 
+    cuda = args.device.startswith('cuda')
+    text_layers = args.text_layers or (28 if cuda else 1)
+    vision_depth = args.vision_depth or (24 if cuda else 2)
+    n_samples = args.samples or (2 if cuda else 1)
+    batch = args.batch or (16 if cuda else 2)
+    compile_on = args.compile == 'on' or (args.compile == 'auto' and cuda)
+    if args.dtype == 'auto':
+        dtype = torch.bfloat16 if cuda or cpu_supports_bf16() else torch.float32
+    else:
+        dtype = getattr(torch, args.dtype)
     torch.manual_seed(0)
+    t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        model_dir = args.model or str(build_tiny_model(Path(tmp) / 'tiny', seed=0))
-        tokenizer = load_tokenizer(model_dir)
-        samples = real_samples(max(args.samples, 1))
-        print(f'bench_decode: torch {torch.__version__}, {torch.get_num_threads()} threads, '
-              f'device {args.device}; real samples: {REAL_SAMPLES.is_file()}')
-        section_token_counts(tokenizer, real_samples(20))
-        section_tiny(model_dir, samples, args.device, args.dtype, args.repeats)
-        section_processor_alone(tokenizer, samples, args.device)
-        if args.arch2b_tokens > 1:
-            section_2b(model_dir, args.device, args.dtype, args.arch2b_tokens, args.repeats)
+        # The tiny model folder only lends its (real Qwen3) tokenizer and the 2B's image
+        # processor settings (16 px patches, merge 2, 65,536-pixel budget).
+        processor = load_processor(build_tiny_model(Path(tmp) / 'tiny', seed=0))
+    tokenizer = processor.tokenizer
+    print(f'bench_decode: torch {torch.__version__}, {torch.get_num_threads()} threads, device '
+          f'{args.device}, {dtype}; real samples: {REAL_SAMPLES.is_file()}')
+    figures = {'tokens': {f'{m}/{d}': v for (m, d), v in
+                          section_tokens(tokenizer, real_samples(20)).items()}}
+
+    t0 = time.perf_counter()
+    model = build_2b(tokenizer, args.device, dtype, text_layers, vision_depth)
+    params = sum(p.numel() for p in model.parameters())
+    print(f'\n== 2. Random Qwen3-VL-2B architecture: {text_layers}/28 decoder layers, '
+          f'{vision_depth}/24 vision blocks ({params / 1e9:.2f} B parameters, {args.device}, '
+          f'{dtype}; built in {time.perf_counter() - t0:.0f} s) ==')
+    bench = Bench(model, processor, args.device)
+    samples = real_samples(n_samples)
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 256, (256, 256, 3), dtype=np.uint8) for _ in samples]
+    variants = [('loop, step by step', DecodeOptions(jump_forward=False)),
+                ('loop, jump-forward', DecodeOptions(jump_forward=True)),
+                ('loop, jump-forward + static cache',
+                 DecodeOptions(jump_forward=True, static_cache=True))]
+    if compile_on:
+        variants.append(('loop, jump-forward + static + compile',
+                         DecodeOptions(jump_forward=True, static_cache=True, compile=True)))
+    # Warm-up outside the timings: a few tokens per loop variant; whole plans of both modes
+    # for the compiled one (every chunk width it will meet gets compiled here).
+    short = answer_ids(tokenizer, 'trajectory_only', *samples[0])[:4]
+    for _, options in variants:
+        t0 = time.perf_counter()
+        if options.compile:
+            for mode in MODES:
+                bench.loop(mode, images[:1], [answer_ids(tokenizer, mode, *samples[0])],
+                           options)
+            print(f'  torch.compile warm-up (both modes): {time.perf_counter() - t0:.0f} s')
+        else:
+            bench.loop('trajectory_only', images[:1], [short], options, constrained=False)
+    bench.today('trajectory_only', images[:1], [short], max_new_tokens=2)
+    figures['modes'] = section_modes(bench, tokenizer, samples, images, variants, args.repeats)
+    batched_options = variants[-1][1]
+    figures['batched'] = section_batched(bench, tokenizer, samples, batch, batched_options,
+                                         args.repeats)
+    figures['overhead'] = section_overhead(bench, tokenizer, samples, images, args.repeats,
+                                           figures['modes'].pop('stepped'))
+    print(f'\nbench_decode: {time.perf_counter() - t_start:.0f} s in all')
+    if args.json:
+        Path(args.json).write_text(json.dumps(figures, indent=1, default=str) + '\n')
     return 0
 
 

@@ -38,6 +38,16 @@ the same :class:`TrajectoryConstraint` and decode loop.
 Speed: each state's admissible tokens are one row of a boolean table (identical rows shared),
 built once per tokenizer and configuration, so constraining a whole batch costs one gather and
 one masked fill per step; advancing a row is a dictionary lookup.
+
+Why no grammar engine (measured on this CPU, the same 8-point trajectory_only answer, one row,
+151,936-wide logits): xgrammar 0.2.9's EBNF has no token-level terminals, so it can only admit
+every spelling of the text, and its own jump-forward tokens are not the tokenizer's (it forces
+``'<tr' 'aje' 'ctor' 'y' '>\\n'`` where training saw ``'<' 'trajectory' '>\\n'``); llguidance
+1.9.1 runs this very automaton written as token-id rules (``<[id]>``), with the same forced
+tokens, but its mask, consume and forced-token calls cost ~15-180 us per token against ~2 us
+for these tables, and applying its bitmask ~7-11 ms (its torch helper) or ~0.85 ms (xgrammar's
+kernel) against ~0.25 ms for a masked fill from the table. Either engine would still need the
+tokenizer-derived automaton built here, so the tables are kept and no engine is a dependency.
 """
 from __future__ import annotations
 
@@ -613,6 +623,16 @@ class TrajectoryGrammar:
         """Row of :meth:`mask_table` for ``state`` (0: everything allowed)."""
         return 0 if state < 0 else self._row_of[state]
 
+    def refused_ids(self, state: int, device, width: int) -> torch.Tensor:
+        """A description state's refused ids as a tensor, ids beyond the tokenizer included."""
+        key = ('refused', state, str(device), int(width))
+        ids = self._tables.get(key)
+        if ids is None:
+            ids = torch.tensor([i for i in self._desc_banned[state] if i < width]
+                               + list(range(self.vocab_size, width)), dtype=torch.long)
+            ids = self._tables[key] = ids.to(device)
+        return ids
+
     def mask_table(self, device, width: int) -> torch.Tensor:
         """(rows, width) bool: which logits each state REFUSES (True = masked out); ids beyond
         the tokenizer (a padded embedding) never carry text and are refused too."""
@@ -737,6 +757,53 @@ class TrajectoryConstraint:
 
     def done(self, row: int) -> bool:
         return self.states[row] == FINISHED
+
+    def choose(self, scores: torch.Tensor) -> List[int]:
+        """The greedy token of every row: the best-scoring token its state admits (what
+        ``argmax(restrict(scores))`` gives, ties included, without touching the whole
+        vocabulary in the trajectory: a forced token is taken as is, a choice among a few
+        tokens looks at those few scores only; a description bans its few refused ids).
+        Finished rows get 0."""
+        grammar = self.grammar
+        choice = [0] * self.batch
+        desc, body, body_ids = [], [], []
+        for row in range(self.batch):
+            self._maybe_force(row)
+            state = self.states[row]
+            if state == FINISHED:
+                continue
+            if self.queues[row]:
+                choice[row] = self.queues[row][0]
+                continue
+            allowed = grammar.allowed(state)
+            if allowed is None:
+                desc.append(row)
+            elif len(allowed) == 1:
+                choice[row] = allowed[0]
+            else:
+                body.append(row)
+                body_ids.append(allowed)
+        device = scores.device
+        picks = []
+        if body:
+            # Padded with each row's first id: a duplicate never changes which id wins.
+            width = max(len(ids) for ids in body_ids)
+            index = torch.tensor([ids + ids[:1] * (width - len(ids)) for ids in body_ids],
+                                 dtype=torch.long).to(device)
+            rows = torch.tensor(body, dtype=torch.long).to(device)
+            sub = scores[rows[:, None], index]
+            picks.append(index.gather(1, sub.argmax(dim=1, keepdim=True))[:, 0])
+        if desc:
+            low = torch.finfo(scores.dtype).min
+            for row in desc:
+                scores[row].index_fill_(0, grammar.refused_ids(self.states[row], device,
+                                                               scores.shape[1]), low)
+            rows = torch.tensor(desc, dtype=torch.long).to(device)
+            picks.append(scores[rows].argmax(dim=1))
+        if picks:
+            for row, token_id in zip(body + desc, torch.cat(picks).tolist()):
+                choice[row] = token_id
+        return choice
 
     def restrict(self, scores: torch.Tensor) -> torch.Tensor:
         """Mask every row of ``scores`` (batch, vocab) to what its state admits, in place."""

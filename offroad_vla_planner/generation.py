@@ -10,7 +10,9 @@ marker of a ``trajectory_only`` answer, or after a teacher-forced description) a
 the prompt and run with the prefill. A step whose rows all end needs no pass at all: an answer
 costs one decoder pass per token the model actually chooses.
 
-Batches are left-padded as the processor returns them. Rows advance by different numbers of
+A constraint (``choose``) picks each row's greedy token among what its state admits, looking
+only at the scores of the few admissible tokens inside the trajectory. Batches are left-padded
+as the processor returns them. Rows advance by different numbers of
 tokens per pass; a shorter row's chunk is left-padded inside the pass (masked, its positions
 kept), so the cache stays one rectangular tensor and the same loop serves one plan and a
 batched evaluation alike. The result is token for token that of step-by-step constrained greedy
@@ -29,8 +31,8 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import torch
 
-# A hook sees (tokens generated so far per row, scores (batch, vocab)) after the constraint and
-# returns the scores (e.g. teacher forcing in benchmarks).
+# A hook sees (tokens generated so far per row, scores (batch, vocab)) before the constraint
+# chooses and returns the scores (e.g. teacher forcing in benchmarks).
 Hook = Callable[[List[List[int]], torch.Tensor], torch.Tensor]
 
 
@@ -63,6 +65,8 @@ class DecodeResult:
     forward_passes: int              # decoder passes of the batch, prefill included
     forced_tokens: List[int]         # per row: tokens appended without a pass of their own
     timings: Dict[str, float] = field(default_factory=dict)  # vision_s, prefill_s, decode_s
+    # Seconds between consecutive choices: one decode pass each (with the choosing around it).
+    step_seconds: List[float] = field(default_factory=list)
 
     @property
     def forced_share(self) -> float:
@@ -88,8 +92,8 @@ class FreeConstraint:
     def done(self, row: int) -> bool:
         return False
 
-    def restrict(self, scores: torch.Tensor) -> torch.Tensor:
-        return scores
+    def choose(self, scores: torch.Tensor) -> List[int]:
+        return scores.argmax(dim=-1).tolist()
 
 
 def _core(model):
@@ -218,12 +222,13 @@ class Decoder:
         timings['prefill_s'] = t2 - t1
 
         step = self._step()
+        stamps: List[float] = []
         while not all(done):
             scores = logits.float()
-            scores = constraint.restrict(scores)
             for hook in hooks:
                 scores = hook(generated, scores)
-            choice = scores.argmax(dim=-1).tolist()
+            choice = constraint.choose(scores)
+            stamps.append(time.perf_counter())
             chunks: List[List[int]] = []
             for row in range(batch):
                 if done[row]:
@@ -274,7 +279,8 @@ class Decoder:
         self._sync(device)
         timings['decode_s'] = time.perf_counter() - t2
         return DecodeResult(tokens=generated, forward_passes=passes, forced_tokens=forced_count,
-                            timings=timings)
+                            timings=timings,
+                            step_seconds=[b - a for a, b in zip(stamps, stamps[1:])])
 
 
 def _append_left_padded(ids, mask, mm_types, prefix: List[List[int]], pad_token_id: int):

@@ -227,6 +227,33 @@ def test_random_logits_always_give_a_parseable_trajectory(tokenizer, mode):
             assert text.count('\n' + TRAJECTORY_MARKER + '\n[') == 1
 
 
+def test_choose_is_the_argmax_of_the_masked_scores(tokenizer):
+    """The decode loop's sparse choice equals greedy over the fully masked logits, for rows in
+    the description, with a forced end queued, at forced and free trajectory states, and
+    finished, mixed in one batch; ties go to the lowest id in both."""
+    grammar = grammar_for(tokenizer, GrammarConfig(num_waypoints=2, decimals=1))
+    rng = np.random.default_rng(5)
+    gen = torch.Generator().manual_seed(5)
+    text = format_completion(DESCRIPTIONS[0], _random_points(rng, n=2), 1)
+    answer = _answer_ids(tokenizer, grammar, text)
+    for trial in range(40):
+        batch = 5
+        constraint = TrajectoryConstraint(grammar, batch, mode='reason', max_new_tokens=200)
+        for row in range(batch):
+            for token_id in answer[:int(rng.integers(0, len(answer) + 1))]:
+                constraint.advance(row, token_id)
+        if trial % 4 == 0:
+            constraint.counts[0] = 200 - 2 - grammar.max_trajectory_tokens  # budget ends
+        scores = torch.randn((batch, 151_936), generator=gen)
+        if trial % 3 == 0:
+            scores = scores.round()                                       # many ties
+        choice = constraint.choose(scores.clone())
+        masked = constraint.restrict(scores.clone()).argmax(dim=1).tolist()
+        for row in range(batch):
+            if not constraint.done(row):
+                assert choice[row] == masked[row], (trial, row, constraint.states[row])
+
+
 def test_processor_forces_the_jump_forward_tokens(tokenizer):
     """Step by step, the logits processor leaves exactly one token where forced() has one."""
     grammar = grammar_for(tokenizer, GrammarConfig(num_waypoints=2, decimals=1))
