@@ -28,11 +28,12 @@ import numpy as np  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
 from offroad_vla_training import metrics as M  # noqa: E402
+from offroad_vla_training import occupancy as G  # noqa: E402
 
 
 def make_grid(rng: np.random.Generator) -> np.ndarray:
-    nx, ny, nz = M.GRID_SHAPE
-    occ = np.full(M.GRID_SHAPE, M.EMPTY_LABEL, dtype=np.uint8)
+    nx, ny, nz = G.GRID_SHAPE
+    occ = np.full(G.GRID_SHAPE, G.EMPTY_LABEL, dtype=np.uint8)
     xs, ys = np.meshgrid(np.arange(nx), np.arange(ny), indexing='ij')
     ground = (5 + 2 * np.sin(xs / 17.0 + rng.uniform(0, 6)) + ys * rng.uniform(-0.03, 0.03))
     ground = np.clip(ground.astype(int), 0, nz - 4)
@@ -46,7 +47,7 @@ def make_grid(rng: np.random.Generator) -> np.ndarray:
     occ[xs, ys, ground] = labels
     tall = rng.random((nx, ny)) < 0.2
     occ[xs[tall], ys[tall], ground[tall] + 1] = 6
-    occ[rng.random((nx, ny)) < 0.03] = M.EMPTY_LABEL
+    occ[rng.random((nx, ny)) < 0.03] = G.EMPTY_LABEL
     return occ
 
 
@@ -79,7 +80,7 @@ def main() -> None:
 
     rng = np.random.default_rng(args.seed)
     grids = [make_grid(rng) for _ in range(args.pool)]
-    masks = [M.bev_nontraversable(g) for g in grids]
+    masks = [G.bev_nontraversable(g) for g in grids]
     traversable = [~m for m in masks]
     preds = [make_path(rng) for _ in range(args.frames)]
     gts = [p + np.concatenate([rng.normal(0, 0.5, (len(p), 2)), rng.normal(0, 0.1, (len(p), 1))],

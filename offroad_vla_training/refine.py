@@ -34,7 +34,7 @@ import numpy as np
 
 from offroad_vla_training import refine_obstacles
 from offroad_vla_training.frames import Frame
-from offroad_vla_training.metrics import GRID_ORIGIN, GRID_RESOLUTION, NON_TRAVERSABLE_LABELS
+from offroad_vla_training.occupancy import GRID_ORIGIN, GRID_RESOLUTION, NON_TRAVERSABLE_LABELS
 from offroad_vla_training.refine_obstacles import Obstacle
 
 TURNS = ('left', 'right', 'straight', 'still')

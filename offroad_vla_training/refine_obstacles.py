@@ -1,7 +1,7 @@
 """Stage 1 of the language refinement, occupancy part: the obstacles near a ground-truth path.
 
 For each frame: the non-traversable BEV cells (the lowest occupied voxel of the column is a
-car, people, water, snow or rock; the metrics' definition) within a corridor around the
+car, people, water, snow or rock; ``occupancy``'s definition) within a corridor around the
 polyline through the ego origin and the waypoints, grouped by (label, side of the path), the
 closest first, with exact point-to-segment distances. Only the grid columns the corridor can
 reach are read. Many frames are searched in one set of array operations, because on grids
@@ -14,9 +14,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.metrics import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
-                                          NON_TRAVERSABLE_LABELS, bev_nontraversable,
-                                          load_occupancy)
+from offroad_vla_training.occupancy import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
+                                            NON_TRAVERSABLE_LABELS, bev_nontraversable,
+                                            load_occupancy)
 
 DEFAULT_CORRIDOR = 3.0  # m: obstacles this close to the path are mentioned
 DEFAULT_ON_PATH = 0.75  # m: closer than this the path runs through them
@@ -67,7 +67,7 @@ def obstacles_near_paths(waypoints: Sequence, paths: Sequence,
                          ) -> List[Optional[List[Obstacle]]]:
     """:func:`obstacles_near_path` of many frames, each from its occupancy file.
 
-    Files are read with ``metrics.load_occupancy``, which maps a dense ``.npy`` grid (how
+    Files are read with ``occupancy.load_occupancy``, which maps a dense ``.npy`` grid (how
     ORAD-3D and our world store it) instead of reading it, so only the x-rows the corridor
     reaches are read from disk. The geometry of all frames is then done in one set of array
     operations (per-frame numpy calls on grids this small cost more in overhead than in

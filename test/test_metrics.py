@@ -11,23 +11,24 @@ from scipy import ndimage
 
 from offroad_vla_planner.trajectory import parse_trajectory_lenient
 from offroad_vla_training import metrics as M
+from offroad_vla_training import occupancy as G
 
 ROAD, ROCK, WATER, GRASS = 0, 7, 4, 6
 
 
 def flat_grid(label=ROAD, z=4):
     """A 100x100x16 grid whose every column has one voxel of ``label`` at height ``z``."""
-    occ = np.full(M.GRID_SHAPE, M.EMPTY_LABEL, dtype=np.uint8)
+    occ = np.full(G.GRID_SHAPE, G.EMPTY_LABEL, dtype=np.uint8)
     occ[:, :, z] = label
     return occ
 
 
 def cell_x(x):
-    return int(math.floor((x - M.GRID_ORIGIN[0]) / M.GRID_RESOLUTION))
+    return int(math.floor((x - G.GRID_ORIGIN[0]) / G.GRID_RESOLUTION))
 
 
 def cell_y(y):
-    return int(math.floor((y - M.GRID_ORIGIN[1]) / M.GRID_RESOLUTION))
+    return int(math.floor((y - G.GRID_ORIGIN[1]) / G.GRID_RESOLUTION))
 
 
 def straight(length, x=0.25, n=8, z=0.0):
@@ -38,7 +39,7 @@ def straight(length, x=0.25, n=8, z=0.0):
 
 # ----------------------------------------------------------------------------- reference
 
-def reference_bev(occ, empty=255, bad=M.NON_TRAVERSABLE_LABELS):
+def reference_bev(occ, empty=255, bad=G.NON_TRAVERSABLE_LABELS):
     out = np.zeros(occ.shape[:2], dtype=bool)
     for i in range(occ.shape[0]):
         for j in range(occ.shape[1]):
@@ -73,7 +74,7 @@ def reference_samples(points, step, max_len=None):
     return np.array([reference_point(poly, cum, step * k) for k in range(count)])
 
 
-def reference_trav(points, occ, origin=M.GRID_ORIGIN, res=0.5, alpha=3.0, k=20,
+def reference_trav(points, occ, origin=G.GRID_ORIGIN, res=0.5, alpha=3.0, k=20,
                    thresholds=(0.0, 0.5, 1.0), lam=1.0):
     """The straightforward S_trav: whole-grid EDT, Python loops over the samples."""
     nt = reference_bev(occ)
@@ -131,10 +132,10 @@ def reference_sz(pred, gt, step=0.5, max_dist=20.0, center=False, w=(5.0, 1.0, 1
     return w[0] * mse + w[1] * math.sqrt(mse) + w[2] * mse_dz
 
 
-def random_grid(rng, shape=M.GRID_SHAPE, density=None):
+def random_grid(rng, shape=G.GRID_SHAPE, density=None):
     """Random terrain: a ground voxel per column with random labels, grass above, holes."""
     nx, ny, nz = shape
-    occ = np.full(shape, M.EMPTY_LABEL, dtype=np.uint8)
+    occ = np.full(shape, G.EMPTY_LABEL, dtype=np.uint8)
     density = rng.uniform(0.0, 0.3) if density is None else density
     ground = rng.integers(0, max(1, nz - 3), size=(nx, ny))
     labels = np.where(rng.random((nx, ny)) < density, rng.choice([2, 3, 4, 5, 7], (nx, ny)),
@@ -144,7 +145,7 @@ def random_grid(rng, shape=M.GRID_SHAPE, density=None):
     # Vegetation above some ground voxels: must not change the lowest-voxel label.
     tall = rng.random((nx, ny)) < 0.3
     occ[xi[tall], yi[tall], np.minimum(ground[tall] + 1, nz - 1)] = GRASS
-    occ[rng.random((nx, ny)) < 0.05] = M.EMPTY_LABEL  # unobserved columns
+    occ[rng.random((nx, ny)) < 0.05] = G.EMPTY_LABEL  # unobserved columns
     return occ
 
 
@@ -231,7 +232,7 @@ def test_rock_wall_beside_straight_path():
     path = straight(40.0)
     occ = flat_grid()
     occ[cell_x(0.25) + 2, :, 4] = ROCK
-    terms = M.traversability_terms(path, M.bev_nontraversable(occ))
+    terms = M.traversability_terms(path, G.bev_nontraversable(occ))
     assert terms['min_clearance'] == 1.0
     assert terms['risk'] == pytest.approx(math.exp(-3.0), abs=1e-12)
     assert terms['r_bad'] == [0.0, 0.0, 0.0]
@@ -252,7 +253,7 @@ def test_single_rock_column_risk_on_paper():
     occ[53, 30, 3:6] = ROCK  # a rock column three voxels high; its base is the lowest voxel
     counts = {0: 2, 1: 4, 2: 4, 3: 4, 4: 4, 5: 2}
     risk = sum(n * math.exp(-3 * 0.5 * math.sqrt(9 + j * j)) for j, n in counts.items()) / 20
-    terms = M.traversability_terms(path, M.bev_nontraversable(occ))
+    terms = M.traversability_terms(path, G.bev_nontraversable(occ))
     assert terms['risk'] == pytest.approx(risk, abs=1e-12)
     assert terms['min_clearance'] == 1.5
     assert terms['r_bad'] == [0.0, 0.0, 0.0] and terms['penalty'] == 1.0
@@ -267,7 +268,7 @@ def test_path_crossing_water_r_bad():
     path = straight(30.0)
     occ = flat_grid()
     occ[:, 40:44, 4] = WATER
-    terms = M.traversability_terms(path, M.bev_nontraversable(occ))
+    terms = M.traversability_terms(path, G.bev_nontraversable(occ))
     assert terms['num_samples'] == 98
     assert terms['length'] == pytest.approx(97 * 0.25)
     assert terms['r_bad'] == pytest.approx([9 / 97, 9 / 97, 13 / 97])
@@ -284,8 +285,8 @@ def test_lowest_voxel_decides_and_grass_over_water_is_water():
     occ[10, 10, 3] = GRASS  # vegetation over water: the lowest voxel is water
     occ[20, 20, 4] = ROAD
     occ[20, 20, 5] = ROCK  # a rock on top of road: the lowest voxel is road
-    occ[30, 30, :] = M.EMPTY_LABEL  # unobserved column: traversable
-    nt = M.bev_nontraversable(occ)
+    occ[30, 30, :] = G.EMPTY_LABEL  # unobserved column: traversable
+    nt = G.bev_nontraversable(occ)
     assert nt[10, 10] and not nt[20, 20] and not nt[30, 30]
     assert nt.sum() == 1
 
@@ -293,7 +294,7 @@ def test_lowest_voxel_decides_and_grass_over_water_is_water():
 def test_s_trav_free_grid_outside_grid_and_errors():
     path = straight(40.0)
     assert M.traversability_compliance(path, flat_grid()) == 1.0  # no obstacle: Risk 0
-    assert M.traversability_compliance(path, np.full(M.GRID_SHAPE, 255, np.uint8)) == 1.0
+    assert M.traversability_compliance(path, np.full(G.GRID_SHAPE, 255, np.uint8)) == 1.0
     behind = straight(-3.0)  # entirely behind the grid (y < 5.7)
     assert math.isnan(M.traversability_compliance(behind, flat_grid()))
     terms = M.traversability_terms(behind, np.zeros((100, 100), bool))
@@ -310,12 +311,12 @@ def test_bev_and_clearance_follow_the_definition():
     rng = np.random.default_rng(1)
     for _ in range(10):
         occ = random_grid(rng)
-        assert np.array_equal(M.bev_nontraversable(occ), reference_bev(occ))
-        assert np.array_equal(M.bev_nontraversable(occ.astype(np.int64)), reference_bev(occ))
+        assert np.array_equal(G.bev_nontraversable(occ), reference_bev(occ))
+        assert np.array_equal(G.bev_nontraversable(occ.astype(np.int64)), reference_bev(occ))
     for _ in range(100):  # small odd shapes, sparse to dense, incl. no obstacle at all
         shape = tuple(int(v) for v in rng.integers(1, 25, size=2))
         nt = rng.random(shape) < rng.choice([0.0, 0.01, 0.1, 0.5, 1.0])
-        got = M.clearance_map(nt, 0.5)
+        got = G.clearance_map(nt, 0.5)
         bad = np.argwhere(nt)
         for cell in np.ndindex(shape):
             expected = (0.5 * np.sqrt(((bad - cell) ** 2).sum(axis=1)).min() if len(bad)
@@ -358,7 +359,7 @@ def test_s_trav_in_unit_interval_and_monotone_in_obstacles(seed):
     rng = np.random.default_rng(seed)
     occ = random_grid(rng)
     path = random_path(rng)
-    nt = M.bev_nontraversable(occ)
+    nt = G.bev_nontraversable(occ)
     before = M.traversability_terms(path, nt)
     more = nt | (rng.random(nt.shape) < 0.05)
     after = M.traversability_terms(path, more)
@@ -454,35 +455,35 @@ def test_densify_grid_and_end_point():
 def test_occupancy_sparse_and_dense_files(tmp_path):
     rng = np.random.default_rng(5)
     occ = random_grid(rng)
-    idx = np.argwhere(occ != M.EMPTY_LABEL)
+    idx = np.argwhere(occ != G.EMPTY_LABEL)
     sparse = np.concatenate([idx, occ[tuple(idx.T)][:, None]], axis=1)
-    assert np.array_equal(M.occupancy_from_array(sparse), occ)
-    assert np.array_equal(M.occupancy_from_array(sparse.astype(np.float32)), occ)
+    assert np.array_equal(G.occupancy_from_array(sparse), occ)
+    assert np.array_equal(G.occupancy_from_array(sparse.astype(np.float32)), occ)
     np.save(tmp_path / 'dense.npy', occ)
     np.save(tmp_path / 'sparse.npy', sparse)
-    np.savez(tmp_path / 'named.npz', occupancy=occ, origin=np.array(M.GRID_ORIGIN))
+    np.savez(tmp_path / 'named.npz', occupancy=occ, origin=np.array(G.GRID_ORIGIN))
     np.savez_compressed(tmp_path / 'single.npz', sparse)
     for name in ('dense.npy', 'sparse.npy', 'named.npz', 'single.npz'):
-        loaded = M.load_occupancy(tmp_path / name)
+        loaded = G.load_occupancy(tmp_path / name)
         assert loaded.dtype == np.uint8 and np.array_equal(loaded, occ), name
     path = random_path(rng)
-    assert M.traversability_compliance(path, M.load_occupancy(tmp_path / 'sparse.npy')) == \
+    assert M.traversability_compliance(path, G.load_occupancy(tmp_path / 'sparse.npy')) == \
         M.traversability_compliance(path, occ)
 
 
 def test_occupancy_errors_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match=r'\[100, 3, 0\] is outside the grid'):
-        M.occupancy_from_array(np.array([[1, 2, 3, 0], [100, 3, 0, 7]]))
+        G.occupancy_from_array(np.array([[1, 2, 3, 0], [100, 3, 0, 7]]))
     with pytest.raises(ValueError, match='shape'):
-        M.occupancy_from_array(np.zeros((5, 3)))
+        G.occupancy_from_array(np.zeros((5, 3)))
     with pytest.raises(ValueError, match='integers'):
-        M.occupancy_from_array(np.array([[1.5, 2, 3, 0]]))
+        G.occupancy_from_array(np.array([[1.5, 2, 3, 0]]))
     np.savez(tmp_path / 'two.npz', a=np.zeros(3), b=np.zeros(3))
     with pytest.raises(ValueError, match='two.npz'):
-        M.load_occupancy(tmp_path / 'two.npz')
+        G.load_occupancy(tmp_path / 'two.npz')
     (tmp_path / 'x.bin').write_bytes(b'\0')
     with pytest.raises(ValueError, match='suffix'):
-        M.load_occupancy(tmp_path / 'x.bin')
+        G.load_occupancy(tmp_path / 'x.bin')
 
 
 # ----------------------------------------------------------------------------- dataset

@@ -418,7 +418,7 @@ def test_nearest_drives_with_ties_are_taken_in_pool_order():
 
 def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_frames,
                                                                     tmp_path):
-    from offroad_vla_training.metrics import load_occupancy
+    from offroad_vla_training.occupancy import load_occupancy
 
     frames = [f for f in synthetic_frames if f.occupancy_path is not None]
     found = 0
@@ -448,7 +448,7 @@ def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_fr
 def _reference_obstacles(waypoints, grid, corridor=3.0, on_path=0.75, res=0.5,
                          origin=(-25.0, 5.7)):
     """Stage 1 obstacles written out cell by cell in plain Python (no vectorisation)."""
-    from offroad_vla_training.metrics import bev_nontraversable
+    from offroad_vla_training.occupancy import bev_nontraversable
 
     pts = [(0.0, 0.0)] + [(float(x), float(y)) for x, y, _ in waypoints]
     segs = [(a, b) for a, b in zip(pts[:-1], pts[1:]) if math.dist(a, b) > 0]
@@ -482,7 +482,7 @@ def _reference_obstacles(waypoints, grid, corridor=3.0, on_path=0.75, res=0.5,
 
 
 def test_obstacles_equal_a_cell_by_cell_reference(synthetic_frames):
-    from offroad_vla_training.metrics import load_occupancy
+    from offroad_vla_training.occupancy import load_occupancy
 
     frames = [f for f in synthetic_frames if f.occupancy_path is not None][::2]
     got = refine.obstacles_near_paths([f.waypoints for f in frames],
