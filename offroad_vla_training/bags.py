@@ -177,8 +177,7 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
                     camera_xyz: Sequence[float] = DEFAULT_CAMERA_XYZ,
                     camera_rpy: Sequence[float] = (0.0, 0.0, 0.0), strict: bool = True,
                     progress: bool = False, info: Optional[dict] = None,
-                    png_level=DEFAULT_PNG, workers: Optional[int] = None,
-                    write_images: bool = True) -> Iterator[Frame]:
+                    png_level=DEFAULT_PNG, workers: Optional[int] = None) -> Iterator[Frame]:
     """Yield one ``Frame`` per usable camera image of a bag, in stamp order.
 
     Args:
@@ -205,8 +204,6 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
             the default), ``'fast'`` or a zlib level 1..9.
         workers: threads encoding PNGs while the bag is read (default: 2; 0 encodes in the
             calling thread). OpenCV encodes without the GIL, so they run beside the reading.
-        write_images: False yields the frames with the paths their images would have, writing
-            nothing (a geometry-only pass).
 
     Raises:
         ValueError: bad arguments or topics (named, with what the bag offers).
@@ -226,8 +223,7 @@ def iter_bag_frames(bag_path, image_dir, image_topic: Optional[str] = None,
         converter = _Converter(source, Path(image_dir), image_topic, pose_topic, num_waypoints,
                                dt, max_gap, split, sequence, base_frame, world_frame,
                                (camera_xyz, camera_rpy), report, info)
-        yield from converter.run(progress, png_level if write_images else None,
-                                 2 if workers is None else workers)
+        yield from converter.run(progress, png_level, 2 if workers is None else workers)
     finally:
         source.close()
     if source.error:
@@ -301,15 +297,14 @@ class _Converter:
         return wanted
 
     def run(self, progress: bool, png_level, workers: int) -> Iterator[Frame]:
-        """Read the bag, yielding each kept frame once its image file exists (``png_level``
-        None: writing no image)."""
+        """Read the bag, yielding each kept frame once its image file exists."""
         bar = None
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(total=self.source.message_count, desc=f'bag {self.sequence}', unit='msg')
         pool = None
-        if png_level is not None and workers > 0 and not self.compressed:
+        if workers > 0 and not self.compressed:
             from concurrent.futures import ThreadPoolExecutor
 
             pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix='png')
@@ -327,9 +322,7 @@ class _Converter:
             for key, frame, msg in decided:
                 if frame is None:
                     continue
-                if png_level is None:
-                    outcome = None
-                elif pool is None:
+                if pool is None:
                     outcome = write(frame, msg)
                 else:
                     outcome = pool.submit(write, frame, msg)

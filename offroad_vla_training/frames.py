@@ -89,6 +89,11 @@ class SkipReport:
     def keep(self) -> None:
         self.kept += 1
 
+    def add_skips(self, other: 'SkipReport') -> None:
+        """Count the skips of ``other`` here too (its kept frames are not added)."""
+        self.counts.update(other.counts)
+        self.examples.extend(other.examples[:max(0, self._keep - len(self.examples))])
+
     @property
     def skipped(self) -> int:
         return sum(self.counts.values())

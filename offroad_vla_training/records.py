@@ -22,7 +22,9 @@ import argparse
 import itertools
 import json
 import os
+import pickle
 import sys
+import tempfile
 from pathlib import Path
 from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
@@ -158,9 +160,11 @@ def targets_of_frames(frames: Iterable[Frame]) -> Iterator[Tuple[str, List[str],
 class BagSource:
     """Frames of a rosbag2/MCAP log (``offroad_vla_training.bags.iter_bag_frames``).
 
-    Each pass reads the bag again, streaming; images are extracted into ``image_dir`` on the
-    first full pass and reused after. ``png_level`` and ``workers`` (PNG setting and encoding
-    threads for raw images) go to ``iter_bag_frames``.
+    The bag is read once, streaming, its images extracted into ``image_dir``: the frames
+    (metadata only) and the skips of that first full pass wait in a temporary file, and later
+    passes (the records after the refiner's geometry pass) replay them instead of reading and
+    decoding the bag again. ``png_level`` and ``workers`` (PNG setting and encoding threads for
+    raw images) go to ``iter_bag_frames``.
     """
 
     def __init__(self, bag, image_dir, image_topic: Optional[str] = None,
@@ -176,6 +180,9 @@ class BagSource:
         self.image_topic, self.pose_topic = image_topic, pose_topic
         self.num_waypoints, self.dt, self.split = num_waypoints, dt, split
         self.png_level, self.workers = png_level, workers
+        self._spool = None  # the first pass's frames, pickled one after the other
+        self._count = 0
+        self._skips: Optional[SkipReport] = None
 
     def describe(self) -> Dict[str, object]:
         return {'source': 'bag', 'bag': str(self.bag), 'image_dir': str(self.image_dir),
@@ -183,13 +190,33 @@ class BagSource:
 
     def iter_frames(self, report: Optional[SkipReport] = None, light: bool = False
                     ) -> Iterator[Frame]:
-        """The bag's frames (``light``: geometry only, no image written)."""
+        """The bag's frames, counted and skipped in ``report`` (``light`` changes nothing:
+        a geometry pass reads the bag as fully as the one after it would)."""
+        report = report if report is not None else SkipReport()
+        return self._read(report) if self._spool is None else self._replay(report)
+
+    def _read(self, report: SkipReport) -> Iterator[Frame]:
         from offroad_vla_training.bags import iter_bag_frames
 
-        return iter_bag_frames(self.bag, self.image_dir, self.image_topic, self.pose_topic,
-                               num_waypoints=self.num_waypoints, dt=self.dt, report=report,
-                               split=self.split, strict=False, png_level=self.png_level,
-                               workers=self.workers, write_images=not light)
+        spool, first, count = tempfile.TemporaryFile(), SkipReport(), 0
+        for frame in iter_bag_frames(self.bag, self.image_dir, self.image_topic,
+                                     self.pose_topic, num_waypoints=self.num_waypoints,
+                                     dt=self.dt, report=first, split=self.split, strict=False,
+                                     png_level=self.png_level, workers=self.workers):
+            pickle.dump(frame, spool, protocol=pickle.HIGHEST_PROTOCOL)
+            count += 1
+            report.keep()
+            yield frame
+        report.add_skips(first)
+        # Kept only once the pass is complete (a consumer may stop early).
+        self._spool, self._count, self._skips = spool, count, first
+
+    def _replay(self, report: SkipReport) -> Iterator[Frame]:
+        self._spool.seek(0)
+        for _ in range(self._count):
+            report.keep()
+            yield pickle.load(self._spool)
+        report.add_skips(self._skips)
 
 
 def add_source_arguments(parser: argparse.ArgumentParser) -> None:

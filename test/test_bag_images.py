@@ -1,7 +1,7 @@
 """The image files of bag frames, on real MCAP files written here: raw images of every
 encoding (padded rows too) decode to the recorded pixels under every PNG setting and thread
-count, a bad image is skipped in place, the builders' PNG flags, and message decoding by the
-bag's own definitions."""
+count, a bad image is skipped in place, the builders' PNG flags, a bag read once for all the
+builders' passes, and message decoding by the bag's own definitions."""
 import sys
 from pathlib import Path
 
@@ -137,17 +137,25 @@ def test_png_level_words_and_the_builder_flags(tmp_path, capsys):
         assert message in capsys.readouterr().err
 
 
-def test_a_geometry_pass_writes_no_image(tmp_path):
+def test_a_bag_is_read_once_and_later_passes_replay_it(tmp_path):
+    import shutil
+
     from offroad_vla_training.records import BagSource
 
     bag = tmp_path / 'drive'
     write_arc_bag(bag, duration=5.0, image_kind='jpeg')
     source = BagSource(bag, tmp_path / 'images')
-    light = list(source.iter_frames(light=True))
-    assert len(light) == 10 and not (tmp_path / 'images').exists()
-    full = list(source.iter_frames())
-    assert [f.image_path for f in full] == [f.image_path for f in light]
-    assert all(f.image_path.suffix == '.jpg' and f.image_path.is_file() for f in full)
+    first_report, again_report = SkipReport(), SkipReport()
+    first = list(source.iter_frames(first_report, light=True))
+    assert len(first) == 10 and all(f.image_path.is_file() for f in first)
+    shutil.rmtree(bag)  # the next pass does not read the bag
+    again = list(source.iter_frames(again_report))
+    assert [(f.key, f.image_path) for f in again] == [(f.key, f.image_path) for f in first]
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a.waypoints, b.waypoints)
+        np.testing.assert_array_equal(a.calib.K, b.calib.K)
+    assert again_report.as_dict() == first_report.as_dict()
+    assert first_report.kept == 10 and first_report.counts == {'not enough future': 40}
 
 
 def test_messages_are_decoded_with_the_bags_own_definitions(tmp_path):
