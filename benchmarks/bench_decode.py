@@ -201,6 +201,11 @@ class ForceTarget:
         return self.hook([[0] * step] * input_ids.shape[0], scores)
 
 
+# Wall time on a GPU; on a (shared) CPU the process's CPU time, single-threaded, so that time
+# the process spends descheduled does not count against whichever variant was running.
+CLOCK = time.perf_counter
+
+
 class StepClock:
     """Last processor of ``generate``: stamps each choice (one per forward pass)."""
 
@@ -213,7 +218,7 @@ class StepClock:
             import torch
 
             torch.cuda.synchronize()
-        self.stamps.append(time.perf_counter())
+        self.stamps.append(CLOCK())
         return scores
 
     def step_seconds(self) -> List[float]:
@@ -236,11 +241,11 @@ class TimedConstraint:
 
         if self.cuda:
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         out = self.inner.choose(scores)
         if self.cuda:
             torch.cuda.synchronize()
-        self.seconds += time.perf_counter() - t0
+        self.seconds += CLOCK() - t0
         return out
 
 
@@ -272,7 +277,7 @@ class Bench:
         planner = self.planner(mode)
         decoder = self.decoders.get(options)
         if decoder is None:
-            decoder = self.decoders[options] = Decoder(self.model, options)
+            decoder = self.decoders[options] = Decoder(self.model, options, clock=CLOCK)
         inner = (planner.constraint(len(images)) if constrained
                  else FreeConstraint(len(images)))
         constraint = TimedConstraint(inner, self.device)
@@ -303,13 +308,13 @@ class Bench:
         processors = [planner._logits_processor(), ForceTarget(targets, eos, start), clock]
         sync = torch.cuda.synchronize if str(self.device).startswith('cuda') else (lambda: None)
         sync()
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         with torch.inference_mode():
             out = self.model.generate(**inputs, max_new_tokens=max_new_tokens or max(
                 len(t) for t in targets) + 1, do_sample=False, logits_processor=processors,
                 pad_token_id=planner.tokenizer.pad_token_id)
         sync()
-        seconds = time.perf_counter() - t0
+        seconds = CLOCK() - t0
         new = out[:, start:].tolist()
         if max_new_tokens is None:
             for row, target in zip(new, targets):
@@ -455,10 +460,14 @@ def main(argv: Optional[List[str]] = None) -> int:
                         help='batched-evaluation images (default: 16 on CUDA, 2 on CPU)')
     parser.add_argument('--compile', default='auto', choices=('auto', 'on', 'off'),
                         help='add the torch.compile variant (auto: on CUDA only)')
+    parser.add_argument('--threads', type=int, default=None,
+                        help='CPU threads (default: 1 on CPU, timed in process CPU time)')
     parser.add_argument('--json', default=None, help='also write the figures here')
     args = parser.parse_args(argv)
 
     import torch
+
+    global CLOCK
 
     from offroad_vla_planner.generation import DecodeOptions
     from offroad_vla_planner.model_io import load_processor
@@ -470,6 +479,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     n_samples = args.samples or (2 if cuda else 1)
     batch = args.batch or (16 if cuda else 2)
     compile_on = args.compile == 'on' or (args.compile == 'auto' and cuda)
+    if not cuda:
+        torch.set_num_threads(args.threads or 1)
+        if torch.get_num_threads() == 1:
+            CLOCK = time.process_time
     if args.dtype == 'auto':
         dtype = torch.bfloat16 if cuda or cpu_supports_bf16() else torch.float32
     else:
@@ -482,7 +495,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         processor = load_processor(build_tiny_model(Path(tmp) / 'tiny', seed=0))
     tokenizer = processor.tokenizer
     print(f'bench_decode: torch {torch.__version__}, {torch.get_num_threads()} threads, device '
-          f'{args.device}, {dtype}; real samples: {REAL_SAMPLES.is_file()}')
+          f'{args.device}, {dtype}; real samples: {REAL_SAMPLES.is_file()}; timed in '
+          f'{"process CPU time" if CLOCK is time.process_time else "wall time"}')
     figures = {'tokens': {f'{m}/{d}': v for (m, d), v in
                           section_tokens(tokenizer, real_samples(20)).items()}}
 

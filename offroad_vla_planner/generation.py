@@ -110,9 +110,12 @@ class Decoder:
     """The decode loop for one model (keep one per model: it holds the static cache and the
     compiled step)."""
 
-    def __init__(self, model, options: Optional[DecodeOptions] = None):
+    def __init__(self, model, options: Optional[DecodeOptions] = None,
+                 clock: Callable[[], float] = time.perf_counter):
         self.model = model
         self.options = DecodeOptions.from_value(options)
+        # What the timings are read from (a benchmark on a shared CPU may pass process_time).
+        self.clock = clock
         self._static = None          # (key, StaticCache)
         self._compiled = None
 
@@ -169,14 +172,14 @@ class Decoder:
         timings: Dict[str, float] = {}
 
         self._sync(device)
-        t0 = time.perf_counter()
+        t0 = self.clock()
         mm_outputs = None
         if inputs.get('pixel_values') is not None:
             pixels = inputs['pixel_values'].to(core.visual.dtype)
             mm_outputs = {'image': core.get_image_features(
                 pixels, inputs['image_grid_thw'], return_dict=True)}
         self._sync(device)
-        t1 = time.perf_counter()
+        t1 = self.clock()
         timings['vision_s'] = t1 - t0
 
         # Tokens forced before any choice ride along with the prompt.
@@ -218,17 +221,18 @@ class Decoder:
         logits = out.logits[:, -1, :]
         passes = 1
         self._sync(device)
-        t2 = time.perf_counter()
+        t2 = self.clock()
         timings['prefill_s'] = t2 - t1
 
         step = self._step()
         stamps: List[float] = []
         while not all(done):
-            scores = logits.float()
+            # A compiled (CUDA graph) step owns its output: choose on a copy.
+            scores = logits.to(torch.float32, copy=self.options.compile)
             for hook in hooks:
                 scores = hook(generated, scores)
             choice = constraint.choose(scores)
-            stamps.append(time.perf_counter())
+            stamps.append(self.clock())
             chunks: List[List[int]] = []
             for row in range(batch):
                 if done[row]:
@@ -277,7 +281,7 @@ class Decoder:
             logits = out.logits[:, -1, :]
             passes += 1
         self._sync(device)
-        timings['decode_s'] = time.perf_counter() - t2
+        timings['decode_s'] = self.clock() - t2
         return DecodeResult(tokens=generated, forward_passes=passes, forced_tokens=forced_count,
                             timings=timings,
                             step_seconds=[b - a for a, b in zip(stamps, stamps[1:])])
