@@ -337,13 +337,18 @@ def section_modes(bench, tokenizer, samples, images, variants, repeats) -> dict:
         runs: Dict[str, List[List[dict]]] = {name: [[] for _ in samples] for name, _ in variants}
         runs['today'] = [[] for _ in samples]
         runs['today prefill'] = [[] for _ in samples]
-        for _ in range(repeats):
+        for repeat in range(repeats):
+            # Every other repeat in reverse order, so a load that drifts during the run
+            # favours no variant.
+            order = [('today', None)] + list(variants)
             for index, (image, target) in enumerate(zip(images, targets)):
-                runs['today'][index].append(bench.today(mode, [image], [target]))
-                runs['today prefill'][index].append(
-                    bench.today(mode, [image], [target], max_new_tokens=1))
-                for name, options in variants:
-                    runs[name][index].append(bench.loop(mode, [image], [target], options))
+                for name, options in (order if repeat % 2 == 0 else order[::-1]):
+                    if options is None:
+                        runs['today'][index].append(bench.today(mode, [image], [target]))
+                        runs['today prefill'][index].append(
+                            bench.today(mode, [image], [target], max_new_tokens=1))
+                    else:
+                        runs[name][index].append(bench.loop(mode, [image], [target], options))
         rows = {}
         n = len(samples)
 
@@ -455,7 +460,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                         help='vision blocks of 24 (default: 24 on CUDA, 2 on CPU)')
     parser.add_argument('--samples', type=int, default=None,
                         help='real answers per mode (default: 2 on CUDA, 1 on CPU)')
-    parser.add_argument('--repeats', type=int, default=1, help='best of N timings')
+    parser.add_argument('--repeats', type=int, default=1,
+                        help='best of N timings (every other repeat in reverse order)')
     parser.add_argument('--batch', type=int, default=None,
                         help='batched-evaluation images (default: 16 on CUDA, 2 on CPU)')
     parser.add_argument('--compile', default='auto', choices=('auto', 'on', 'off'),
