@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import pickle
+from array import array
 import sys
 import tempfile
 import time
@@ -66,25 +67,30 @@ def _spooled_sequences(frames: Iterable[Frame], describer: Describer, report: Sk
     for _, group in itertools.groupby(frames, key=lambda f: (f.split, f.sequence)):
         spool.seek(0)
         spool.truncate()
-        stamps, waypoints, has_text = [], [], []
+        stamps: List[str] = []
+        waypoints: List[np.ndarray] = []  # one (n, N, 3) array per chunk of frames
+        has_text = array('b')
         for chunk in chunks(group):
+            kept = []
             for frame, (text, meta) in zip(chunk, describer.many(chunk)):
                 if text is None:
                     drop(report, frame.key, meta['reason'])
                     continue
                 pickle.dump((frame, text, meta), spool, protocol=pickle.HIGHEST_PROTOCOL)
                 stamps.append(frame.timestamp)
-                waypoints.append(frame.waypoints)
+                kept.append(frame.waypoints)
                 # Trajectory-only records have no text; the text condition applies to reason
                 # mode.
                 has_text.append(bool(text) or describer.mode != 'reason')
+            if kept:
+                waypoints.append(np.stack(kept))
         if stamps:
-            yield stamps, np.stack(waypoints), np.array(has_text)
+            yield stamps, np.concatenate(waypoints), np.array(has_text, dtype=bool)
 
 
-def distribution(values: List[float]) -> Dict[str, Optional[float]]:
+def distribution(values: Sequence[float]) -> Dict[str, Optional[float]]:
     """min / median / p90 / max of ``values`` (None each when empty)."""
-    if not values:
+    if not len(values):
         return {'min': None, 'median': None, 'p90': None, 'max': None}
     v = np.asarray(values, dtype=np.float64)
     return {'min': float(v.min()), 'median': float(np.median(v)),
@@ -101,7 +107,7 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
     report = report if report is not None else SkipReport()
     written = flat_flips = 0
     kinds = {'hard': 0, 'z_flip': 0}
-    dz_seen, dxy_seen = [], []
+    dz_seen, dxy_seen = array('d'), array('d')
     settings = {'lambda_geo': float(lambda_geo), 'min_dz': float(min_dz),
                 'exclude_s': float(exclude_s)}
     no_negative = (f'no negative (no candidate {exclude_s:g} s or more away reaches mean |dz| '
