@@ -1,4 +1,6 @@
-"""Conversion speed and memory: build_sft / build_orpo vs just reading each frame's files.
+"""ORAD-3D conversion speed and memory: build_sft / build_orpo beside reading each frame's files.
+
+(Bags, the conversion of a user's own drives, have their own benchmark: ``bench_bags.py``.)
 
 Generates a synthetic training split (2 sequences x 200 frames at 640x360 by default), then,
 in one run on the same files with a warm page cache:
@@ -7,11 +9,11 @@ in one run on the same files with a warm page cache:
   occupancy; poses.txt once per sequence) -- the floor any converter pays;
 - ``build_sft`` (refined language, the default; raw language), ``build_orpo`` (refined);
 
-and prints frames/s and the ratio of each builder's per-frame cost to ``read`` (target < 2).
-Peak memory (VmHWM of a child process, minus the same child that only imports) is measured
-for two world sizes to show it does not grow with the frame count. Finally the negative
-mining cost for a 40,000-frame split, and for one long sequence (a bag, an hour at 10 Hz), is
-measured on synthetic trajectories.
+and prints frames/s and each builder's cost per frame beside ``read``'s. Peak memory (VmHWM of a
+child process, minus the same child that only imports) is measured for three world sizes to
+show it does not grow with the frame count. Finally the negative mining cost for a
+40,000-frame split, and for one long sequence (a bag, an hour at 10 Hz), and the Stage 2
+percentile lookup among 40,000 pooled drives, on synthetic trajectories.
 
 Usage: python benchmarks/bench_convert.py [--frames 200] [--scenes 2] [--width 640 --height 360]
 """
