@@ -15,8 +15,10 @@ output folder (so every image is written):
 
 It prints wall seconds, the cost per frame of the short drive and the cost of each extra frame
 of the long one (equal when the cost per frame is constant), the hour (36,000 frames)
-extrapolated from them, against the targets (SFT: JPEG < 2 min, raw < 5 min; ORPO < 2 min),
-and each run's peak memory (VmHWM) at both lengths, which must not grow with the drive.
+extrapolated from them in wall seconds, against the targets (SFT: JPEG < 2 min, raw < 5 min;
+ORPO < 2 min), and in CPU seconds of all the run's threads (what it costs on a machine shared
+with other work: wall time there depends on the load), and each run's peak memory (VmHWM) at
+both lengths, which must not grow with the drive.
 Bags are read from a warm page cache (an hour of raw frames, ~33 GB, would come from disk).
 """
 from __future__ import annotations
@@ -109,11 +111,11 @@ assert code == 0, code
 
 
 def run_child(code: str) -> tuple:
-    """(wall s, peak RSS MB) of ``code`` in a fresh interpreter, imports not counted in the
-    time (they are done before the clock starts)."""
+    """(wall s, CPU s of all its threads, peak RSS MB) of ``code`` in a fresh interpreter,
+    imports not counted in the times (they are done before the clock starts)."""
     script = ('import time, offroad_vla_training.bags, offroad_vla_training.build_orpo\n'
-              't = time.perf_counter()\n' + code +
-              '\nprint(time.perf_counter() - t)\n'
+              't, c = time.perf_counter(), time.process_time()\n' + code +
+              '\nprint(time.perf_counter() - t, time.process_time() - c)\n'
               "print([l.split()[1] for l in open('/proc/self/status') "
               "if l.startswith('VmHWM')][0])\n")
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -121,8 +123,8 @@ def run_child(code: str) -> tuple:
                          text=True, cwd=REPO)
     if out.returncode:
         raise RuntimeError(out.stderr[-2000:])
-    wall, rss = out.stdout.split()[-2:]
-    return float(wall), int(rss) / 1024
+    wall, cpu, rss = out.stdout.split()[-3:]
+    return float(wall), float(cpu), int(rss) / 1024
 
 
 def measure(bag: Path, work: Path) -> dict:
@@ -146,9 +148,9 @@ def main() -> int:
     args = parser.parse_args()
     work = Path(args.work or tempfile.mkdtemp(prefix='bench_bags_'))
     work.mkdir(parents=True, exist_ok=True)
-    print(f'{os.cpu_count()} CPUs; drives of {args.minutes[0]:g} and {args.minutes[1]:g} min, '
-          f'{args.width}x{args.height}, camera 10 Hz, odometry 50 Hz; an hour is '
-          f'{HOUR_FRAMES} frames')
+    print(f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; drives of '
+          f'{args.minutes[0]:g} and {args.minutes[1]:g} min, {args.width}x{args.height}, camera '
+          f'10 Hz, odometry 50 Hz; an hour is {HOUR_FRAMES} frames')
     try:
         for kind in args.kinds:
             runs = {}
@@ -163,19 +165,21 @@ def main() -> int:
             (n_a, size_a, a), (n_b, size_b, b) = runs[args.minutes[0]], runs[args.minutes[1]]
             label = 'CompressedImage JPEG' if kind == 'jpeg' else 'Image bgr8 (stored PNG)'
             print(f'{label}: {n_a} frames ({size_a:.0f} MiB) and {n_b} frames ({size_b:.0f} '
-                  f'MiB)')
+                  f'MiB); load average now {os.getloadavg()[0]:.1f}')
             print(f'  {"":6s} {"short s":>8s} {"long s":>8s} {"ms/frame":>9s} '
-                  f'{"ms/extra":>9s} {"hour s":>8s} {"target":>11s} {"peak MB":>15s}')
+                  f'{"ms/extra":>9s} {"hour s":>7s} {"target":>11s} {"hour CPU s":>10s} '
+                  f'{"peak MB":>15s}')
             for name in ('floor', 'sft', 'orpo'):
-                (ta, ma), (tb, mb) = a[name], b[name]
+                (ta, ca, ma), (tb, cb, mb) = a[name], b[name]
                 per = (tb - ta) / (n_b - n_a)
                 hour = ta + per * (HOUR_FRAMES - n_a)
+                hour_cpu = ca + (cb - ca) / (n_b - n_a) * (HOUR_FRAMES - n_a)
                 target = TARGETS_S.get((name, kind))
                 mark = ''
                 if target is not None:
                     mark = f'< {target} ' + ('ok' if hour < target else 'MISS')
                 print(f'  {name:6s} {ta:8.2f} {tb:8.2f} {1e3 * ta / n_a:9.2f} {1e3 * per:9.2f} '
-                      f'{hour:8.0f} {mark:>11s} {ma:7.0f} {mb:7.0f}')
+                      f'{hour:7.0f} {mark:>11s} {hour_cpu:10.0f} {ma:7.0f} {mb:7.0f}')
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)
