@@ -276,7 +276,7 @@ class _Converter:
         self.calib: Optional[Calibration] = None
         self.pending: collections.deque = collections.deque()
         self.last_image_ns: Optional[int] = None
-        self.seen_ts: set = set()
+        self.last_ts = ''  # stamps increase, so a repeated ms timestamp repeats the last one
         self.topic_counts: collections.Counter = collections.Counter()
         self.undecodable = 0
         self.last_log_ns: Optional[int] = None
@@ -388,11 +388,11 @@ class _Converter:
                                  f'{self.last_image_ns / 1e9:.3f} s', 'out-of-order image stamp')
                 return
             self.last_image_ns = stamp
-            if ts in self.seen_ts:
+            if ts == self.last_ts:
                 self.report.skip(key, 'duplicate timestamp: two images in one millisecond',
                                  'duplicate timestamp')
                 return
-            self.seen_ts.add(ts)
+            self.last_ts = ts
             self.pending.append(_Pending(stamp, ts, msg))
         elif topic == self.info_topic:
             if self.K is None:  # the first CameraInfo is the camera's

@@ -131,6 +131,15 @@ def test_pose_gap_and_out_of_order_stamps_are_skipped_and_counted(tmp_path):
     assert lenient.counts.get('pose gap', 0) == 0
 
 
+def test_two_images_in_one_millisecond_keep_the_first(tmp_path):
+    bag = tmp_path / 'dup'
+    stamps = write_arc_bag(bag, duration=6.0, stamp_shift={10: -0.0999})
+    assert stamps[9] < stamps[10] and ms_timestamp(stamps[9]) == ms_timestamp(stamps[10])
+    frames, report = _frames(bag, tmp_path / 'img')
+    assert report.counts['duplicate timestamp'] == 1
+    assert [f.extra['stamp_ns'] for f in frames][8:11] == [stamps[8], stamps[9], stamps[11]]
+
+
 def test_topic_selection(bags):
     topics = {'/cam/a': 'sensor_msgs/msg/Image', '/cam/b': 'sensor_msgs/msg/CompressedImage',
               '/odom': 'nav_msgs/msg/Odometry', '/tf': 'tf2_msgs/msg/TFMessage'}
