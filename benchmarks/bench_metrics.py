@@ -3,10 +3,8 @@ under 10 s).
 
 Per frame: planar L2 (three conventions), failure check, S_trav on a 100x100x16 occupancy grid
 (BEV labels, clearances, Risk, r_bad) and S_z, through ``MetricsAccumulator.add`` exactly as an
-evaluation uses it. For context, interleaved in rounds so load from other processes hits both
-alike, ``bare EDT``: the ``scipy.ndimage.distance_transform_edt`` of the same frame's BEV
-traversable mask alone (masks precomputed), the largest part of the metric cost. Wall and CPU
-seconds are printed: on a shared machine CPU time is the fairer measure.
+evaluation uses it. Wall and CPU seconds are printed: on a shared machine CPU time is the fairer
+measure.
 
 Grids come from a pool of ``--pool`` random terrains (road/grass ground at varying height,
 rocks, water pools, vegetation above ground) cycled over the frames; paths are random 8-point
@@ -25,7 +23,6 @@ import time
 os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 import numpy as np  # noqa: E402
-from scipy import ndimage  # noqa: E402
 
 from offroad_vla_training import metrics as M  # noqa: E402
 from offroad_vla_training import occupancy as G  # noqa: E402
@@ -69,7 +66,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--frames', type=int, default=12164)
     parser.add_argument('--pool', type=int, default=128, help='distinct occupancy grids')
-    parser.add_argument('--rounds', type=int, default=4, help='interleaved timing rounds')
     parser.add_argument('--no-pin', action='store_true', help='do not pin to one CPU core')
     parser.add_argument('--seed', type=int, default=0)
     args = parser.parse_args()
@@ -80,28 +76,16 @@ def main() -> None:
 
     rng = np.random.default_rng(args.seed)
     grids = [make_grid(rng) for _ in range(args.pool)]
-    masks = [G.bev_nontraversable(g) for g in grids]
-    traversable = [~m for m in masks]
     preds = [make_path(rng) for _ in range(args.frames)]
     gts = [p + np.concatenate([rng.normal(0, 0.5, (len(p), 2)), rng.normal(0, 0.1, (len(p), 1))],
                               axis=1) for p in preds]
     print(f'{args.frames} frames, {args.pool} distinct 100x100x16 grids, 8-point paths')
 
     acc = M.MetricsAccumulator()
-    # Wall and CPU seconds: on a shared machine CPU time is the fairer measure of our cost.
-    t_metrics = t_edt = c_metrics = c_edt = 0.0
-    bounds = np.linspace(0, args.frames, args.rounds + 1).astype(int)
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        start, cpu = time.perf_counter(), time.process_time()
-        for i in range(lo, hi):
-            acc.add(preds[i], gts[i], occupancy=grids[i % args.pool])
-        t_metrics += time.perf_counter() - start
-        c_metrics += time.process_time() - cpu
-        start, cpu = time.perf_counter(), time.process_time()
-        for i in range(lo, hi):
-            ndimage.distance_transform_edt(traversable[i % args.pool])
-        t_edt += time.perf_counter() - start
-        c_edt += time.process_time() - cpu
+    start, cpu = time.perf_counter(), time.process_time()
+    for i in range(args.frames):
+        acc.add(preds[i], gts[i], occupancy=grids[i % args.pool])
+    t_metrics, c_metrics = time.perf_counter() - start, time.process_time() - cpu
     result = acc.result()
 
     per = 1e3 / args.frames
@@ -110,8 +94,6 @@ def main() -> None:
           f"L2 avg {result['l2']['window']['avg']:.3f} m")
     print(f'metrics          {t_metrics:7.2f} s wall ({c_metrics:5.2f} s CPU)  '
           f'{t_metrics * per:6.3f} ms/frame  {args.frames / t_metrics:8.0f} frames/s')
-    print(f'bare EDT         {t_edt:7.2f} s wall ({c_edt:5.2f} s CPU)  '
-          f'{t_edt * per:6.3f} ms/frame')
     scale = 12164 / args.frames
     print(f'12,164 frames: {t_metrics * scale:.1f} s wall, {c_metrics * scale:.1f} s CPU '
           f'(target < 10 s)')

@@ -10,8 +10,8 @@ at time ``(i + 1) * dt``. Occupancy grids, their BEV and clearances: ``occupancy
 - ``elevation_consistency`` (S_z, lower is better) on z profiles sampled by XY arc length.
 - ``MetricsAccumulator``: the dataset-level summary with counts and every parameter used.
 
-Clearances are ``scipy.ndimage.distance_transform_edt`` of the traversable mask (exact
-Euclidean distances to the nearest non-traversable cell), read at the path's sample cells.
+Clearances are exact Euclidean distances to the nearest non-traversable cell, evaluated at the
+path's sample cells only (``occupancy.clearance_at``).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ import numpy as np
 
 from offroad_vla_training.occupancy import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
                                             NON_TRAVERSABLE_LABELS, bev_nontraversable,
-                                            clearance_map)
+                                            clearance_at)
 # Read through metrics by evaluate (and test_floors) until they import it from occupancy.
 from offroad_vla_training.occupancy import load_occupancy  # noqa: F401
 
@@ -215,7 +215,7 @@ def _trav_core(poly: np.ndarray, cum: np.ndarray, nt: np.ndarray, origin, resolu
         nan = math.nan
         return dict(s_trav=nan, risk=nan, s_base=nan, r_bad=[nan] * len(thresholds),
                     penalty=nan, num_samples=0, length=0.0, min_clearance=nan)
-    inner = clearance_map(nt, resolution)[ins[0], ins[1]]
+    inner = clearance_at(nt, ins[0], ins[1], resolution)
     lowest = inner if n_inside <= k else np.partition(inner, k - 1)[:k]
     risk = float(np.exp(-alpha * lowest).mean())
     s_base = min(max(1.0 - risk, 0.0), 1.0)
@@ -317,8 +317,11 @@ def _elevation_from_diff(diff: np.ndarray, step: float, center: bool,
         # Centring both profiles is centring their difference.
         diff = diff - diff.mean()
     mse_z = float(diff @ diff) / n
-    # numpy.gradient is linear, so the slope error is the gradient of the height error.
-    slope = np.gradient(diff)
+    # numpy.gradient is linear, so the slope error is the gradient of the height error:
+    # central differences inside, one-sided at the ends (numpy.gradient, written out because
+    # its generality costs more than the arithmetic, once per frame).
+    slope = np.concatenate(([diff[1] - diff[0]], (diff[2:] - diff[:-2]) / 2.0,
+                            [diff[-1] - diff[-2]]))
     mse_dz = float(slope @ slope) / (n * step * step)
     rmse_z = math.sqrt(mse_z)
     w1, w2, w3 = weights

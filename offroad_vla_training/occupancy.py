@@ -111,28 +111,71 @@ def bev_nontraversable(occupancy, empty_label: int = EMPTY_LABEL,
                        ) -> np.ndarray:
     """BEV mask [x, y]: True where the lowest occupied voxel of the column is non-traversable.
 
-    Columns without any occupied voxel are traversable.
+    Columns without any occupied voxel are traversable. Each column becomes two bit masks over
+    its voxels (occupied; non-traversable label), one integer per column: the lowest set bit of
+    the first is the lowest occupied voxel, and the column is non-traversable when that bit is
+    set in the second too. Whole-grid array operations, no per-column loop: this runs once per
+    evaluated frame.
 
     Raises:
-        ValueError: if ``occupancy`` is not a 3-D array.
+        ValueError: if ``occupancy`` is not a 3-D array or more than 64 voxels high.
     """
     occ = np.asarray(occupancy)
     if occ.ndim != 3:
         raise ValueError(f'occupancy must be a dense [x, y, z] grid, got shape {occ.shape}')
-    lowest = (occ != empty_label).argmax(axis=2)  # 0 in an empty column
-    label = np.take_along_axis(occ, lowest[..., None], axis=2)[..., 0]
-    return np.isin(label, list(non_traversable_labels)) & (label != empty_label)
+    if occ.shape[2] > 64:
+        raise ValueError(f'occupancy grids up to 64 voxels high are supported, got {occ.shape}')
+    bad = np.zeros(occ.shape, dtype=bool)
+    for label in non_traversable_labels:
+        bad |= occ == label
+    occupied = _column_bits(occ != empty_label)
+    lowest = occupied & (~occupied + np.array(1, dtype=occupied.dtype))
+    return (_column_bits(bad) & lowest) != 0
 
 
-def clearance_map(nontraversable, resolution: float = GRID_RESOLUTION) -> np.ndarray:
-    """Clearance (m) of every cell of a BEV non-traversable mask: the Euclidean distance
-    transform of the traversable mask times the resolution.
+def _column_bits(mask: np.ndarray) -> np.ndarray:
+    """(nx, ny) unsigned integers whose bit z is ``mask[x, y, z]`` (at most 64 voxels high)."""
+    nx, ny, nz = mask.shape
+    width = next(w for w in (8, 16, 32, 64) if w >= nz)
+    if width != nz:
+        padded = np.zeros((nx, ny, width), dtype=bool)
+        padded[..., :nz] = mask
+        mask = padded
+    bits = np.packbits(np.ascontiguousarray(mask).reshape(-1), bitorder='little')
+    return bits.view(f'<u{width // 8}').reshape(nx, ny)
 
-    0 on non-traversable cells; +inf everywhere when the grid has no non-traversable cell.
+
+def clearance_at(nontraversable, ix, iy, resolution: float = GRID_RESOLUTION) -> np.ndarray:
+    """Clearance (m) at the cells (ix, iy) of a BEV non-traversable mask: the Euclidean
+    distance from the cell to the nearest non-traversable cell, times the resolution (0 on
+    one; +inf when the mask has none).
+
+    The distance transform in its separable form, evaluated at the asked cells only (a path
+    samples about a hundred of the grid's cells): along y, the distance dy(x') from each
+    asked row to the nearest non-traversable cell of every column x'; then the minimum over
+    columns of (x - x')^2 + dy(x')^2. Exact: integer squared distances, one square root.
+
+    Raises:
+        IndexError: if an asked cell is outside the mask.
     """
-    from scipy import ndimage
-
     nt = np.asarray(nontraversable, dtype=bool)
+    ix = np.asarray(ix, dtype=np.int64).reshape(-1)
+    iy = np.asarray(iy, dtype=np.int64).reshape(-1)
+    nx, ny = nt.shape
+    if ix.size and (ix.min() < 0 or ix.max() >= nx or iy.min() < 0 or iy.max() >= ny):
+        raise IndexError(f'asked cells must lie in the {nt.shape} grid')
     if not nt.any():
-        return np.full(nt.shape, np.inf)
-    return ndimage.distance_transform_edt(~nt) * resolution
+        return np.full(ix.shape, np.inf)
+    # Consecutive samples of a path often share a cell: each run of one cell once.
+    code = ix * ny + iy
+    starts = np.empty(code.size, dtype=bool)
+    starts[:1] = True
+    np.not_equal(code[1:], code[:-1], out=starts[1:])
+    cx, cy = ix[starts], iy[starts]
+    rows = np.arange(ny)
+    far = 2 * (nx + ny)  # farther than any cell: columns without a non-traversable cell
+    before = np.maximum.accumulate(np.where(nt, rows, -far), axis=1)[:, cy]
+    after = np.minimum.accumulate(np.where(nt, rows, ny + far)[:, ::-1], axis=1)[:, ::-1][:, cy]
+    dy = np.minimum(cy - before, after - cy)  # (nx, cells)
+    d2 = ((np.arange(nx)[:, None] - cx) ** 2 + dy ** 2).min(axis=0)
+    return (np.sqrt(d2.astype(np.float64)) * resolution)[np.cumsum(starts) - 1]

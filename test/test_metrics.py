@@ -313,15 +313,28 @@ def test_bev_and_clearance_follow_the_definition():
         occ = random_grid(rng)
         assert np.array_equal(G.bev_nontraversable(occ), reference_bev(occ))
         assert np.array_equal(G.bev_nontraversable(occ.astype(np.int64)), reference_bev(occ))
+    for nz in (1, 9, 20, 33, 64):  # other heights than ORAD-3D's 16
+        occ = random_grid(rng, shape=(12, 15, nz))
+        assert np.array_equal(G.bev_nontraversable(occ), reference_bev(occ))
+    with pytest.raises(ValueError, match='64 voxels'):
+        G.bev_nontraversable(np.zeros((2, 2, 65), np.uint8))
     for _ in range(100):  # small odd shapes, sparse to dense, incl. no obstacle at all
         shape = tuple(int(v) for v in rng.integers(1, 25, size=2))
         nt = rng.random(shape) < rng.choice([0.0, 0.01, 0.1, 0.5, 1.0])
-        got = G.clearance_map(nt, 0.5)
+        ix, iy = np.nonzero(np.ones(shape, bool))
+        order = rng.permutation(len(ix))  # asked in any order, repeated cells too
+        ix, iy = np.concatenate([ix[order], ix]), np.concatenate([iy[order], iy])
+        got = G.clearance_at(nt, ix, iy, 0.5)
         bad = np.argwhere(nt)
-        for cell in np.ndindex(shape):
-            expected = (0.5 * np.sqrt(((bad - cell) ** 2).sum(axis=1)).min() if len(bad)
+        for x, y, value in zip(ix, iy, got):
+            expected = (0.5 * np.sqrt(((bad - (x, y)) ** 2).sum(axis=1)).min() if len(bad)
                         else np.inf)
-            assert got[cell] == expected
+            assert value == expected
+        if nt.any():  # the library's whole-grid transform agrees
+            np.testing.assert_array_equal(
+                got, (ndimage.distance_transform_edt(~nt) * 0.5)[ix, iy])
+    with pytest.raises(IndexError):
+        G.clearance_at(np.ones((5, 7), bool), [5], [0])
 
 
 def test_s_trav_equals_the_definition_on_random_grids_and_paths():
