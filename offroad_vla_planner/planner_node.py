@@ -56,7 +56,8 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidTopicNameException, NameValidationException
+from rclpy.exceptions import (InvalidHandle, InvalidTopicNameException,
+                              NameValidationException)
 from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
 from rclpy.lifecycle import LifecycleNodeMixin, LifecycleState, TransitionCallbackReturn
@@ -1097,7 +1098,13 @@ def run(make_node: Callable[[], PlannerNode], args: Optional[Sequence[str]] = No
         executor.add_node(node)
         try:
             while executor.context.ok() and node.fatal is None:
-                executor.spin_once(timeout_sec=0.5)
+                try:
+                    executor.spin_once(timeout_sec=0.5)
+                except InvalidHandle:
+                    # rclpy race (ros2/rclpy#1206): cleanup destroyed a subscription (or its
+                    # QoS event) while another executor thread was adding it to a wait set.
+                    # Nothing was taken; the next spin builds the wait set afresh.
+                    continue
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except RuntimeError:  # RCLError: the signal shut the context down mid-call

@@ -22,6 +22,14 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO_ROOT / 'test' / 'data' / 'orad3d_real'
 
 
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtest_makereport(item, call):
+    # Kept on the test item so fixtures can tell, at teardown, that the test failed.
+    report = yield
+    setattr(item, f'report_{report.when}', report)
+    return report
+
+
 @pytest.fixture(scope='session')
 def repo_root() -> Path:
     return REPO_ROOT

@@ -31,9 +31,14 @@ EXIT_LIMIT_S = 10.0  # generous: a loaded 2-core machine; bench_shutdown.py meas
 
 
 @pytest.fixture
-def procs(tmp_path, ros_env):
+def procs(tmp_path, ros_env, request):
     with Processes(tmp_path, ros_env) as group:
         yield group
+    report = getattr(request.node, 'report_call', None)
+    if report is not None and report.failed:
+        # What the processes printed (CI keeps only the test output).
+        for name, proc in group.procs.items():
+            print(f'--- {name} (exit {proc.returncode}):\n{group.output(name)[-3000:]}')
 
 
 def _node_cmd(*ros_params, delay=0.0, extra=()):
@@ -918,6 +923,35 @@ def test_lifecycle_transitions_through_the_standard_services(procs, tmp_path):
         procs.wait_until(lambda: any(p['frame_id'] == 'vehicle'
                                      for p in _records(rec, 'path')), 30, 'Paths again')
         assert client.state() == 'active'
+    finally:
+        client.close()
+    _assert_stops(procs, signal.SIGTERM)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_lifecycle_cycles_under_a_fast_camera_keep_the_node_alive(procs, tmp_path):
+    """configure/activate/deactivate/cleanup again and again while frames arrive at 200 Hz:
+    cleanup destroys the subscription while the executor may hold it as ready (rclpy's
+    InvalidHandle race); the node must keep answering and plan again after every cycle."""
+    rec = tmp_path / 'rec.jsonl'
+    procs.start('node', [PY, str(HELPERS / 'scripted_node.py'), '--lifecycle',
+                         '--ros-args', '-p', 'diagnostics_period_s:=0.2'])
+    procs.start('recorder', [PY, str(HELPERS / 'recorder.py'), '--out', str(rec)])
+    client = _LifecycleClient('/planner_node')
+    try:
+        client.wait_for_services()
+        procs.start('camera', [PY, str(HELPERS / 'camera.py'), '--log', str(tmp_path / 's'),
+                               '--rate', '200', '--duration', '120', '--wait-subscribers', '0'])
+        for cycle in range(12):
+            assert client.result(client.transition('configure')).success, cycle
+            assert client.result(client.transition('activate')).success, cycle
+            n = len(_records(rec, 'path'))
+            procs.wait_until(lambda: len(_records(rec, 'path')) > n, 30, f'a Path, cycle {cycle}')
+            assert client.result(client.transition('deactivate')).success, cycle
+            assert client.result(client.transition('cleanup')).success, cycle
+            assert client.state() == 'unconfigured', cycle
+        assert procs.procs['node'].poll() is None
     finally:
         client.close()
     _assert_stops(procs, signal.SIGTERM)
