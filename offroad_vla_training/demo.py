@@ -1,27 +1,34 @@
 """The whole method end to end on the embedded synthetic world (the README's ``make demo``).
 
     python -m offroad_vla_training.demo [--out demo_output] [--scale full|tiny]
-        [--force STAGE ...] [--fresh]
+        [--force STAGE ...] [--fresh] [--seeds N]
 
 Stages, each cached in ``OUT/stages/<stage>.json`` and reused on a re-run unless its settings
 changed or it is forced:
 
-1. ``world``: a synthetic world in the ORAD-3D layout, plus rosbag2 MCAP bags of the testing
-   drives.
+1. ``world``: a synthetic world in the ORAD-3D layout: many short drives per split (so a model
+   must read the image rather than recognise the drive), left and right turns in balance, the
+   speed set by what the driver sees; plus a few longer held-out drives as rosbag2 MCAP bags
+   for the node.
 2. ``records``: raw-language and refined-language SFT records, ORPO pairs with geometry-aware
-   hard negatives (training split), generic caption records for pretraining.
-3. ``base``: a small random Qwen3-VL (byte-level vocabulary) pretrained from scratch on the
-   world's images with a generic captioning objective (the raw caption plus the obstacle
-   classes in view), never the planning target, so the planning skill must come from the
-   adapters, as with a real pretrained VLM.
-4. ``adapters``: LoRA on the decoder only, equal settings: SFT on raw language, SFT on refined
-   language, terrain-aware ORPO from the base model (as the paper's authors did).
-5. ``evaluate``: every model on the held-out testing split, in-process (the base model with the
-   paper's in-context protocol, and plain).
-6. ``node``: ``planner_node`` with the ORPO adapter as its own process; the testing bags are
+   hard negatives (training split), and the generic pretraining records.
+3. ``base``: a small random Qwen3-VL (byte-level vocabulary, digits single tokens)
+   pretrained from scratch on the world's training images with generic tasks that are never
+   the planning target but give it what a real VLM has: reading positions in the image
+   (track edges at image rows, how high the track reaches, the track's shape in words),
+   locating objects in metres, counting, and captions (``PRETRAIN_TASKS``; the stage info
+   says what it was taught). The planning skill must come from the adapters.
+4. ``adapters``: LoRA on the decoder only, equal budgets (every arm the same steps and the
+   same number of supervised examples; an ORPO pair counts once): SFT on raw language, SFT
+   on refined language, terrain-aware ORPO from the base model (as the paper's authors did)
+   and ORPO from the SFT-refined adapter; ``--seeds N`` trains each N times.
+5. ``evaluate``: every model on the held-out testing split, in-process: the untrained
+   (random) model, the base model with the paper's in-context protocol and plain, and every
+   arm (every seed).
+6. ``node``: ``planner_node`` with the ORPO adapter as its own process; the node's bags are
    replayed into it over DDS (loopback only) and its Paths and descriptions recorded and scored.
-7. ``report``: ``OUT/REPORT.md`` with the paper's two tables, conventions, timings, figures and
-   training curves.
+7. ``report``: ``OUT/REPORT.md`` with the paper's two tables, the image-blind floors,
+   conventions, timings, figures and training curves.
 
 Each heavy stage runs as a child process (two at a time where they are independent), with its
 log in ``OUT/logs``; a failing stage stops the demo with its name and the end of its log.
@@ -102,8 +109,8 @@ SCALES = {
     'full': DemoScale(
         train_scenes=96, val_scenes=32, test_scenes=40, frames=16, eval_drive_frames=3,
         width=256, height=192,
-        image_max_pixels=128 * 96, decimals=1, pretrain_steps=200, adapter_steps=250,
-        orpo_steps=250, batch_size=16, learning_rate=2e-3, pretrain_learning_rate=1e-3,
+        image_max_pixels=128 * 96, decimals=1, pretrain_steps=800, adapter_steps=300,
+        orpo_steps=300, batch_size=8, learning_rate=4e-3, pretrain_learning_rate=1e-3,
         lora_r=32, eval_frames=120, node_frames=40,
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
                    num_key_value_heads=2, head_dim=32, text_intermediate_size=384,
@@ -382,14 +389,28 @@ PRETRAIN_TASKS = {
     'track_edges': 'the left and right edge of the track (percent of the width) at 3-5 '
                    'image rows (percent of the height)',
     'track_top': 'the highest image row (percent of the height) the track reaches',
-    'locate': 'where the nearest rock, puddle, car or person is, in metres (x right, y '
-              'ahead), or that there is none',
+    'locate': 'where the nearest rock, puddle, car or person is, or where all the rocks '
+              'are, as [x,y] points in metres (x right, y ahead), or that there is none',
+    'track_shape': 'in words, the shape of the track in the image: straight or bending '
+                   'gently, clearly or sharply left or right (from the track mask: how far '
+                   'its middle shifts between the near and the far rows), rising, level or '
+                   'dropping away (how high it reaches), and what lies on it',
     'count': 'how many rocks (or obstacles of any kind) are in view within 25 m',
 }
 # The caption share, then the weights of the questions asked beside the track edges.
-TASK_MIX = {'caption': 0.15, 'track_edges': 1.0, 'track_top': 0.35, 'locate': 0.45,
-            'count': 0.2}
-EDGE_ROWS = tuple(range(55, 100, 5))
+TASK_MIX = {'caption': 0.08, 'track_edges': 1.0, 'track_shape': 1.0, 'track_top': 0.25,
+            'locate': 0.5, 'count': 0.25}
+# Asked about every image of a bundle (the rest are drawn by TASK_MIX).
+ALWAYS_ASKED = ('track_edges', 'track_shape')
+# Image rows of the track shape: its middle near (65 %) and far (48 %, about 15 m ahead);
+# the horizon of flat ground lies at about 41 %.
+SHAPE_ROWS = (65, 48)
+HORIZON_PCT = 41
+# Image rows (percent of the height) the track edges are asked at: the far rows just below the
+# horizon (about 41 % on flat ground), where the track 8-25 m ahead and its bends show, and a
+# few near ones.
+FAR_EDGE_ROWS = (43, 45, 47, 49, 51, 53)
+NEAR_EDGE_ROWS = (56, 60, 65, 70, 80, 90)
 KIND_WORDS = {'rock': ('rock', 'rocks'), 'water': ('puddle', 'puddles'),
               'car': ('car', 'cars'), 'person': ('person', 'people')}
 VIEW_RANGE_M = 25.0
@@ -444,6 +465,44 @@ def _edges(mask: np.ndarray, row_pct: int) -> Optional[Tuple[int, int]]:
     return (int(round(100.0 * cols.min() / w)), int(round(100.0 * (cols.max() + 1) / w)))
 
 
+def _middle(mask: np.ndarray, row_pct: int) -> Optional[float]:
+    e = _edges(mask, row_pct)
+    return None if e is None else (e[0] + e[1]) / 2.0
+
+
+def _shape_words(mask: np.ndarray, visible: List[dict], rng: np.random.Generator) -> str:
+    """A caption of the track's shape as the image shows it (mask only, no motion)."""
+    near, far = (_middle(mask, r) for r in SHAPE_ROWS)
+    if near is None or far is None:
+        bend = 'The track leaves the view.'
+    else:
+        shift = far - near
+        side = 'left' if shift < 0 else 'right'
+        verb = str(rng.choice(['bends', 'curves', 'turns']))
+        if abs(shift) < 4:
+            bend = str(rng.choice(['The track runs straight ahead.',
+                                   'The track goes straight on.']))
+        elif abs(shift) < 10:
+            bend = f'The track {verb} gently to the {side}.'
+        elif abs(shift) < 20:
+            bend = f'The track {verb} clearly to the {side}.'
+        else:
+            bend = f'The track {verb} sharply to the {side}.'
+    rows = np.nonzero((mask > 0).any(axis=1))[0]
+    top = 100.0 * rows.min() / mask.shape[0] if rows.size else HORIZON_PCT
+    if top < HORIZON_PCT - 4:
+        slope = str(rng.choice(['It rises ahead, uphill.', 'It climbs ahead.']))
+    elif top > HORIZON_PCT + 5:
+        slope = str(rng.choice(['It drops away ahead, downhill.', 'It descends ahead.']))
+    else:
+        slope = str(rng.choice(['It looks level.', 'It stays flat.']))
+    on = sorted({KIND_WORDS[o['kind']][0] for o in visible if o.get('on_track')})
+    what = (f'A {on[0]} lies on the track.' if len(on) == 1 else
+            'Nothing lies on the track.' if not on else
+            'A ' + ' and a '.join(on) + ' lie on the track.')
+    return f'{bend} {slope} {what}'
+
+
 def generic_tasks(frame: dict, seq: _Sequence, rng: np.random.Generator, task: str
                   ) -> Optional[Tuple[str, str]]:
     """(question, answer) of one generic task for one frame, or None when it does not apply."""
@@ -458,7 +517,8 @@ def generic_tasks(frame: dict, seq: _Sequence, rng: np.random.Generator, task: s
         extra = ('In view: ' + ', '.join(seen) + '.') if seen else 'Nothing else in view.'
         return PRETRAIN_USER, f'{frame["caption"]} {extra}'
     if task == 'track_edges':
-        rows = sorted(rng.choice(EDGE_ROWS, size=int(rng.integers(3, 6)), replace=False),
+        rows = sorted([*rng.choice(FAR_EDGE_ROWS, size=int(rng.integers(2, 4)), replace=False),
+                       *rng.choice(NEAR_EDGE_ROWS, size=int(rng.integers(1, 3)), replace=False)],
                       reverse=True)
         parts = []
         for r in rows:
@@ -473,7 +533,14 @@ def generic_tasks(frame: dict, seq: _Sequence, rng: np.random.Generator, task: s
         answer = 'none' if rows.size == 0 else str(int(round(100.0 * rows.min() / h)))
         return 'How high up the image does the track reach, in percent of the height?', answer
     visible = [o for o in seq.visible(ts, w, h) if o['kind'] in KIND_WORDS]
+    if task == 'track_shape':
+        return 'Describe the shape of the track ahead.', _shape_words(mask, visible, rng)
     if task == 'locate':
+        rocks = [o for o in visible if o['kind'] == 'rock']
+        if len(rocks) >= 2 and rng.random() < 0.4:
+            points = ','.join(f'[{o["local"][0]:.1f},{o["local"][1]:.1f}]' for o in rocks)
+            return ('Where are the rocks in view? Answer [x,y] in metres for each, nearest '
+                    'first, x to the right and y ahead.', points)
         kind = str(rng.choice(sorted(KIND_WORDS)) if rng.random() < 0.3 or not visible
                    else visible[0]['kind'])
         word = KIND_WORDS[kind][0]
@@ -497,12 +564,13 @@ def pretrain_records(sft_raw_path: Path, out_path: Path, per_frame: int = 2, see
                      bundle: int = 3) -> Dict[str, object]:
     """Generic pretraining records for the frames of the raw SFT records, ``per_frame`` per
     frame: a caption (share ``TASK_MIX['caption']``) or ``bundle`` questions about the one
-    image, answered line by line (the track edges always, then others drawn by ``TASK_MIX``):
+    image, answered line by line (``ALWAYS_ASKED`` and others drawn by ``TASK_MIX``, in a
+    random order):
     several answers per image make each pretraining step read the image more. Returns
     counts per task and one example per task."""
     rng = np.random.default_rng([seed, 17])
     sequences: Dict[str, _Sequence] = {}
-    others = sorted(n for n in TASK_MIX if n not in ('caption', 'track_edges'))
+    others = sorted(n for n in TASK_MIX if n not in ('caption',) + ALWAYS_ASKED)
     weights = np.array([TASK_MIX[n] for n in others])
     lines, counts, examples = [], {n: 0 for n in TASK_MIX}, {}
     with open(sft_raw_path) as handle:
@@ -521,10 +589,11 @@ def pretrain_records(sft_raw_path: Path, out_path: Path, per_frame: int = 2, see
                 if rng.random() < TASK_MIX['caption']:
                     tasks = ['caption']
                 else:
-                    tasks = ['track_edges'] + [str(n) for n in rng.choice(
-                        others, size=min(max(bundle - 1, 0), len(others)), replace=False,
+                    extra = max(bundle - len(ALWAYS_ASKED), 0)
+                    tasks = list(ALWAYS_ASKED) + [str(n) for n in rng.choice(
+                        others, size=min(extra, len(others)), replace=False,
                         p=weights / weights.sum())]
-                    tasks = tasks[:max(bundle, 1)]
+                    tasks = [str(n) for n in rng.permutation(tasks[:max(bundle, 1)])]
                 qas = [(task, generic_tasks(frame, seq, rng, task)) for task in tasks]
                 qas = [(task, qa) for task, qa in qas if qa is not None]
                 if not qas:
@@ -535,9 +604,11 @@ def pretrain_records(sft_raw_path: Path, out_path: Path, per_frame: int = 2, see
                 if len(qas) == 1:
                     question, answer = qas[0][1]
                 else:
-                    question = 'Answer each question on its own line.\n' + '\n'.join(
-                        f'{i + 1}. {qa[0]}' for i, (_, qa) in enumerate(qas))
-                    answer = '\n'.join(f'{i + 1}. {qa[1]}' for i, (_, qa) in enumerate(qas))
+                    # One answer per line, in order (lines start like the planner's answer
+                    # lines do, with a word or a bracket).
+                    question = 'Answer each question on its own line, in order.\n' + '\n'.join(
+                        qa[0] for _, qa in qas)
+                    answer = '\n'.join(qa[1] for _, qa in qas)
                 lines.append(json.dumps(_pretrain_record(
                     image, question, answer,
                     {'split': meta['split'], 'sequence': meta['sequence'],

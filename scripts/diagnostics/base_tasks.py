@@ -27,6 +27,14 @@ def numbers(text):
     return [float(v) for v in NUM.findall(text)]
 
 
+def split_lines(text, n):
+    """The answers of a bundle (one per line); the text itself for one question."""
+    if n == 1:
+        return [text]
+    parts = text.strip().split('\n')
+    return (parts + [''] * n)[:n]
+
+
 def score(task, answer, truth):
     """Absolute error (or 0/1 miss for count), None when not comparable."""
     a, t = numbers(answer), numbers(truth)
@@ -46,6 +54,7 @@ def main(argv=None):
     p.add_argument('--train', default=None, help='pretraining records (for the mean floor)')
     p.add_argument('--max-pixels', type=int, default=128 * 96)
     p.add_argument('--limit', type=int, default=96)
+    p.add_argument('--bundle', type=int, default=3, help='questions per record (as trained)')
     p.add_argument('--out', default=None)
     args = p.parse_args(argv)
 
@@ -56,7 +65,7 @@ def main(argv=None):
     from offroad_vla_training.demo import pretrain_records
 
     tmp = Path(tempfile.mkdtemp()) / 'tasks.jsonl'
-    pretrain_records(Path(args.records), tmp, per_frame=3, seed=99)
+    pretrain_records(Path(args.records), tmp, per_frame=3, seed=99, bundle=args.bundle)
     records = [json.loads(line) for line in tmp.read_text().splitlines()][:args.limit]
     model = load_model(args.model, dtype='float32', device='cpu')
     processor = load_processor(args.model, max_pixels=args.max_pixels)
@@ -66,25 +75,31 @@ def main(argv=None):
     if args.train:
         for line in open(args.train):
             r = json.loads(line)
-            train_answers.setdefault(r['meta']['task'], []).append(
-                r['completion'][0]['content'][0]['text'])
+            tasks = r['meta'].get('tasks', [r['meta']['task']])
+            text = r['completion'][0]['content'][0]['text']
+            for task, a in zip(tasks, split_lines(text, len(tasks))):
+                train_answers.setdefault(task, []).append(a)
+    singles = []   # (task, truth) per question, for the constant-answer floor
     for r in records:
-        task = r['meta']['task']
+        tasks = r['meta']['tasks']
         truth = r['completion'][0]['content'][0]['text']
-        if task == 'caption':
+        if tasks == ['caption']:
             continue
         prompt = render_prompt(processor, r['prompt'], True)
         enc = processor(text=[prompt], images=[load_image(r['images'][0], args.max_pixels)],
                         return_tensors='pt')
         with torch.no_grad():
-            out = model.generate(**enc, max_new_tokens=48, do_sample=False)
+            out = model.generate(**enc, max_new_tokens=96, do_sample=False)
         answer = tok.decode(out[0, enc['input_ids'].shape[1]:], skip_special_tokens=True)
-        row = results.setdefault(task, {'err': [], 'floor': [], 'examples': []})
-        e = score(task, answer, truth)
-        if e is not None:
-            row['err'].append(e)
-        if len(row['examples']) < 3:
-            row['examples'].append({'truth': truth, 'answer': answer})
+        truths, answers = split_lines(truth, len(tasks)), split_lines(answer, len(tasks))
+        for task, t_, a_ in zip(tasks, truths, answers):
+            singles.append((task, t_))
+            row = results.setdefault(task, {'err': [], 'floor': [], 'examples': []})
+            e = score(task, a_, t_)
+            if e is not None:
+                row['err'].append(e)
+            if len(row['examples']) < 3:
+                row['examples'].append({'truth': t_, 'answer': a_})
     summary = {}
     for task, row in results.items():
         errs = np.array(row['err'], dtype=float)
@@ -100,10 +115,10 @@ def main(argv=None):
                     mean = np.round(mean)
                 const = ','.join(f'{v:.1f}' for v in mean)
                 floor_errs = []
-                for r in records:
-                    if r['meta']['task'] != task:
+                for task_, truth in singles:
+                    if task_ != task:
                         continue
-                    e = score(task, const, r['completion'][0]['content'][0]['text'])
+                    e = score(task, const, truth)
                     if e is not None:
                         floor_errs.append(e)
                 floor = float(np.nanmean(floor_errs)) if floor_errs else None

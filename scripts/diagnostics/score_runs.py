@@ -1,0 +1,79 @@
+"""Score evaluation runs next to the image-blind floors on the same frames (diagnostic).
+
+    .venv/bin/python scripts/diagnostics/score_runs.py --records TRAIN_SFT.jsonl RUN [RUN ...]
+
+For each run folder (``evaluate --out``) and for the two floors (mean training trajectory,
+straight line at the mean training speed; made on the first run's frames under
+``<first run>/../floors_<name>``): L2 avg, failure rate, parse failures, S_trav, and the
+balanced accuracy of the trajectory's turn side (clear turns: final waypoint > 1.5 m to one
+side) and slope sign (> 0.4 m up or down), plus the description's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def summary(folder: Path) -> dict:
+    from offroad_vla_training.directions import direction_agreement
+    from offroad_vla_training.intervals import read_rows
+
+    content = json.loads((folder / 'metrics.json').read_text())
+    m = content['metrics']
+    rows = read_rows(folder)
+    agree = direction_agreement(rows)
+
+    def get(*keys):
+        v = m
+        for k in keys:
+            if not isinstance(v, dict) or k not in v:
+                return None
+            v = v[k]
+        return v
+
+    l2 = get('l2', 'window', 'avg') or get('l2_avg') or get('l2', 'avg')
+    return {'name': content.get('name', folder.name), 'frames': m.get('num_frames'),
+            'l2_avg': l2, 'failure_rate': m.get('failure_rate'),
+            'parse_failures': m.get('parse_failure_rate', m.get('num_invalid')),
+            's_trav': m.get('s_trav'), 's_z': m.get('s_z'),
+            'turn_traj': agree['turn']['trajectory']['balanced_accuracy'],
+            'turn_text': agree['turn']['description']['balanced_accuracy'],
+            'slope_traj': agree['slope']['trajectory']['balanced_accuracy'],
+            'slope_text': agree['slope']['description']['balanced_accuracy'],
+            'clear_turns': agree['turn']['trajectory']['num_frames'],
+            'clear_slopes': agree['slope']['trajectory']['num_frames']}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--records', required=True)
+    p.add_argument('--no-floors', action='store_true')
+    p.add_argument('runs', nargs='+')
+    args = p.parse_args(argv)
+    from offroad_vla_training import floors
+
+    runs = [Path(r) for r in args.runs]
+    folders = list(runs)
+    if not args.no_floors:
+        made = floors.make_floors(args.records, runs[0],
+                                  runs[0].parent / f'floors_{runs[0].name}')
+        folders += list(made.values())
+    out = [summary(f) for f in folders]
+    keys = ['l2_avg', 'failure_rate', 's_trav', 'turn_traj', 'turn_text', 'slope_traj',
+            'slope_text']
+    print(f'{"run":48s} ' + ' '.join(f'{k:>11s}' for k in keys))
+    for s in out:
+        vals = []
+        for k in keys:
+            v = s[k]
+            vals.append(f'{v:11.3f}' if isinstance(v, (int, float)) and v is not None
+                        else f'{str(v):>11s}')
+        print(f'{s["name"][:48]:48s} ' + ' '.join(vals))
+    print(json.dumps(out, indent=1, default=str), file=sys.stderr)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
