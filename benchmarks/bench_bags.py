@@ -37,7 +37,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offroad_vla_training.bag_writer import BagWriter, Messages  # noqa: E402
+from offroad_vla_training.data.bag_writer import BagWriter, Messages  # noqa: E402
 
 HOUR_FRAMES = 36_000
 TARGETS_S = {('sft', 'jpeg'): 120, ('sft', 'raw'): 300, ('orpo', 'jpeg'): 120,
@@ -113,7 +113,7 @@ assert code == 0, code
 def run_child(code: str) -> tuple:
     """(wall s, CPU s of all its threads, peak RSS MB) of ``code`` in a fresh interpreter,
     imports not counted in the times (they are done before the clock starts)."""
-    script = ('import time, offroad_vla_training.bags, offroad_vla_training.build_orpo\n'
+    script = ('import time, offroad_vla_training.data.bags, offroad_vla_training.build_orpo\n'
               't, c = time.perf_counter(), time.process_time()\n' + code +
               '\nprint(time.perf_counter() - t, time.process_time() - c)\n'
               "print([l.split()[1] for l in open('/proc/self/status') "

@@ -32,9 +32,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offroad_vla_training import build_orpo, build_sft, preference  # noqa: E402
-from offroad_vla_training.refine import MotionPool  # noqa: E402
-from offroad_vla_training.synthetic import generate_world  # noqa: E402
+from offroad_vla_training.records import build_orpo  # noqa: E402
+from offroad_vla_training.records import build_sft  # noqa: E402
+from offroad_vla_training.records import preference  # noqa: E402
+from offroad_vla_training.language.refine import MotionPool  # noqa: E402
+from offroad_vla_training.data.synthetic import generate_world  # noqa: E402
 
 
 def read_inputs(root: Path, split: str) -> int:
@@ -71,7 +73,7 @@ def peak_rss_mb(argv, only_import: bool = False) -> float:
     # lazily), so the difference is what the run holds, not code.
     code = (
         f'from offroad_vla_training import {module} as m\n'
-        'import offroad_vla_training.orad3d, offroad_vla_training.refine_llm\n'
+        'import offroad_vla_training.data.orad3d, offroad_vla_training.language.refine_llm\n'
         + ('' if only_import else f'm.main({argv[1:]!r})\n')
         + "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0])\n")
     env = dict(os.environ, OMP_NUM_THREADS='1', PYTHONPATH=str(REPO))

@@ -477,7 +477,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     from offroad_vla_planner.generation import DecodeOptions
     from offroad_vla_planner.model_io import load_processor
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     cuda = args.device.startswith('cuda')
     text_layers = args.text_layers or (28 if cuda else 1)

@@ -109,7 +109,7 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix='bench_shutdown_'))
     tiny = None
     if not opts.no_model:
-        from offroad_vla_training.tiny_model import build_tiny_model
+        from offroad_vla_training.training.tiny_model import build_tiny_model
 
         tiny = build_tiny_model(work / 'tiny', seed=0)
     diag = Diagnostics()

@@ -12,7 +12,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from offroad_vla_training.synthetic import generate_world
+from offroad_vla_training.data.synthetic import generate_world
 
 
 def run(out: Path, frames: int, width: int, height: int, bags: bool) -> tuple:

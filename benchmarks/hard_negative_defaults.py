@@ -7,7 +7,7 @@ prints the median and p90 of the negatives' mean |dz| and mean XY distance to th
 truth, the share of frames whose negative is "deceptive" (retrieved, within 1 m in XY and at
 least 0.2 m apart in mean |dz|), and how often
 the z-flip fallback is used or the frame is dropped. The figures are in the docstring of
-``offroad_vla_training.preference``.
+``offroad_vla_training.records.preference``.
 
 Usage: python benchmarks/hard_negative_defaults.py [--world ROOT] [--scenes 8 --frames 200]
 """
@@ -25,8 +25,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offroad_vla_training import preference  # noqa: E402
-from offroad_vla_training.orad3d import OradDataset, local_path_target  # noqa: E402
+from offroad_vla_training.records import preference  # noqa: E402
+from offroad_vla_training.data.orad3d import OradDataset, local_path_target  # noqa: E402
 
 REAL = REPO / 'test' / 'data' / 'orad3d_real' / 'test_frames_claude_haiku_outputs.jsonl'
 EXCLUDE = preference.DEFAULT_EXCLUDE_S
@@ -94,7 +94,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.world
         if root is None:
-            from offroad_vla_training.synthetic import generate_world
+            from offroad_vla_training.data.synthetic import generate_world
 
             root = generate_world(Path(tmp) / 'ORAD-3D', scenes={'training': args.scenes},
                                   frames=args.frames, seed=0, width=64, height=48,

@@ -1,86 +1,10 @@
-"""Supervised fine-tuning of the planner VLM on ``build_sft`` records (LoRA by default).
+"""``python -m offroad_vla_training.sft`` (also a console script, see setup.py).
 
-One process::
-
-    python -m offroad_vla_training.sft --config config/sft.yaml \\
-        --model_name_or_path Qwen/Qwen3-VL-2B-Instruct --train_file sft_train.jsonl \\
-        --output_dir runs/sft
-
-Several GPUs (or, for a check, two CPU processes with gloo)::
-
-    torchrun --nproc_per_node 2 --master_addr 127.0.0.1 -m offroad_vla_training.sft \\
-        --config config/sft.yaml ...
-
-Uses trl's ``SFTTrainer`` with our own collator (``collate.VlmCollator``): it loads each image
-from its path, applies the pixel budget and masks everything but the completion, so the loss is
-the completion's token-averaged NLL. LoRA (rank 32, decoder linear layers only) is added by
-``SFTTrainer`` from a peft config; ``--train_modules full`` trains every weight instead (tiny
-models trained from scratch). Checkpoints go to ``output_dir/checkpoint-N`` every
-``save_steps``; ``--resume_from_checkpoint last`` continues from the newest one. At the end
-``output_dir`` holds the adapter (or the full model), the processor and ``training_log.json``
-(config, skip summary and the log history, i.e. the training curve).
+The command only; what it does lives in :mod:`offroad_vla_training.training.sft`.
 """
-from __future__ import annotations
+from offroad_vla_training.training.sft import main
 
-from typing import Optional, Sequence
-
-from offroad_vla_training.train_common import (LOG, check_lora_placement, describe_trainable,
-                                               device_flags, finish, load_base, lora_config,
-                                               records_dataset, resolve_resume, run_cli,
-                                               save_answer_format, training_arguments)
-from offroad_vla_training.train_config import SftConfig
-
-
-def run_sft(cfg: SftConfig) -> dict:
-    """Train as configured; returns the summary that is also written to training_log.json."""
-    from trl import SFTConfig as TrlSFTConfig
-    from trl import SFTTrainer
-
-    from offroad_vla_training.collate import VlmCollator, read_records
-
-    use_cpu, bf16 = device_flags(cfg)
-    records, report = read_records(cfg.train_file, 'sft', cfg.max_train_samples)
-    LOG.info('%s', report.summary())
-    train = records_dataset(records)
-    evaluation = None
-    if cfg.eval_file:
-        eval_records, eval_report = read_records(cfg.eval_file, 'sft')
-        LOG.info('%s', eval_report.summary())
-        evaluation = records_dataset(eval_records)
-
-    model, processor = load_base(cfg, bf16)
-    collator = VlmCollator(processor, image_max_pixels=cfg.image_max_pixels,
-                           max_length=cfg.max_length)
-    args = TrlSFTConfig(
-        **training_arguments(cfg, use_cpu, bf16, evaluation is not None),
-        # The collator does all tokenisation and truncation; trl must not prepare the data.
-        max_length=None,
-        packing=False,
-        dataset_kwargs={'skip_prepare_dataset': True},
-    )
-    trainer = SFTTrainer(
-        model=model,
-        args=args,
-        data_collator=collator,
-        train_dataset=train,
-        eval_dataset=evaluation,
-        processing_class=processor,
-        peft_config=lora_config(cfg) if cfg.train_modules == 'lora' else None,
-    )
-    if cfg.train_modules == 'lora':
-        check_lora_placement(trainer.model)
-    LOG.info('%s', describe_trainable(trainer.model))
-    resume = resolve_resume(cfg)
-    if resume:
-        LOG.info('resuming from %s', resume)
-    trainer.train(resume_from_checkpoint=resume)
-    save_answer_format(trainer, cfg, records, processor)
-    return finish(trainer, cfg, 'sft', report, resume)
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    return run_cli(SftConfig, run_sft, argv, prog='python -m offroad_vla_training.sft')
-
+__all__ = ['main']
 
 if __name__ == '__main__':
     raise SystemExit(main())

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from offroad_vla_training.bag_writer import BagWriter, Messages
+from offroad_vla_training.data.bag_writer import BagWriter, Messages
 
 K_CAMERA = np.array([[200.0, 0.0, 128.0], [0.0, 200.0, 72.0], [0.0, 0.0, 1.0]])
 

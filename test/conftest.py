@@ -54,7 +54,7 @@ def ros_env() -> dict:
 @pytest.fixture(scope='session')
 def tiny_model_dir(tmp_path_factory) -> Path:
     """A tiny random Qwen3-VL with the real Qwen3 tokenizer, saved with save_pretrained."""
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     out = tmp_path_factory.mktemp('tiny_qwen3vl')
     build_tiny_model(out, seed=0)
@@ -69,7 +69,7 @@ def tiny_byte_model_dir(tmp_path_factory) -> Path:
     Weights start at std 0.1: at the usual 0.02, tied random embeddings bound the logits so
     tightly that LoRA alone cannot fit anything (a real checkpoint has no such bound).
     """
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     out = tmp_path_factory.mktemp('tiny_qwen3vl_byte')
     build_tiny_model(out, seed=0, tokenizer='byte', initializer_range=0.1)
@@ -79,7 +79,7 @@ def tiny_byte_model_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope='session')
 def synthetic_root(tmp_path_factory) -> Path:
     """A small synthetic world in the ORAD-3D layout (all splits); MCAP bags in ../bags."""
-    from offroad_vla_training.synthetic import generate_world
+    from offroad_vla_training.data.synthetic import generate_world
 
     out = tmp_path_factory.mktemp('synthetic_world') / 'ORAD-3D'
     generate_world(out, scenes=2, frames=70, seed=0, width=256, height=144,

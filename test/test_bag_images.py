@@ -14,9 +14,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bag_drives import write_arc_bag  # noqa: E402
 
-from offroad_vla_training import bag_images, bags  # noqa: E402
-from offroad_vla_training.bag_writer import BagWriter, Messages  # noqa: E402
-from offroad_vla_training.frames import SkipReport  # noqa: E402
+from offroad_vla_training.data import bag_images  # noqa: E402
+from offroad_vla_training.data import bags  # noqa: E402
+from offroad_vla_training.data.bag_writer import BagWriter, Messages  # noqa: E402
+from offroad_vla_training.data.frames import SkipReport  # noqa: E402
 
 START_NS = 1_700_000_000_000_000_000
 
@@ -110,7 +111,7 @@ def test_write_png_levels_and_atomic_writes(tmp_path):
 
 
 def test_png_level_words_and_the_builder_flags(tmp_path, capsys):
-    from offroad_vla_training import build_sft
+    from offroad_vla_training.records import build_sft
 
     assert [bag_images.parse_png_level(w) for w in ('stored', '0', 'fast', 'FAST', '6')] == [
         0, 0, 'fast', 'fast', 6]
@@ -140,7 +141,7 @@ def test_png_level_words_and_the_builder_flags(tmp_path, capsys):
 def test_a_bag_is_read_once_and_later_passes_replay_it(tmp_path):
     import shutil
 
-    from offroad_vla_training.records import BagSource
+    from offroad_vla_training.records.format import BagSource
 
     bag = tmp_path / 'drive'
     write_arc_bag(bag, duration=5.0, image_kind='jpeg')

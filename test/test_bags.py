@@ -17,11 +17,11 @@ from bag_drives import (analytic_future, base_image, image_for,  # noqa: E402
                         write_arc_bag)
 
 from offroad_vla_planner.trajectory import ros_to_model  # noqa: E402
-from offroad_vla_training.bag_poses import PoseTrack, interpolate_poses  # noqa: E402
-from offroad_vla_training.bags import (BagReadError, iter_bag_frames,  # noqa: E402
-                                       ms_timestamp, open_bag, read_bag_frames,
-                                       select_topics)
-from offroad_vla_training.frames import SkipReport  # noqa: E402
+from offroad_vla_training.data.bag_poses import PoseTrack, interpolate_poses  # noqa: E402
+from offroad_vla_training.data.bags import (BagReadError, iter_bag_frames,  # noqa: E402
+                                            ms_timestamp, open_bag, read_bag_frames,
+                                            select_topics)
+from offroad_vla_training.data.frames import SkipReport  # noqa: E402
 
 START_NS = 1_700_000_000_000_000_000
 
@@ -249,7 +249,7 @@ def test_unreadable_file_is_a_clear_error(tmp_path):
 
 def test_synthetic_drive_as_orad3d_and_as_mcap_gives_the_same_trajectories(
         synthetic_root, tmp_path):
-    from offroad_vla_training.orad3d import OradDataset
+    from offroad_vla_training.data.orad3d import OradDataset
 
     dataset = OradDataset(synthetic_root)
     compared = 0

@@ -20,7 +20,7 @@ DESCRIPTIONS = ('Turn gently left, keep clear of the rock, flat ground.',
 def tokenizer():
     from transformers import AutoTokenizer
 
-    from offroad_vla_training.tiny_model import qwen_tokenizer_dir
+    from offroad_vla_training.training.tiny_model import qwen_tokenizer_dir
 
     return AutoTokenizer.from_pretrained(str(qwen_tokenizer_dir()))
 
@@ -28,7 +28,7 @@ def tokenizer():
 @pytest.fixture(scope='module', params=['qwen', 'byte', 'byte_merges'])
 def any_tokenizer(request, tokenizer):
     """The real Qwen3 vocabulary and the demo's byte-level one (plain, and with BPE merges)."""
-    from offroad_vla_training.tiny_model import _byte_tokenizer
+    from offroad_vla_training.training.tiny_model import _byte_tokenizer
 
     if request.param == 'qwen':
         return tokenizer

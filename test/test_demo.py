@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from offroad_vla_training import demo
+from offroad_vla_training.demo import run as demo
 
 
 def _lines(path: Path) -> list:

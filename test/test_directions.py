@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from offroad_vla_training import directions
-from offroad_vla_training.refine import Obstacle, OfflineRefiner
+from offroad_vla_training.evaluation import directions
+from offroad_vla_training.language.refine import Obstacle, OfflineRefiner
 
 
 def _gt(x, z):

@@ -14,16 +14,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bag_drives import write_arc_bag  # noqa: E402
 
 from offroad_vla_planner.plan import Plan  # noqa: E402
-from offroad_vla_training import evaluate  # noqa: E402
-from offroad_vla_training.plots import (GT_COLOR, PRED_COLOR, color_near,  # noqa: E402
-                                        read_png_rgb)
+from offroad_vla_training.evaluation import evaluate  # noqa: E402
+from offroad_vla_training.evaluation.plots import (GT_COLOR, PRED_COLOR,  # noqa: E402
+                                                   color_near, read_png_rgb)
 
 SHIFT = np.array([1.5, 0.0, 0.0])
 
 
 @pytest.fixture(scope='module')
 def orad_frames(synthetic_root):
-    from offroad_vla_training.orad3d import OradDataset
+    from offroad_vla_training.data.orad3d import OradDataset
 
     frames = list(OradDataset(synthetic_root).iter_frames('testing'))
     return evaluate.select_frames(frames, 6)
@@ -110,8 +110,8 @@ def test_compare_puts_runs_in_one_table(orad_frames, tmp_path):
 
 
 def test_node_recording_is_matched_to_frames(tmp_path):
-    from offroad_vla_training.bag_writer import BagWriter, Messages
-    from offroad_vla_training.replay import SENT_TOPIC
+    from offroad_vla_training.data.bag_writer import BagWriter, Messages
+    from offroad_vla_training.evaluation.replay import SENT_TOPIC
 
     t1, t2 = 1_700_000_000_100_000_000, 1_700_000_000_200_000_000
     with BagWriter(tmp_path / 'rec') as bag:
@@ -208,7 +208,7 @@ def test_bag_through_node_end_to_end_with_the_tiny_model(synthetic_root, tiny_mo
 
 
 def test_baselines_decode_freely_and_our_models_with_the_grammar():
-    from offroad_vla_training.evaluate import build_parser, constrained_decoding
+    from offroad_vla_training.evaluation.evaluate import build_parser, constrained_decoding
 
     parse = build_parser().parse_args
     assert constrained_decoding(parse(['--out', 'o', '--model', 'm']))
@@ -223,7 +223,7 @@ def test_forced_descriptions_decode_only_the_trajectory(synthetic_root, tiny_mod
                                                         tmp_path):
     """--force-descriptions: each frame's record description goes into the prompt and the
     model writes only the marker and the trajectory after it (teacher-forced language)."""
-    from offroad_vla_training import build_sft
+    from offroad_vla_training.records import build_sft
 
     records = tmp_path / 'sft_test.jsonl'
     assert build_sft.main(['--dataset', str(synthetic_root), '--split', 'testing',

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from offroad_vla_training import file_output
+from offroad_vla_training.common import file_output
 
 
 def test_atomic_writes_of_buffers(tmp_path):
@@ -38,7 +38,7 @@ def test_streamed_and_text_outputs_are_atomic_and_get_the_usual_permissions(tmp_
     """``open_atomic`` and ``write_text_atomic`` (records, metrics, plots, reports): the file
     appears whole or not at all, an error keeps the older file, and new files get 0666 less
     the umask like any other file (``tempfile.mkstemp`` made them 0600)."""
-    from offroad_vla_training import records
+    from offroad_vla_training.records import format as records
 
     old_umask = os.umask(0o022)
     try:

@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from offroad_vla_training import evaluate, floors
-from offroad_vla_training.metrics import MetricsAccumulator, load_occupancy
+from offroad_vla_training.evaluation import evaluate
+from offroad_vla_training.evaluation import floors
+from offroad_vla_training.evaluation.metrics import MetricsAccumulator, load_occupancy
 
 
 def _lines(path):
@@ -16,8 +17,8 @@ def _lines(path):
 @pytest.fixture(scope='module')
 def world(synthetic_root, tmp_path_factory):
     """Training records of the synthetic world and a scored run on its testing frames."""
-    from offroad_vla_training.orad3d import OradDataset
-    from offroad_vla_training.records import sft_record
+    from offroad_vla_training.data.orad3d import OradDataset
+    from offroad_vla_training.records.format import sft_record
 
     tmp = tmp_path_factory.mktemp('floors')
     dataset = OradDataset(synthetic_root)
@@ -138,8 +139,8 @@ def _side(frame):
 def test_report_has_floors_intervals_paired_differences_and_directions(world, tmp_path):
     import shutil
 
-    from offroad_vla_training import demo
-    from offroad_vla_training.demo_report import write_report
+    from offroad_vla_training.demo import run as demo
+    from offroad_vla_training.evaluation.report import write_report
 
     layout = demo.Layout(tmp_path / 'demo')
     layout.records.mkdir(parents=True)
@@ -218,8 +219,8 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
 
 
 def test_report_renders_without_any_run(tmp_path):
-    from offroad_vla_training import demo
-    from offroad_vla_training.demo_report import write_report
+    from offroad_vla_training.demo import run as demo
+    from offroad_vla_training.evaluation.report import write_report
 
     layout = demo.Layout(tmp_path / 'empty')
     layout.out.mkdir(parents=True)

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from offroad_vla_training import forked
+from offroad_vla_training.data import forked
 
 needs_fork = pytest.mark.skipif(not forked.can_fork(), reason='needs Linux and 2 CPUs')
 
@@ -62,7 +62,7 @@ def test_a_failing_child_has_its_part_computed_here(how, caplog):
             return [lambda: None]  # cannot be pickled back
         return [x + 1 for x in part]
 
-    with caplog.at_level(logging.WARNING, logger='offroad_vla_training.forked'):
+    with caplog.at_level(logging.WARNING, logger='offroad_vla_training.data.forked'):
         results = forked.map_parts(fn, list(range(600)), parts=2, min_part=100)
     assert [x for part in results for x in part] == list(range(1, 601))
     assert 'part 1 of 2 failed in its process' in caplog.text

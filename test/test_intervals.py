@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from offroad_vla_training import evaluate, intervals
+from offroad_vla_training.evaluation import evaluate
+from offroad_vla_training.evaluation import intervals
 
 
 def _rows(num_scenes, frames_per_scene=6, seed=0, offset=0.0, parse_fail_every=0):
@@ -34,7 +35,7 @@ def _rows(num_scenes, frames_per_scene=6, seed=0, offset=0.0, parse_fail_every=0
 
 
 def test_point_estimates_match_the_metrics_of_a_real_run(synthetic_root, tmp_path):
-    from offroad_vla_training.orad3d import OradDataset
+    from offroad_vla_training.data.orad3d import OradDataset
 
     frames = list(OradDataset(synthetic_root).iter_frames('testing'))
     frames = evaluate.select_frames(frames, 9)

@@ -10,8 +10,8 @@ from hypothesis import given, settings, strategies as st
 from scipy import ndimage
 
 from offroad_vla_planner.trajectory import parse_trajectory_lenient
-from offroad_vla_training import metrics as M
-from offroad_vla_training import occupancy as G
+from offroad_vla_training.evaluation import metrics as M
+from offroad_vla_training.data import occupancy as G
 
 ROAD, ROCK, WATER, GRASS = 0, 7, 4, 6
 
@@ -586,7 +586,7 @@ def test_metrics_on_real_answers_against_real_gt(real_data_dir):
 
 
 def test_metrics_cli_writes_json(real_data_dir, tmp_path, capsys):
-    from offroad_vla_training import metrics_cli
+    from offroad_vla_training.evaluation import metrics_cli
 
     out = tmp_path / 'metrics.json'
     assert metrics_cli.main(['--real-data', str(real_data_dir), '--out', str(out)]) == 0

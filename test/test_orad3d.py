@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from offroad_vla_training import orad3d
-from offroad_vla_training.frames import SkipReport
+from offroad_vla_training.data import orad3d
+from offroad_vla_training.data.frames import SkipReport
 
 from orad_mini import CALIB_TEXT, drive, pose_T, write_sequence
 

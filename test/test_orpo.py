@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from offroad_vla_training.train_config import OrpoConfig, SftConfig, parse_config
+from offroad_vla_training.training.config import OrpoConfig, SftConfig, parse_config
 from offroad_vla_planner.answer_format import read_format
 from offroad_vla_planner.prompting import user_prompt
 from training_records import DECIMALS, NUM_WAYPOINTS, write_records
@@ -26,7 +26,7 @@ def common_args(model_dir, train_file, out, *extra):
 
 
 def run_orpo_cli(args):
-    from offroad_vla_training.orpo import run_orpo
+    from offroad_vla_training.training.orpo import run_orpo
 
     cfg = parse_config(OrpoConfig, args)
     cfg.check_ready()
@@ -35,8 +35,8 @@ def run_orpo_cli(args):
 
 def margins(model_dir, records_file, adapter=None):
     from offroad_vla_planner.model_io import load_model, load_processor
-    from offroad_vla_training.collate import read_records
-    from offroad_vla_training.orpo import pair_margins
+    from offroad_vla_training.training.collate import read_records
+    from offroad_vla_training.training.orpo import pair_margins
 
     model = load_model(str(model_dir), device='cpu', adapter=adapter)
     processor = load_processor(str(model_dir))
@@ -50,7 +50,7 @@ def margins(model_dir, records_file, adapter=None):
 def test_orpo_terms_follow_the_formula():
     import torch
 
-    from offroad_vla_training.orpo import orpo_terms
+    from offroad_vla_training.training.orpo import orpo_terms
 
     chosen = torch.tensor([-0.5, -2.0, -0.01])
     rejected = torch.tensor([-1.5, -1.0, -3.0])
@@ -75,7 +75,7 @@ def test_orpo_terms_follow_the_formula():
 def test_log_odds_stay_finite_at_the_extremes():
     import torch
 
-    from offroad_vla_training.orpo import log1m_exp
+    from offroad_vla_training.training.orpo import log1m_exp
 
     x = torch.tensor([0.0, -1e-9, -1e-3, -0.69, -0.7, -30.0, -200.0], dtype=torch.float64)
     out = log1m_exp(x)
@@ -83,7 +83,7 @@ def test_log_odds_stay_finite_at_the_extremes():
     ref = [math.log(-math.expm1(v)) for v in (-1e-3, -0.69, -0.7, -30.0)]
     assert np.allclose(out[2:6].numpy(), ref, rtol=1e-6)
     chosen = torch.tensor([-1e-8], requires_grad=True)
-    from offroad_vla_training.orpo import orpo_terms
+    from offroad_vla_training.training.orpo import orpo_terms
 
     loss, _ = orpo_terms(chosen, torch.tensor([-5.0]), 0.1)
     loss.backward()
@@ -94,8 +94,8 @@ def test_fused_and_plain_log_probs_agree_with_the_full_logits(tiny_byte_model_di
     import torch
 
     from offroad_vla_planner.model_io import load_model, load_processor
-    from offroad_vla_training.collate import PreferenceCollator, read_records
-    from offroad_vla_training.orpo import add_fused_head, completion_logps
+    from offroad_vla_training.training.collate import PreferenceCollator, read_records
+    from offroad_vla_training.training.orpo import add_fused_head, completion_logps
 
     processor = load_processor(str(tiny_byte_model_dir))
     model = load_model(str(tiny_byte_model_dir), device='cpu')
@@ -154,7 +154,7 @@ def test_orpo_raises_the_log_odds_margin(tiny_byte_model_dir, records, tmp_path)
 
 @pytest.mark.slow
 def test_orpo_can_start_from_an_sft_adapter(tiny_byte_model_dir, records, tmp_path):
-    from offroad_vla_training.sft import run_sft
+    from offroad_vla_training.training.sft import run_sft
 
     sft_out = tmp_path / 'sft'
     sft_cfg = parse_config(SftConfig, common_args(tiny_byte_model_dir, records['sft'], sft_out,

@@ -85,7 +85,7 @@ def test_every_package_xml_key_resolves_in_rosdep(repo_root):
 def test_node_imports_are_declared(repo_root):
     imported = set()
     for path in ('offroad_vla_planner/planner_node.py', 'offroad_vla_planner/messages.py',
-                 'offroad_vla_training/replay.py'):
+                 'offroad_vla_training/evaluation/replay.py'):
         for node in ast.walk(ast.parse((repo_root / path).read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 imported.add(node.module.split('.')[0])

@@ -124,9 +124,9 @@ def _extract_like_the_bag_reader(msg, msgtype, stem):
     """The image file the bag reader writes for a frame (bag_images.write_image, or the
     older bags.extract_image)."""
     try:
-        from offroad_vla_training.bag_images import image_file, write_image
+        from offroad_vla_training.data.bag_images import image_file, write_image
     except ImportError:
-        from offroad_vla_training import bags
+        from offroad_vla_training.data import bags
 
         return bags.extract_image(msg, msgtype, stem)
     compressed = msgtype.endswith('CompressedImage')
@@ -139,7 +139,7 @@ def test_the_node_sees_what_training_saw(tmp_path):
     """Training: the bag reader writes CompressedImage bytes as they are and raw frames as
     PNG of ``image_to_rgb``; the collator opens the file with Pillow and fits the pixel budget.
     The node: ``decode_compressed`` / ``raw_to_rgb``, then the planner's ``model_image``."""
-    from offroad_vla_training.collate import load_image
+    from offroad_vla_training.training.collate import load_image
 
     rgb = _photo(240, 320)
     budget = 2048
@@ -165,7 +165,7 @@ def test_the_node_sees_what_training_saw(tmp_path):
 
 def test_fit_pixel_budget_is_one_function():
     from offroad_vla_planner import model_io
-    from offroad_vla_training import collate
+    from offroad_vla_training.training import collate
 
     assert model_io.fit_pixel_budget is pixels.fit_pixel_budget
     image = PILImage.fromarray(_photo(300, 400))

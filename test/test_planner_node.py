@@ -763,7 +763,7 @@ def test_replayed_bag_with_old_stamps_plans_under_sim_time_and_max_plan_age(proc
     publishes the documented "no plan" instead."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bag_drives import write_arc_bag
-    from offroad_vla_training.bags import open_bag
+    from offroad_vla_training.data.bags import open_bag
 
     bag = tmp_path / 'drive'
     stamps = write_arc_bag(bag, duration=2.0)
@@ -1102,8 +1102,8 @@ def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
     plans from the same contract."""
     from helpers.camera import frame
     from offroad_vla_planner.policy import VlaPlanner
-    from offroad_vla_training.sft import run_sft
-    from offroad_vla_training.train_config import SftConfig, parse_config
+    from offroad_vla_training.training.sft import run_sft
+    from offroad_vla_training.training.config import SftConfig, parse_config
     from training_records import NUM_WAYPOINTS, write_records
 
     records = write_records(tmp_path / 'records')

@@ -66,7 +66,7 @@ def test_default_budget_covers_description_and_trajectory(planner, tiny_model_di
 
 def test_prompt_is_the_records_prompt(planner, tmp_path):
     """One source: the planner's messages and rendered text equal those of a training record."""
-    from offroad_vla_training.collate import render_texts
+    from offroad_vla_training.training.collate import render_texts
     from training_records import DECIMALS, NUM_WAYPOINTS, write_records
 
     files = write_records(tmp_path / 'records')
@@ -154,7 +154,7 @@ def test_pixel_budget_shrinks_large_images(small):
     assert abs(shrunk.size[0] / shrunk.size[1] - 1280 / 720) < 0.02
     assert fit_pixel_budget(shrunk, 65536) is shrunk
     try:
-        from offroad_vla_training.collate import fit_pixel_budget as training_fit
+        from offroad_vla_training.training.collate import fit_pixel_budget as training_fit
     except ImportError:
         training_fit = None
     if training_fit is not None:

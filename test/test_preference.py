@@ -9,12 +9,12 @@ import pytest
 
 from offroad_vla_planner.prompting import prompt_messages
 from offroad_vla_planner.trajectory import parse_trajectory, split_completion
-from offroad_vla_training import build_orpo
-from offroad_vla_training.orad3d import local_path_target
-from offroad_vla_training.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
-                                             DEFAULT_MIN_DZ, SCENE_WINDOW_S, distances,
-                                             frame_times, hard_negatives, negatives,
-                                             scene_windows, score, z_flip)
+from offroad_vla_training.records import build_orpo
+from offroad_vla_training.data.orad3d import local_path_target
+from offroad_vla_training.records.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
+                                                     DEFAULT_MIN_DZ, SCENE_WINDOW_S, distances,
+                                                     frame_times, hard_negatives, negatives,
+                                                     scene_windows, score, z_flip)
 
 REAL = Path(__file__).resolve().parent / 'data' / 'orad3d_real'
 
@@ -242,7 +242,7 @@ def test_lambda_geo_trades_xy_against_z():
 @pytest.fixture(scope='module')
 def world(tmp_path_factory):
     """Two drives of 13 s (10 s of frames with a 4 s future), small images."""
-    from offroad_vla_training.synthetic import generate_world
+    from offroad_vla_training.data.synthetic import generate_world
 
     return generate_world(tmp_path_factory.mktemp('orpo_world') / 'ORAD-3D',
                           scenes={'training': 2}, frames=130, seed=0, width=64, height=48,

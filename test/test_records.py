@@ -10,7 +10,7 @@ import pytest
 
 from offroad_vla_planner.prompting import prompt_messages
 from offroad_vla_planner.trajectory import TRAJECTORY_MARKER, parse_trajectory, split_completion
-from offroad_vla_training import build_sft
+from offroad_vla_training.records import build_sft
 
 from orad_mini import CALIB_TEXT
 
@@ -239,7 +239,7 @@ def test_calib_fixture_text_is_the_design_format():
 
 
 def test_record_lines_are_compact_json_of_plain_values(refined_records):
-    from offroad_vla_training import records
+    from offroad_vla_training.records import format as records
 
     rows = refined_records[0][:20]
     lines = [records.dumps(r) for r in rows]

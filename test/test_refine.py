@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offroad_vla_training import refine
-from offroad_vla_training.frames import SkipReport
-from offroad_vla_training.orad3d import OradDataset
-from offroad_vla_training.refine import (MotionPool, OfflineRefiner, RefineConfig,
-                                         motion_features, obstacles_near_path)
+from offroad_vla_training.language import refine
+from offroad_vla_training.data.frames import SkipReport
+from offroad_vla_training.data.orad3d import OradDataset
+from offroad_vla_training.language.refine import (MotionPool, OfflineRefiner, RefineConfig,
+                                                  motion_features, obstacles_near_path)
 
 _TURN_RES = (
     re.compile(r'\b(left|right)(?:ward|-hand)?\s+(?:turn|curve|bend|arc|drift|trajectory)'),
@@ -253,7 +253,7 @@ class _StubChat:
 def test_llm_refiner_against_a_local_stub(synthetic_frames, tmp_path):
     import base64
 
-    from offroad_vla_training.refine_llm import load_settings, make_refiner
+    from offroad_vla_training.language.refine_llm import load_settings, make_refiner
 
     stub = _StubChat(['The track bends to the left over level ground; keep off the rocks.',
                       'Turn left in 12 m.',  # numbers: rejected, offline text used
@@ -288,7 +288,7 @@ def test_llm_refiner_against_a_local_stub(synthetic_frames, tmp_path):
 
 
 def test_refine_settings_validation(tmp_path):
-    from offroad_vla_training.refine_llm import load_settings, make_refiner
+    from offroad_vla_training.language.refine_llm import load_settings, make_refiner
 
     bad = tmp_path / 'bad.yaml'
     bad.write_text('backend: gemini\n')
@@ -306,7 +306,7 @@ def test_refine_settings_validation(tmp_path):
 
 
 def test_occupancy_formats_reach_the_obstacle_sentence(tmp_path):
-    from offroad_vla_training.frames import Frame
+    from offroad_vla_training.data.frames import Frame
 
     p = _arc(0.0, length=20.0, n=8)
     grid = np.full((100, 100, 16), 255, dtype=np.uint8)
@@ -396,7 +396,7 @@ def test_nearest_drives_with_ties_are_taken_in_pool_order():
     """The k nearest by squared distance, equal distances in pool order, the excluded
     drives (the query's own sequence) never: also where ties sit at the edge of what the
     k-d tree returns and where the own sequence fills the whole neighbourhood."""
-    from offroad_vla_training.refine import MotionPool
+    from offroad_vla_training.language.refine import MotionPool
 
     rng = np.random.default_rng(5)
     pool = MotionPool()
@@ -418,7 +418,7 @@ def test_nearest_drives_with_ties_are_taken_in_pool_order():
 
 def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_frames,
                                                                     tmp_path):
-    from offroad_vla_training.occupancy import load_occupancy
+    from offroad_vla_training.data.occupancy import load_occupancy
 
     frames = [f for f in synthetic_frames if f.occupancy_path is not None]
     found = 0
@@ -448,7 +448,7 @@ def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_fr
 def _reference_obstacles(waypoints, grid, corridor=3.0, on_path=0.75, res=0.5,
                          origin=(-25.0, 5.7)):
     """Stage 1 obstacles written out cell by cell in plain Python (no vectorisation)."""
-    from offroad_vla_training.occupancy import bev_nontraversable
+    from offroad_vla_training.data.occupancy import bev_nontraversable
 
     pts = [(0.0, 0.0)] + [(float(x), float(y)) for x, y, _ in waypoints]
     segs = [(a, b) for a, b in zip(pts[:-1], pts[1:]) if math.dist(a, b) > 0]
@@ -482,7 +482,7 @@ def _reference_obstacles(waypoints, grid, corridor=3.0, on_path=0.75, res=0.5,
 
 
 def test_obstacles_equal_a_cell_by_cell_reference(synthetic_frames):
-    from offroad_vla_training.occupancy import load_occupancy
+    from offroad_vla_training.data.occupancy import load_occupancy
 
     frames = [f for f in synthetic_frames if f.occupancy_path is not None][::2]
     got = refine.obstacles_near_paths([f.waypoints for f in frames],

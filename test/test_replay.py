@@ -14,8 +14,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bag_drives import write_arc_bag  # noqa: E402
 from helpers.procs import Processes  # noqa: E402
 
-from offroad_vla_training.bags import open_bag  # noqa: E402
-from offroad_vla_training.replay import build_parser, load_stamps, run  # noqa: E402
+from offroad_vla_training.data.bags import open_bag  # noqa: E402
+from offroad_vla_training.evaluation.replay import build_parser, load_stamps, run  # noqa: E402
 
 PY = sys.executable
 TOPICS = {'/odom': 'nav_msgs/msg/Odometry', '/camera/image_raw': 'sensor_msgs/msg/Image'}

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from offroad_vla_training.train_config import (OrpoConfig, SftConfig, build_config,
-                                               parse_config)
+from offroad_vla_training.training.config import OrpoConfig, SftConfig, build_config, parse_config
 from training_records import DECIMALS, NUM_WAYPOINTS, _track_image, write_records
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,7 +26,7 @@ def sft_args(model_dir, records, out, *extra):
 
 
 def run(args):
-    from offroad_vla_training.sft import run_sft
+    from offroad_vla_training.training.sft import run_sft
 
     cfg = parse_config(SftConfig, args)
     cfg.check_ready()
@@ -95,7 +94,7 @@ def test_saved_adapter_loads_into_vla_planner(trained, tiny_byte_model_dir):
 
 def test_collator_prompt_is_the_planner_prompt(tiny_byte_model_dir, records):
     from offroad_vla_planner.policy import VlaPlanner
-    from offroad_vla_training.collate import read_records, render_texts
+    from offroad_vla_training.training.collate import read_records, render_texts
 
     planner = VlaPlanner(str(tiny_byte_model_dir), device='cpu', num_waypoints=NUM_WAYPOINTS,
                          decimals=DECIMALS, constrained=False)
@@ -164,7 +163,7 @@ def test_full_training_mode_saves_a_whole_model(tiny_byte_model_dir, records, tm
 
 def test_collator_masks_everything_but_the_completion(tiny_byte_model_dir, records):
     from offroad_vla_planner.model_io import load_processor
-    from offroad_vla_training.collate import VlmCollator, read_records, render_texts
+    from offroad_vla_training.training.collate import VlmCollator, read_records, render_texts
 
     processor = load_processor(str(tiny_byte_model_dir))
     recs, report = read_records(str(records['sft']), 'sft')
@@ -194,7 +193,7 @@ def test_collator_applies_the_pixel_budget(tiny_byte_model_dir, tmp_path, record
     from PIL import Image
 
     from offroad_vla_planner.model_io import load_processor
-    from offroad_vla_training.collate import VlmCollator, read_records
+    from offroad_vla_training.training.collate import VlmCollator, read_records
 
     processor = load_processor(str(tiny_byte_model_dir))
     big = tmp_path / 'big.png'
@@ -208,7 +207,7 @@ def test_collator_applies_the_pixel_budget(tiny_byte_model_dir, tmp_path, record
 
 
 def test_read_records_skips_and_counts_bad_lines(records, tmp_path):
-    from offroad_vla_training.collate import read_records
+    from offroad_vla_training.training.collate import read_records
 
     good = records['sft'].read_text().splitlines()
     bad_image = json.loads(good[0])
@@ -283,7 +282,7 @@ def test_bad_values_name_the_field(field, value, message):
 
 
 def test_main_reports_missing_inputs_in_one_line(capsys, tmp_path):
-    from offroad_vla_training.sft import main
+    from offroad_vla_training.training.sft import main
 
     assert main(['--model_name_or_path', 'Qwen/Qwen3-VL-2B-Instruct']) == 2
     assert 'train_file is required' in capsys.readouterr().err
@@ -335,8 +334,8 @@ def test_planner_and_evaluate_serve_at_the_training_budget(budget_adapter, recor
     training, in VlaPlanner and in evaluate, with no setting given: the contract carries it."""
     from offroad_vla_planner.model_io import load_processor
     from offroad_vla_planner.policy import VlaPlanner
-    from offroad_vla_training import evaluate
-    from offroad_vla_training.collate import VlmCollator, read_records
+    from offroad_vla_training.evaluation import evaluate
+    from offroad_vla_training.training.collate import VlmCollator, read_records
 
     examples, _ = read_records(str(records['sft']), 'sft')
     processor = load_processor(str(tiny_byte_model_dir), max_pixels=BUDGET)  # as training does
@@ -365,7 +364,7 @@ def test_a_setting_that_contradicts_the_contract_is_refused(budget_adapter, tiny
                                                             tmp_path, capsys):
     from offroad_vla_planner.answer_format import ContractMismatch
     from offroad_vla_planner.policy import VlaPlanner
-    from offroad_vla_training import evaluate
+    from offroad_vla_training.evaluation import evaluate
 
     with pytest.raises(ContractMismatch, match=r'decimals=2 .*decimals=1'):
         VlaPlanner(str(tiny_byte_model_dir), adapter=str(budget_adapter), device='cpu',

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from offroad_vla_training.synthetic import generate_world, main
+from offroad_vla_training.data.synthetic import generate_world, main
 
 SPLITS = ('training', 'validation', 'testing')
 FOLDERS = ('image_data', 'calib', 'local_path', 'scene_data', 'occupancy', 'gt_image')
@@ -493,7 +493,7 @@ def test_bag_readable_with_mcap_ros2(synthetic_root):
 # ------------------------------------------------------------------ the demo's world options
 
 def test_pose_tail_gives_every_image_its_future(tmp_path):
-    from offroad_vla_training.orad3d import OradDataset
+    from offroad_vla_training.data.orad3d import OradDataset
 
     root = generate_world(tmp_path / 'w', scenes={'training': 2, 'testing': 1},
                           frames={'training': 6, 'testing': 3}, width=64, height=48,
@@ -517,8 +517,8 @@ def test_pose_tail_gives_every_image_its_future(tmp_path):
 
 
 def test_splits_are_balanced_between_left_and_right_turns(tmp_path):
-    from offroad_vla_training.synthetic import (CLEAR_TURN_M, _make, plan_world,
-                                                turn_and_slope_counts)
+    from offroad_vla_training.data.synthetic import (CLEAR_TURN_M, _make, plan_world,
+                                                     turn_and_slope_counts)
 
     plans = plan_world({'testing': 12}, 3, seed=5, splits=('testing',), width=64, height=48,
                        pose_tail_s=8.6, frame_ms=200)
@@ -542,7 +542,7 @@ def test_splits_are_balanced_between_left_and_right_turns(tmp_path):
 
 
 def test_speed_is_set_by_what_the_driver_sees():
-    from offroad_vla_training.synthetic import SPEED_RANGE, SURFACE_SPEED, speed_profile
+    from offroad_vla_training.data.synthetic import SPEED_RANGE, SURFACE_SPEED, speed_profile
 
     n = 2000
     flat = speed_profile(np.zeros(n), np.zeros(n), 'dirt', 0.0)

@@ -73,7 +73,7 @@ def test_generate_runs(tiny_model_dir):
 def test_same_seed_gives_same_weights(tmp_path):
     from safetensors.torch import load_file
 
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     weights = [load_file(build_tiny_model(tmp_path / str(i), seed=seed, tokenizer='byte')
                          / 'model.safetensors') for i, seed in enumerate((3, 3, 4))]
@@ -84,7 +84,7 @@ def test_same_seed_gives_same_weights(tmp_path):
 
 
 def test_byte_tokenizer_model_is_small_and_round_trips_text(tmp_path):
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     out = build_tiny_model(tmp_path / 'byte', seed=1, tokenizer='byte', text_hidden_size=128,
                            text_layers=4, head_dim=32, mrope_section=(8, 4, 4),
@@ -107,7 +107,7 @@ def test_byte_tokenizer_model_is_small_and_round_trips_text(tmp_path):
 
 
 def test_bad_settings_and_missing_paths_are_named(tmp_path):
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     with pytest.raises(ValueError, match='mrope_section'):
         build_tiny_model(tmp_path / 'x', head_dim=32)
@@ -120,7 +120,7 @@ def test_bad_settings_and_missing_paths_are_named(tmp_path):
 
 
 def test_cli_writes_a_loadable_model(tmp_path, capsys):
-    from offroad_vla_training.tiny_model import main
+    from offroad_vla_training.training.tiny_model import main
 
     out = tmp_path / 'cli'
     assert main(['--out', str(out), '--tokenizer', 'byte', '--seed', '2',
@@ -134,7 +134,7 @@ def test_cli_writes_a_loadable_model(tmp_path, capsys):
 
 
 def test_byte_tokenizer_merges_never_glue_digits(tmp_path):
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     corpus = ['Where is the nearest rock 12 m 0.5 s [10,90],[23,70] 100 percent'] * 50
     out = build_tiny_model(tmp_path / 'merged', seed=1, tokenizer='byte', byte_merges=200,

@@ -26,7 +26,7 @@ def main(argv=None):
     from train_direct import measure
 
     from offroad_vla_planner.model_io import load_model, load_processor
-    from offroad_vla_training.collate import VlmCollator, read_records
+    from offroad_vla_training.training.collate import VlmCollator, read_records
 
     model = load_model(args.model, dtype='float32', device='cpu', adapter=args.adapter)
     processor = load_processor(args.model, max_pixels=args.max_pixels)

@@ -28,7 +28,7 @@ import numpy as np
 
 
 def frames_of(root, split, limit=None, stride=1):
-    from offroad_vla_training.orad3d import OradDataset
+    from offroad_vla_training.data.orad3d import OradDataset
 
     frames = list(OradDataset(root).iter_frames(split))
     frames = frames[::stride]
@@ -40,7 +40,7 @@ def features(model, processor, frames, max_pixels, want_llm=True, batch=8):
     import torch
 
     from offroad_vla_planner.prompting import prompt_messages
-    from offroad_vla_training.collate import load_image
+    from offroad_vla_training.training.collate import load_image
     from offroad_vla_planner.model_io import render_prompt
 
     out = {'pixels': [], 'vision_mean': [], 'vision_flat': [], 'llm_last': []}

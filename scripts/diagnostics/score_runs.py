@@ -17,8 +17,8 @@ from pathlib import Path
 
 
 def summary(folder: Path) -> dict:
-    from offroad_vla_training.directions import direction_agreement
-    from offroad_vla_training.intervals import read_rows
+    from offroad_vla_training.evaluation.directions import direction_agreement
+    from offroad_vla_training.evaluation.intervals import read_rows
 
     content = json.loads((folder / 'metrics.json').read_text())
     m = content['metrics']
@@ -52,7 +52,7 @@ def main(argv=None):
     p.add_argument('--no-floors', action='store_true')
     p.add_argument('runs', nargs='+')
     args = p.parse_args(argv)
-    from offroad_vla_training import floors
+    from offroad_vla_training.evaluation import floors
 
     runs = [Path(r) for r in args.runs]
     folders = list(runs)

@@ -106,7 +106,7 @@ def main(argv=None):
     import torch
 
     from offroad_vla_planner.model_io import load_model, load_processor
-    from offroad_vla_training.collate import VlmCollator, read_records
+    from offroad_vla_training.training.collate import VlmCollator, read_records
 
     torch.manual_seed(args.seed)
     random.seed(args.seed)
@@ -115,8 +115,8 @@ def main(argv=None):
     if args.modules == 'lora':
         from peft import get_peft_model
 
-        from offroad_vla_training.train_common import lora_config
-        from offroad_vla_training.train_config import SftConfig
+        from offroad_vla_training.training.common import lora_config
+        from offroad_vla_training.training.config import SftConfig
 
         cfg = SftConfig(lora_r=args.lora_r, lora_alpha=2 * args.lora_r)
         model = get_peft_model(model, lora_config(cfg))

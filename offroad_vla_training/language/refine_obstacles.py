@@ -14,9 +14,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.occupancy import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
-                                            NON_TRAVERSABLE_LABELS, bev_nontraversable,
-                                            load_occupancy)
+from offroad_vla_training.data.occupancy import (EMPTY_LABEL, GRID_ORIGIN, GRID_RESOLUTION,
+                                                 NON_TRAVERSABLE_LABELS, bev_nontraversable,
+                                                 load_occupancy)
 
 DEFAULT_CORRIDOR = 3.0  # m: obstacles this close to the path are mentioned
 DEFAULT_ON_PATH = 0.75  # m: closer than this the path runs through them

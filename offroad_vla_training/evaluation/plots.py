@@ -14,7 +14,7 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
-from offroad_vla_training.file_output import open_atomic, write_atomic
+from offroad_vla_training.common.file_output import open_atomic, write_atomic
 
 GT_COLOR = (0, 160, 0)      # RGB
 PRED_COLOR = (220, 0, 0)

@@ -24,7 +24,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.jsonl import read_jsonl
+from offroad_vla_training.common.jsonl import read_jsonl
 
 METRICS = ('l2_avg', 'failure_rate', 's_trav', 's_z')
 LOWER_IS_BETTER = {'l2_avg': True, 'failure_rate': True, 's_trav': False, 's_z': True}

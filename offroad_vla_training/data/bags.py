@@ -17,7 +17,7 @@ raises ``BagReadError`` naming the file and what could be read.
 
 Example::
 
-    from offroad_vla_training.bags import iter_bag_frames
+    from offroad_vla_training.data.bags import iter_bag_frames
     for frame in iter_bag_frames('drive_2024_06_01', 'out/images'):
         print(frame.timestamp, frame.waypoints[-1])
 """
@@ -36,12 +36,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from offroad_vla_planner.trajectory import ros_to_model
-from offroad_vla_training.bag_images import (DEFAULT_CAMERA_XYZ, DEFAULT_PNG, calibration_from,
-                                             default_camera_pose, image_file, png_params,
-                                             write_image)
-from offroad_vla_training.bag_poses import NoCoverage, PoseTrack, TfBuffer
-from offroad_vla_training.bag_reader import BagReadError, BagSource, RawMessage, open_bag
-from offroad_vla_training.frames import Calibration, Frame, SkipReport
+from offroad_vla_training.data.bag_images import (DEFAULT_CAMERA_XYZ, DEFAULT_PNG,
+                                                  calibration_from, default_camera_pose,
+                                                  image_file, png_params, write_image)
+from offroad_vla_training.data.bag_poses import NoCoverage, PoseTrack, TfBuffer
+from offroad_vla_training.data.bag_reader import BagReadError, BagSource, RawMessage, open_bag
+from offroad_vla_training.data.frames import Calibration, Frame, SkipReport
 
 LOG = logging.getLogger(__name__)
 

@@ -33,7 +33,7 @@ import numpy as np
 from offroad_vla_planner.prompting import MODES, check_mode, completion_messages, prompt_messages
 from offroad_vla_planner.trajectory import (DEFAULT_DECIMALS, DEFAULT_DT, DEFAULT_NUM_WAYPOINTS,
                                             format_completion)
-from offroad_vla_training.frames import Frame, SkipReport
+from offroad_vla_training.data.frames import Frame, SkipReport
 
 LANGUAGES = ('raw', 'refined')
 
@@ -100,12 +100,12 @@ def drop(report: SkipReport, key: str, reason: str, category: Optional[str] = No
 
 
 class OradSource:
-    """Frames of one ORAD-3D split (see :class:`offroad_vla_training.orad3d.OradDataset`)."""
+    """Frames of one ORAD-3D split (see :class:`offroad_vla_training.data.orad3d.OradDataset`)."""
 
     def __init__(self, root, split: str, target: str = 'poses',
                  num_waypoints: int = DEFAULT_NUM_WAYPOINTS, dt: float = DEFAULT_DT,
                  sequences: Optional[Sequence[str]] = None):
-        from offroad_vla_training.orad3d import TARGETS, OradDataset
+        from offroad_vla_training.data.orad3d import TARGETS, OradDataset
 
         if target not in TARGETS:
             raise ValueError(f'target must be one of {TARGETS}, got {target!r}')
@@ -172,9 +172,9 @@ class BagSource:
                  dt: float = DEFAULT_DT, split: str = 'bag', png_level=0,
                  workers: Optional[int] = None):
         try:
-            from offroad_vla_training import bags  # noqa: F401  (optional, heavy)
+            from offroad_vla_training.data import bags  # noqa: F401  (optional, heavy)
         except ImportError as exc:
-            raise ValueError(f'--bag needs offroad_vla_training.bags and its dependencies '
+            raise ValueError(f'--bag needs offroad_vla_training.data.bags and its dependencies '
                              f'(rosbags, mcap): {exc}') from None
         self.bag, self.image_dir = Path(bag), Path(image_dir)
         self.image_topic, self.pose_topic = image_topic, pose_topic
@@ -196,7 +196,7 @@ class BagSource:
         return self._read(report) if self._spool is None else self._replay(report)
 
     def _read(self, report: SkipReport) -> Iterator[Frame]:
-        from offroad_vla_training.bags import iter_bag_frames
+        from offroad_vla_training.data.bags import iter_bag_frames
 
         spool, first, count = tempfile.TemporaryFile(), SkipReport(), 0
         for frame in iter_bag_frames(self.bag, self.image_dir, self.image_topic,
@@ -221,7 +221,7 @@ class BagSource:
 
 def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     """The options both builders share: where frames come from and what the target is."""
-    from offroad_vla_training.orad3d import TARGETS
+    from offroad_vla_training.data.orad3d import TARGETS
 
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument('--dataset', metavar='ROOT', help='ORAD-3D root (holds training/ ...)')
@@ -280,7 +280,7 @@ def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     if args.workers is not None and args.workers < 0:
         parser.error(f'--workers must be >= 0, got {args.workers}')
     if args.bag:  # the PNG settings only matter for a bag (no bag reader import otherwise)
-        from offroad_vla_training.bag_images import parse_png_level
+        from offroad_vla_training.data.bag_images import parse_png_level
 
         try:
             args.png_level = parse_png_level(args.png_level)
@@ -309,7 +309,7 @@ def atomic_output(path):
     Readers never see a half-written file; on error the temporary file is removed and the old
     file (if any) is left as it was (``file_output.open_atomic``).
     """
-    from offroad_vla_training.file_output import open_atomic
+    from offroad_vla_training.common.file_output import open_atomic
 
     return open_atomic(path, 'w', fsync=True)
 

@@ -4,9 +4,9 @@ Reads what the stages wrote (``stages/*.json``, each run's ``metrics.json`` and
 ``predictions.jsonl``, the trainers' ``training_log.json``) and writes the report plus
 ``figures/training_curves.png``. Comparisons in the text are computed from the numbers, never
 written in advance: every run gets a 95 % bootstrap interval over test scenes
-(:mod:`~offroad_vla_training.intervals`), every trained arm a paired interval of its difference
-to the image-blind floors (:mod:`~offroad_vla_training.floors`), turn and slope agreement
-(:mod:`~offroad_vla_training.directions`) says whether the answers follow the image, and the
+(:mod:`.intervals`), every trained arm a paired interval of its difference
+to the image-blind floors (:mod:`.floors`), turn and slope agreement
+(:mod:`.directions`) says whether the answers follow the image, and the
 paper's directions are stated as reproduced or not, with the numbers.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ def _nan(value) -> float:
 
 
 def _restore(metrics: dict) -> dict:
-    from offroad_vla_training.evaluate import _restore_nan
+    from offroad_vla_training.evaluation.evaluate import _restore_nan
 
     return _restore_nan(metrics)
 
@@ -126,7 +126,7 @@ class MeasuredRun:
 
 
 def _eval_folder(layout, name: str) -> Path:
-    from offroad_vla_training.demo import _eval_dir
+    from offroad_vla_training.demo.run import _eval_dir
 
     return _eval_dir(layout, name)
 
@@ -138,7 +138,7 @@ def _has_rows(folder: Path) -> bool:
 def ensure_floors(layout, eval_runs: Dict[str, tuple]) -> Optional[str]:
     """Make (or reuse) the image-blind floors in ``eval/floor_<kind>`` on the frames of the
     first in-process run; returns why they could not be made, or None."""
-    from offroad_vla_training import floors
+    from offroad_vla_training.evaluation import floors
 
     records = next((layout.records / n for n in FLOOR_RECORDS
                     if (layout.records / n).is_file()), None)
@@ -180,7 +180,7 @@ def _arm_kind(adapter: str, adapters: Dict[str, tuple]) -> Tuple[Optional[str], 
 
 
 def _load_run(run: MeasuredRun) -> MeasuredRun:
-    from offroad_vla_training.intervals import read_rows
+    from offroad_vla_training.evaluation.intervals import read_rows
 
     if not _has_rows(run.folder):
         run.missing = f'no predictions.jsonl and metrics.json in {run.folder}'
@@ -202,7 +202,7 @@ def gather_runs(layout, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple],
                 floor_error: Optional[str] = None) -> Dict[str, object]:
     """The runs of the measured tables: image-blind floors, other floor folders
     (``eval/floor_*``, e.g. an untrained model), untrained in-process runs, trained arms."""
-    from offroad_vla_training import floors
+    from offroad_vla_training.evaluation import floors
 
     runs: List[MeasuredRun] = []
     for kind in floors.KINDS:
@@ -231,7 +231,7 @@ def _pct(value: float) -> str:
 
 
 def _diff_text(entry: dict, digits: int = 2, scale: float = 1.0, unit: str = '') -> str:
-    from offroad_vla_training.intervals import format_interval
+    from offroad_vla_training.evaluation.intervals import format_interval
 
     return format_interval(entry, digits, scale) + unit
 
@@ -240,7 +240,8 @@ def _paper_direction(label: str, metric: str, winner: MeasuredRun, loser: Measur
                      paper: str, resamples: int) -> str:
     """One sentence: does ``winner`` (the paper's better method) beat ``loser`` on
     ``metric`` here, with the paired scene-bootstrap interval of the difference."""
-    from offroad_vla_training.intervals import LOWER_IS_BETTER, paired_intervals, verdict
+    from offroad_vla_training.evaluation.intervals import (LOWER_IS_BETTER, paired_intervals,
+                                                           verdict)
 
     try:
         diff = paired_intervals(winner.rows, loser.rows, resamples=resamples)[metric]
@@ -272,7 +273,9 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
                       seed: int = 0) -> List[str]:
     """Markdown lines: every run with scene-bootstrap intervals, each trained arm against the
     image-blind floors (paired), turn and slope agreement, and the paper's directions."""
-    from offroad_vla_training import directions, floors, intervals
+    from offroad_vla_training.evaluation import directions
+    from offroad_vla_training.evaluation import floors
+    from offroad_vla_training.evaluation import intervals
 
     runs: List[MeasuredRun] = gathered['runs']
     present = [r for r in runs if r.rows]
@@ -442,8 +445,8 @@ def contract_section(contents: Dict[str, dict]) -> List[str]:
 
 
 def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple]) -> Path:
-    from offroad_vla_training.demo import _eval_dir, atomic_write
-    from offroad_vla_training.evaluate import results_markdown
+    from offroad_vla_training.demo.run import _eval_dir, atomic_write
+    from offroad_vla_training.evaluation.evaluate import results_markdown
 
     runs: List[Tuple[str, dict]] = []
     contents: Dict[str, dict] = {}

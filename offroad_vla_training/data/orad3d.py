@@ -14,7 +14,7 @@ Ground truth, in the vehicle frame of the image (x right, y forward, z up):
   evenly spaced by index (first and last included, indices rounded).
 
 Bad inputs never raise out of :meth:`OradDataset.iter_frames`: the frame is skipped with a
-reason in the :class:`~offroad_vla_training.frames.SkipReport` and the iteration goes on.
+reason in the :class:`~offroad_vla_training.data.frames.SkipReport` and the iteration goes on.
 Nothing is decoded that a record does not need: PNGs are checked structurally (signature,
 IHDR, trailing IEND chunk) from ~45 bytes, never decompressed.
 """
@@ -30,7 +30,7 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from offroad_vla_training.frames import Calibration, Frame, SkipReport
+from offroad_vla_training.data.frames import Calibration, Frame, SkipReport
 
 SPLITS = ('training', 'validation', 'testing')
 TARGETS = ('poses', 'local_path')

@@ -19,7 +19,7 @@ pool-less refiner falls back to fixed thresholds.
 
 Phrasing varies between several templates per slot, chosen by a hash of the frame key, so the
 descriptions are not a fixed code; the choice is deterministic. An optional backend that asks
-an OpenAI-compatible chat endpoint lives in :mod:`offroad_vla_training.refine_llm`.
+an OpenAI-compatible chat endpoint lives in :mod:`offroad_vla_training.language.refine_llm`.
 """
 from __future__ import annotations
 
@@ -32,10 +32,11 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training import refine_obstacles
-from offroad_vla_training.frames import Frame
-from offroad_vla_training.occupancy import GRID_ORIGIN, GRID_RESOLUTION, NON_TRAVERSABLE_LABELS
-from offroad_vla_training.refine_obstacles import Obstacle
+from offroad_vla_training.language import refine_obstacles
+from offroad_vla_training.data.frames import Frame
+from offroad_vla_training.data.occupancy import (GRID_ORIGIN, GRID_RESOLUTION,
+                                                 NON_TRAVERSABLE_LABELS)
+from offroad_vla_training.language.refine_obstacles import Obstacle
 
 TURNS = ('left', 'right', 'straight', 'still')
 SLOPES = ('up', 'down', 'flat')
@@ -260,7 +261,7 @@ class MotionPool:
     def from_frames(cls, frames: Iterable[Frame], config: RefineConfig = RefineConfig()
                     ) -> 'MotionPool':
         """A pool of frames, added a run of consecutive same-sequence frames at a time."""
-        from offroad_vla_training.records import targets_of_frames
+        from offroad_vla_training.records.format import targets_of_frames
 
         pool = cls(config)
         for sequence, _, waypoints in targets_of_frames(frames):

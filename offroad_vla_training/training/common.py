@@ -14,8 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
 
-from offroad_vla_training.file_output import write_text_atomic
-from offroad_vla_training.train_config import TrainConfig, parse_config
+from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.training.config import TrainConfig, parse_config
 
 LOG = logging.getLogger('offroad_vla_training')
 LOG_FILE = 'training_log.json'
@@ -214,8 +214,7 @@ def save_answer_format(trainer, cfg: TrainConfig, records: Sequence[dict], proce
     """
     from dataclasses import replace
 
-    from offroad_vla_planner.answer_format import (AnswerFormat, format_from_records,
-                                                   write_format)
+    from offroad_vla_planner.answer_format import AnswerFormat, format_from_records, write_format
 
     fmt = format_from_records(records) or AnswerFormat()
     size = processor.image_processor.size

@@ -14,8 +14,8 @@ from typing import List, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from offroad_vla_training.file_output import write_atomic
-from offroad_vla_training.frames import Calibration
+from offroad_vla_training.common.file_output import write_atomic
+from offroad_vla_training.data.frames import Calibration
 
 # Raw images are extracted as stored PNGs by default: lossless, at memory speed (no zlib
 # pass), the size of the raw pixels. 'fast' or a zlib level trades one zlib pass per frame for

@@ -1,6 +1,6 @@
 """Image-blind floors: what a planner scores without looking at the image.
 
-    python -m offroad_vla_training.floors --records R.jsonl --like EVAL_RUN --out DIR \\
+    python -m offroad_vla_training.evaluation.floors --records R.jsonl --like EVAL_RUN --out DIR \\
         --kind mean|straight
 
 Two floors, both built from the training SFT records' ground truth (``meta.waypoints``) only:
@@ -30,7 +30,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.jsonl import read_jsonl
+from offroad_vla_training.common.jsonl import read_jsonl
 
 KINDS = ('mean', 'straight')
 NAMES = {'mean': 'Floor: mean training trajectory',
@@ -123,12 +123,12 @@ def frames_like(rows: Sequence[dict], run_info: dict) -> Tuple[list, int]:
     row, without occupancy. The ground truth is always the row's, the one the run was scored
     on.
     """
-    from offroad_vla_training.frames import Frame
+    from offroad_vla_training.data.frames import Frame
 
     source = run_info.get('source') or {}
     found: Dict[str, object] = {}
     if source.get('kind') == 'orad3d' and source.get('root') and Path(source['root']).is_dir():
-        from offroad_vla_training.orad3d import OradDataset
+        from offroad_vla_training.data.orad3d import OradDataset
 
         wanted = {r['key'] for r in rows}
         sequences = sorted({r['sequence'] for r in rows if r.get('sequence')})
@@ -183,7 +183,7 @@ def run_floor(records, like, out, kind: str, name: Optional[str] = None,
         ValueError: unknown kind, unreadable run or records, or records whose trajectories
             have another number of waypoints than the run's frames.
     """
-    from offroad_vla_training.evaluate import Prediction, evaluate_frames
+    from offroad_vla_training.evaluation.evaluate import Prediction, evaluate_frames
 
     if kind not in KINDS:
         raise ValueError(f'kind must be one of {KINDS}, got {kind!r}')

@@ -51,7 +51,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.file_output import write_text_atomic
+from offroad_vla_training.common.file_output import write_text_atomic
 
 STAGES = ('world', 'records', 'base', 'adapters', 'evaluate', 'node', 'report')
 
@@ -318,7 +318,7 @@ def module(name: str, *args: object) -> List[str]:
 # --------------------------------------------------------------------------------------------
 
 def stage_world(layout: Layout, scale: DemoScale) -> dict:
-    from offroad_vla_training.synthetic import generate_world
+    from offroad_vla_training.data.synthetic import generate_world
 
     if layout.root.parent.exists():
         shutil.rmtree(layout.root.parent)
@@ -345,7 +345,7 @@ def stage_world(layout: Layout, scale: DemoScale) -> dict:
 
 def _world_balance(root: Path, scenes: Dict[str, int]) -> Dict[str, Dict[str, int]]:
     """Clear left/right turns and climbs/descents of each split's frames (4 s ahead)."""
-    from offroad_vla_training.orad3d import OradDataset
+    from offroad_vla_training.data.orad3d import OradDataset
 
     out = {}
     for split in scenes:
@@ -428,7 +428,7 @@ class _Sequence:
     """What the generic tasks read of one synthetic sequence: poses, calibration, obstacles."""
 
     def __init__(self, folder: Path):
-        from offroad_vla_training.orad3d import pose_matrix, read_calib, read_poses
+        from offroad_vla_training.data.orad3d import pose_matrix, read_calib, read_poses
 
         poses = read_poses(folder / 'poses.txt')
         self.T = dict(zip((str(t) for t in poses.ts_ms), pose_matrix(poses.xyz, poses.rpy_deg)))
@@ -670,7 +670,7 @@ def _train_argv(kind: str, model: Path, train_file: Path, out: Path, scale: Demo
 
 
 def stage_base(layout: Layout, scale: DemoScale) -> dict:
-    from offroad_vla_training.tiny_model import build_tiny_model
+    from offroad_vla_training.training.tiny_model import build_tiny_model
 
     untrained = layout.models / 'untrained'
     if untrained.exists():
@@ -753,7 +753,7 @@ def _eval_dir(layout: Layout, name: str, seed_index: int = 0) -> Path:
 
 
 def _evaluate_options() -> set:
-    from offroad_vla_training.evaluate import build_parser
+    from offroad_vla_training.evaluation.evaluate import build_parser
 
     return {o for action in build_parser()._actions for o in action.option_strings}
 
@@ -801,7 +801,7 @@ def stage_node(layout: Layout, scale: DemoScale) -> dict:
 
 
 def stage_report(layout: Layout, scale: DemoScale) -> dict:
-    from offroad_vla_training.demo_report import write_report
+    from offroad_vla_training.evaluation.report import write_report
 
     path = write_report(layout, scale, EVAL_RUNS, ADAPTERS)
     return {'report': str(path)}
@@ -875,7 +875,3 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f'\n[demo] FAILED: {exc}', file=sys.stderr, flush=True)
         return 1
     return 0
-
-
-if __name__ == '__main__':
-    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Helpers every layer shares: atomic files, JSONL, progress bars, numbers, child processes."""

@@ -1,0 +1,1016 @@
+"""A procedurally generated off-road world written in the ORAD-3D layout (DESIGN.md section 4).
+
+Every drive follows a track over a heightfield: curvature segments (straight, gentle and sharp
+bends both ways), grade segments (climbs, descents, crests, undulations), a little bank, rocks,
+puddles, parked cars and people beside the way, and some rocks or puddles on it that the drive
+swerves around. Each frame is rendered through the calibration's pinhole camera, so the bend
+ahead, the slope and the obstacles are visible in the image; poses, ``local_path``, occupancy
+and captions are written with the real formats and conventions. Optionally every drive is also
+logged as a rosbag2 MCAP folder (``synthetic_bags``), so bag and ORAD-3D paths see the same
+drives.
+
+    python -m offroad_vla_training.synthetic --out /tmp/ORAD-3D --scenes 2 --frames 200 \\
+        --seed 0 --width 640 --height 360 --bags /tmp/bags
+
+Choices where the real format is not public: occupancy labels the terrain surface voxel of
+every column (0 road on the track, 6 grass elsewhere, 4 water, 5 snow) and fills solid
+obstacles (7 rock, 2 car, 3 person) from the ground up; ``gt_image/<ts>_fillcolor.png`` is a
+single-channel mask, 255 on the visible track surface and 0 elsewhere; ``local_path`` carries
+``timestamp`` as the integer ms stamp, ``curvature`` 0.0 and ``utm_pose`` zeros (meaningless
+in the real data too). Besides the ORAD-3D files, each sequence gets ``synthetic_world.json``
+(scene attributes and obstacles in the first frame's vehicle frame) for tests; ORAD-3D readers
+ignore it.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import io
+import json
+import sys
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import cv2
+import numpy as np
+from scipy.ndimage import (distance_transform_edt, gaussian_filter, gaussian_filter1d,
+                           maximum_filter1d)
+from scipy.spatial.transform import Rotation
+
+from offroad_vla_training.common.file_output import write_atomic
+from offroad_vla_training.data.synthetic_render import (KIND_LABEL, SOLID_KINDS, Obstacle, Palette,
+                                                        Terrain, palette_for, render_view)
+
+SPLITS = ('training', 'validation', 'testing')
+_SPLIT_SALT = {'training': 0, 'validation': 1, 'testing': 2}
+
+# Occupancy grid (DESIGN.md section 4).
+OCC_ORIGIN = np.array([-25.0, 5.7, -3.0])
+OCC_RES = 0.5
+OCC_SHAPE = (100, 100, 16)
+OCC_EMPTY = 255
+LABEL_ROAD = 0
+LABEL_GRASS = 6
+
+FRAME_MS = 100          # ~10 Hz
+LOCAL_PATH_STEP = 2.0   # trajectory_ins keeps a point every >2 m of travel
+PAST_KEEP = 12
+ODOM_PERIOD_NS = 20_000_000   # 50 Hz in the bags
+
+CAM_HEIGHT = 1.5
+CAM_FORWARD = 0.5
+CAM_PITCH_DEG = 6.0
+FOCAL_FRACTION = 0.62   # f = 0.62 * width: ~78 degree horizontal field of view
+
+WEATHERS = ('clear', 'overcast', 'hazy', 'foggy', 'snowy')
+SURFACES = ('dirt', 'gravel', 'concrete', 'mud')
+VEGETATIONS = ('grassland', 'crops', 'trees and bushes', 'dry grass')
+
+_DS = 0.1   # centreline sample spacing (m)
+
+# The driver's speed (m/s) on each surface before slowing for bends, grades and bumps.
+SURFACE_SPEED = {'dirt': 5.4, 'gravel': 5.0, 'concrete': 5.4, 'mud': 4.5}
+SPEED_RANGE = (2.4, 5.4)
+WANDER_M = 0.05
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+def camera_calibration(width: int, height: int) -> Tuple[np.ndarray, np.ndarray]:
+    """(K, RT) of the synthetic front camera; RT maps vehicle-frame points to OpenCV camera."""
+    if width < 8 or height < 8:
+        raise ValueError(f'image size must be at least 8x8, got {width}x{height}')
+    f = FOCAL_FRACTION * width
+    K = np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+    d = np.radians(CAM_PITCH_DEG)
+    c, s = np.cos(d), np.sin(d)
+    # Camera axes in vehicle coordinates: x right, y down (tilted back), z forward (tilted down).
+    R_vc = np.array([[1.0, 0.0, 0.0], [0.0, -s, -c], [0.0, c, -s]])
+    centre = np.array([0.0, CAM_FORWARD, CAM_HEIGHT])
+    RT = np.eye(4)
+    RT[:3, :3] = R_vc
+    RT[:3, 3] = -R_vc @ centre
+    return K, RT
+
+
+def _rotation(heading: np.ndarray, pitch: np.ndarray, bank: np.ndarray) -> np.ndarray:
+    """Vehicle->world rotations (N, 3, 3): columns are the body axes right, forward, up.
+
+    ``heading`` is measured from +y toward -x (left turns increase it), ``pitch`` is the nose-up
+    angle and ``bank`` the rise of the right side per metre.
+    """
+    fwd = np.stack([-np.sin(heading) * np.cos(pitch), np.cos(heading) * np.cos(pitch),
+                    np.sin(pitch)], axis=-1)
+    right0 = np.stack([np.cos(heading), np.sin(heading), bank], axis=-1)
+    right = right0 - np.sum(right0 * fwd, axis=-1, keepdims=True) * fwd
+    right /= np.linalg.norm(right, axis=-1, keepdims=True)
+    up = np.cross(right, fwd)
+    return np.stack([right, fwd, up], axis=-1)
+
+
+def _segments(rng: np.random.Generator, n: int, lo: float, hi: float, draw) -> np.ndarray:
+    """Piecewise-constant profile over n samples, segments of lo..hi metres, values from draw."""
+    out = np.zeros(n)
+    i = 0
+    while i < n:
+        length = int(rng.uniform(lo, hi) / _DS)
+        out[i:i + length] = draw(i)
+        i += length
+    return out
+
+
+def _ahead_max(values: np.ndarray, start: float, end: float) -> np.ndarray:
+    """max(values[s + start .. s + end]) at every sample s (clamped at the far end)."""
+    lo, hi = int(round(start / _DS)), int(round(end / _DS))
+    width = hi - lo + 1
+    padded = np.concatenate([values, np.full(hi + 1, values[-1])])
+    centred = maximum_filter1d(padded, size=width, mode='nearest')
+    return centred[np.arange(len(values)) + lo + width // 2]
+
+
+def speed_profile(kappa: np.ndarray, grade: np.ndarray, surface: str,
+                  bumps: float) -> np.ndarray:
+    """Speed (m/s) at every centreline sample from what lies ahead of it.
+
+    The surface sets the top speed (``SURFACE_SPEED``); the sharpest bend within 1-13 m ahead
+    takes up to 32 % off it (full at curvature 0.08 /m), the steepest grade within 10 m ahead
+    up to 30 % (full at 10 %), bumpy ground (undulation amplitude up to 0.18 m) up to 11 %;
+    smoothed over 2 m and kept within ``SPEED_RANGE``. Everything it uses is visible ahead of
+    the vehicle, so a single image determines the speed.
+    """
+    bend = _ahead_max(np.abs(kappa), 1.0, 13.0)
+    steep = _ahead_max(np.abs(grade), 0.0, 10.0)
+    v = (SURFACE_SPEED[surface] * (1.0 - 0.32 * np.clip(bend / 0.08, 0.0, 1.0))
+         * (1.0 - 0.3 * np.clip(steep / 0.1, 0.0, 1.0)) * (1.0 - 0.6 * float(bumps)))
+    return np.clip(gaussian_filter1d(v, 2.0 / _DS), *SPEED_RANGE)
+
+
+# --------------------------------------------------------------------------------- the drive
+
+@dataclass
+class Drive:
+    """One generated drive: world, poses at frame times, calibration and scene attributes."""
+
+    split: str
+    sequence: str
+    timestamps: List[int]          # 13-digit ms
+    poses_world: np.ndarray        # (F, 4, 4) vehicle->world
+    terrain: Terrain
+    palette: Palette
+    style: Dict[str, str]
+    K: np.ndarray
+    RT: np.ndarray
+    width: int
+    height: int
+    rng_seed: int
+    s_of_t: Tuple[np.ndarray, np.ndarray] = field(repr=False, default=None)
+    path_s: Dict[str, np.ndarray] = field(repr=False, default=None)
+    # Frames with an image: the first ``images`` timestamps (the rest are poses only).
+    images: Optional[int] = None
+
+    @property
+    def image_count(self) -> int:
+        return len(self.timestamps) if self.images is None else int(self.images)
+
+    def future_ends(self, seconds: float = 4.0) -> np.ndarray:
+        """(images, 3) position ``seconds`` after each image frame, in that frame."""
+        t = (np.asarray(self.timestamps[:self.image_count]) - self.timestamps[0]) / 1000.0
+        ahead = self.pose_at_time(t + seconds)
+        inv = np.linalg.inv(self.poses_world[:self.image_count])
+        return np.einsum('nab,nb->na', inv, ahead[:, :, 3])[:, :3]
+
+    def pose_at_time(self, t: np.ndarray) -> np.ndarray:
+        """Vehicle->world poses (N, 4, 4) at times t (s since the first frame)."""
+        t_grid, s_grid = self.s_of_t
+        return self._pose_at_s(np.interp(t, t_grid, s_grid))
+
+    def _pose_at_s(self, s: np.ndarray) -> np.ndarray:
+        p = self.path_s
+        g = p['s']
+        R = _rotation(np.interp(s, g, p['heading']), np.interp(s, g, p['pitch']),
+                      np.interp(s, g, p['bank']))
+        T = np.tile(np.eye(4), (len(s), 1, 1))
+        T[:, :3, :3] = R
+        T[:, 0, 3] = np.interp(s, g, p['x'])
+        T[:, 1, 3] = np.interp(s, g, p['y'])
+        T[:, 2, 3] = np.interp(s, g, p['z'])
+        return T
+
+
+def _sequence_name(rng: np.random.Generator, taken: set) -> Tuple[str, _dt.datetime]:
+    while True:
+        day = _dt.datetime(2021, 1, 1) + _dt.timedelta(days=int(rng.integers(0, 365)),
+                                                       hours=int(rng.integers(7, 18)),
+                                                       minutes=int(rng.integers(0, 60)))
+        name = f"{'xy'[int(rng.integers(0, 2))]}{day:%m%d_%H%M}"
+        if name not in taken:
+            taken.add(name)
+            return name, day
+
+
+def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed: int,
+               width: int, height: int, pose_tail_s: float = 0.0, mirror: bool = False,
+               flip_grade: bool = False, plan_only: bool = False,
+               frame_ms: int = FRAME_MS) -> Drive:
+    """Generate the world and motion of one drive (deterministic in its arguments).
+
+    ``frames`` frames, ``frame_ms`` apart, get an image; ``pose_tail_s`` seconds of poses
+    follow the last image (the pose logger runs on after the camera stops), so every image
+    frame can have its future trajectory. ``mirror`` turns every bend the other way and
+    ``flip_grade`` every climb into a descent, the rest of the drive (look, obstacles, timing)
+    unchanged: ``generate_world`` uses them to balance the splits. ``plan_only`` returns the
+    motion alone (no terrain, heights from the track profile), cheaply, for that choice.
+    """
+    if frames < 2:
+        raise ValueError(f'frames must be >= 2, got {frames}')
+    if not pose_tail_s >= 0:
+        raise ValueError(f'pose_tail_s must be >= 0, got {pose_tail_s}')
+    if not 20 <= frame_ms <= 2000:
+        raise ValueError(f'frame_ms must be within 20..2000, got {frame_ms}')
+    rng = np.random.default_rng(seed)
+    style = {'weather': str(rng.choice(WEATHERS, p=[0.3, 0.3, 0.15, 0.1, 0.15])),
+             'surface': str(rng.choice(SURFACES, p=[0.45, 0.25, 0.15, 0.15])),
+             'vegetation': str(rng.choice(VEGETATIONS))}
+    if style['surface'] == 'mud' and style['vegetation'] == 'dry grass':
+        style['surface'] = 'dirt'
+    palette = palette_for(style['weather'], style['surface'], style['vegetation'], rng)
+    half_width = float(rng.uniform(1.7, 2.4))
+
+    # Timing: 10 Hz (by default) with a few ms of jitter, like a real logger.
+    poses = frames + int(round(pose_tail_s * 1000.0 / frame_ms))
+    steps = int(frame_ms) + rng.integers(-3, 4, size=poses - 1)
+    t0_ms = int(start.replace(tzinfo=_dt.timezone(_dt.timedelta(hours=8))).timestamp() * 1000)
+    t0_ms += int(rng.integers(0, 60_000))
+    stamps = np.concatenate([[t0_ms], t0_ms + np.cumsum(steps)]).astype(np.int64)
+    duration = (stamps[-1] - stamps[0]) / 1000.0
+
+    s_back, ahead = 15.0, 115.0
+    length = s_back + 5.4 * duration + ahead
+    n = int(length / _DS) + 1
+    s = np.arange(n) * _DS - s_back
+
+    # Curvature: segments of straight, gentle and sharp bends; the sign is pulled back toward
+    # the start heading once the track has turned far, so it never loops onto itself.
+    state = {'heading': 0.0}
+
+    def draw_kappa(i: int) -> float:
+        kind = rng.choice(3, p=[0.4, 0.35, 0.25])
+        mag = (0.0, rng.uniform(0.004, 0.02), rng.uniform(0.04, 0.085))[kind]
+        sign = rng.choice([-1.0, 1.0])
+        if abs(state['heading']) > 0.9:
+            sign = -np.sign(state['heading'])
+        state['heading'] += sign * mag * 20.0
+        return sign * mag
+
+    kappa = gaussian_filter1d(_segments(rng, n, 10.0, 32.0, draw_kappa), 3.0 / _DS)
+    if mirror:
+        kappa = -kappa
+    heading = np.cumsum(kappa) * _DS
+    heading -= np.interp(0.0, s, heading)
+    cx = np.cumsum(-np.sin(heading)) * _DS
+    cy = np.cumsum(np.cos(heading)) * _DS
+    cx -= np.interp(0.0, s, cx)
+    cy -= np.interp(0.0, s, cy)
+    right = np.stack([np.cos(heading), np.sin(heading)], axis=1)
+
+    # Elevation: grade segments (flat, gentle, steep), smoothed into crests and sags, plus
+    # short undulations.
+    def draw_grade(i: int) -> float:
+        kind = rng.choice(3, p=[0.3, 0.4, 0.3])
+        mag = (0.0, rng.uniform(0.02, 0.05), rng.uniform(0.055, 0.11))[kind]
+        return rng.choice([-1.0, 1.0]) * mag
+
+    grade = gaussian_filter1d(_segments(rng, n, 12.0, 35.0, draw_grade), 5.0 / _DS)
+    bumps = rng.uniform(0.0, 0.18)
+    undul = bumps * np.sin(2 * np.pi * s / rng.uniform(9.0, 22.0) + rng.uniform(0, 2 * np.pi))
+    if flip_grade:
+        grade, undul = -grade, -undul
+    elev = np.cumsum(grade) * _DS + undul
+    elev -= np.interp(0.0, s, elev)
+    bank = gaussian_filter1d(rng.normal(size=n), 10.0 / _DS)
+    bank *= 0.02 / max(float(np.std(bank)), 1e-9)
+
+    # Speed: set by what the driver sees, as real drivers drive, so one image tells it (no
+    # hidden per-drive speed): slower on rough surfaces (gravel, mud), on bumpy ground, and
+    # before and in bends and on steep climbs and descents in the next metres of track.
+    v = speed_profile(kappa, grade, style['surface'], bumps)
+    t_of_s = np.concatenate([[0.0], np.cumsum(_DS / v[:-1])])
+    t_of_s -= np.interp(0.0, s, t_of_s)
+    s_end = float(np.interp(duration, t_of_s, s))
+
+    # Lateral offset of the drive from the centre: a slight wander (5 cm, the one thing an
+    # image cannot tell), replaced by a swerve around every obstacle on the track.
+    wander = gaussian_filter1d(rng.normal(size=n), 8.0 / _DS)
+    offset = wander * WANDER_M / max(float(np.std(wander)), 1e-9)
+    obstacles: List[Obstacle] = []
+    on_track_s: List[float] = []
+    pos = 6.0 + rng.uniform(0.0, 8.0)
+
+    def place(s_at: float, lat: float) -> Tuple[float, float, float]:
+        i = int(np.clip(round((s_at + s_back) / _DS), 0, n - 1))
+        return (cx[i] + lat * right[i, 0], cy[i] + lat * right[i, 1], heading[i])
+
+    while pos < s_end + 35.0:
+        if rng.random() < 0.8:
+            kind = 'rock' if rng.random() < 0.65 else 'water'
+            side = rng.choice([-1.0, 1.0])
+            lat = side * rng.uniform(0.2, 0.9)
+            if kind == 'rock':
+                a, b, h = rng.uniform(0.35, 0.7), rng.uniform(0.35, 0.6), rng.uniform(0.3, 0.6)
+                col = tuple(rng.uniform(95, 140) * np.array([1.0, 0.97, 0.92]))
+            else:
+                a, b, h = rng.uniform(0.7, 1.4), rng.uniform(0.45, 0.8), -0.04
+                col = (70.0, 90.0, 120.0)
+            x, y, hd = place(pos, lat)
+            obstacles.append(Obstacle(kind, x, y, hd + np.pi / 2, a, b, h, col, True,
+                                      float(rng.uniform(0, 6.3))))
+            on_track_s.append(pos)
+            need = lat - side * (b + 1.3)
+            need = float(np.clip(need, -half_width - 0.4, half_width + 0.4))
+            # Smootherstep ramps keep the swerve's curvature continuous (and gentle), so the
+            # 50 Hz odometry of the bags interpolates as well as the 10 Hz ORAD poses.
+            ramp, hold = 12.0, a + 1.5
+            dist = np.abs(s - pos)
+            w = np.clip((hold + ramp - dist) / ramp, 0.0, 1.0)
+            w = w * w * w * (10.0 + w * (6.0 * w - 15.0))
+            offset = offset * (1 - w) + need * w
+        pos += rng.uniform(18.0, 32.0)
+
+    K, RT = camera_calibration(width, height)
+    times = (stamps - stamps[0]) / 1000.0
+
+    def finish(terrain: Optional[Terrain], path_s: Dict[str, np.ndarray]) -> Drive:
+        drive = Drive(split=split, sequence=sequence, timestamps=[int(v) for v in stamps],
+                      poses_world=np.zeros((poses, 4, 4)), terrain=terrain, palette=palette,
+                      style=style, K=K, RT=RT, width=width, height=height, rng_seed=seed,
+                      s_of_t=(t_of_s, s), path_s=path_s, images=frames)
+        drive.poses_world = drive.pose_at_time(times)
+        return drive
+
+    px = cx + offset * right[:, 0]
+    py = cy + offset * right[:, 1]
+    if plan_only:
+        # The motion alone, heights from the track profile (no terrain is built): enough to
+        # tell which way the drive turns and climbs.
+        pz = gaussian_filter1d(elev + bank * offset, 0.8 / _DS)
+        return finish(None, _path_profile(s, px, py, pz, None))
+
+    # Beside the track: rocks, puddles, a parked car, people, snow patches.
+    pos = -s_back
+    while pos < s_end + ahead - 10.0:
+        pos += rng.uniform(3.0, 10.0)
+        if any(abs(pos - q) < 12.0 for q in on_track_s):
+            continue
+        r = rng.random()
+        side = rng.choice([-1.0, 1.0])
+        hd_off = 0.0
+        if r < 0.55:
+            kind, a, b = 'rock', rng.uniform(0.3, 1.1), rng.uniform(0.3, 0.9)
+            h = rng.uniform(0.4, 0.9) * max(a, b)
+            col = tuple(rng.uniform(90, 150) * np.array([1.0, 0.96, 0.9]))
+        elif r < 0.67:
+            kind, a, b, h = 'water', rng.uniform(0.8, 2.2), rng.uniform(0.5, 1.3), -0.04
+            col = (70.0, 90.0, 120.0)
+        elif r < 0.74:
+            kind, a, b, h = 'car', 2.2, 0.9, rng.uniform(1.45, 1.7)
+            col = [(180, 30, 30), (40, 70, 170), (225, 225, 225), (30, 30, 35),
+                   (200, 170, 40)][int(rng.integers(0, 5))]
+            hd_off = rng.normal(0.0, 0.1)
+        elif r < 0.8:
+            kind, a, b, h = 'person', 0.28, 0.28, rng.uniform(1.6, 1.85)
+            col = [(230, 110, 30), (40, 90, 200), (200, 40, 60)][int(rng.integers(0, 3))]
+        elif style['weather'] == 'snowy':
+            kind, a, b, h = 'snow', rng.uniform(1.0, 3.0), rng.uniform(0.7, 2.0), 0.03
+            col = (236.0, 238.0, 242.0)
+        else:
+            continue
+        # Half the rocks lie close to the track edge, where a path off the track meets them.
+        if kind == 'rock' and rng.random() < 0.5:
+            gap = rng.uniform(0.1, 1.0)
+        else:
+            gap = rng.uniform(0.4, 7.0) if kind != 'car' else rng.uniform(0.6, 2.5)
+        lat = side * (half_width + gap + max(a, b))
+        x, y, hd = place(pos, lat)
+        obstacles.append(Obstacle(kind, x, y, hd + np.pi / 2 + hd_off, a, b, h,
+                                  tuple(float(c) for c in col), False,
+                                  float(rng.uniform(0, 6.3))))
+
+    terrain = _build_terrain(rng, s, cx, cy, heading, right, elev, bank, half_width, obstacles)
+
+    # The drive's own path: centre + offset; height from the terrain, attitude from its slope.
+    pz = gaussian_filter1d(terrain.ground(px, py).astype(np.float64), 0.8 / _DS)
+    return finish(terrain, _path_profile(s, px, py, pz, terrain))
+
+
+def _path_profile(s: np.ndarray, px: np.ndarray, py: np.ndarray, pz: np.ndarray,
+                  terrain: Optional[Terrain]) -> Dict[str, np.ndarray]:
+    """Position and attitude along the path: heading from the track, pitch from the height
+    profile, roll from the terrain's cross slope (none without a terrain)."""
+    hv = np.unwrap(np.arctan2(-np.gradient(px), np.gradient(py)))
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(px), np.diff(py)))])
+    pitch = np.arctan(gaussian_filter1d(np.gradient(pz, arc), 1.4 / _DS))
+    if terrain is None:
+        roll_bank = np.zeros_like(pz)
+    else:
+        rx, ry = np.cos(hv), np.sin(hv)
+        cross = (terrain.ground(px + 0.8 * rx, py + 0.8 * ry)
+                 - terrain.ground(px - 0.8 * rx, py - 0.8 * ry)) / 1.6
+        roll_bank = gaussian_filter1d(cross.astype(np.float64), 1.0 / _DS)
+    return {'s': s, 'x': px, 'y': py, 'z': pz, 'heading': hv, 'pitch': pitch,
+            'bank': roll_bank}
+
+
+def _nearest_sample(cx: np.ndarray, cy: np.ndarray, lo: np.ndarray, res: float, shape,
+                    X: np.ndarray, Y: np.ndarray, reach: int = 24) -> np.ndarray:
+    """Index of the centreline sample nearest to every grid point (same shape as X).
+
+    A distance transform of the centreline's cells gives each grid point a sample near its
+    nearest one in linear time (a k-d tree is slow for points far from a line of samples);
+    the samples within ``reach`` either side of it are then compared exactly (every second
+    one, then the neighbours of the best). Lateral offsets are exact by projection on the
+    normal of the chosen sample.
+    """
+    gi = np.clip(np.rint((cx - lo[0]) / res).astype(np.int64), 0, shape[0] - 1)
+    gj = np.clip(np.rint((cy - lo[1]) / res).astype(np.int64), 0, shape[1] - 1)
+    owner = np.full(shape, -1, dtype=np.int64)
+    owner[gi, gj] = np.arange(len(cx))
+    _, (ii, jj) = distance_transform_edt(owner < 0, return_indices=True)
+    start = owner[ii, jj]
+    best = start.copy()
+    best_d = (X - cx[start]) ** 2 + (Y - cy[start]) ** 2
+
+    def consider(centre: np.ndarray, offsets) -> None:
+        nonlocal best, best_d
+        for k in offsets:
+            cand = np.clip(centre + k, 0, len(cx) - 1)
+            d = (X - cx[cand]) ** 2 + (Y - cy[cand]) ** 2
+            better = d < best_d
+            best = np.where(better, cand, best)
+            best_d = np.where(better, d, best_d)
+
+    consider(start, [k for k in range(-reach, reach + 1, 2) if k])
+    consider(best.copy(), (-1, 1))
+    return best
+
+
+def _build_terrain(rng, s, cx, cy, heading, right, elev, bank, half_width,
+                   obstacles: List[Obstacle]) -> Terrain:
+    """Heightfield around the track: smooth under the track, shoulders, ditches and hills."""
+    res = 0.5
+    margin = 70.0
+    lo = np.array([cx.min() - margin, cy.min() - margin])
+    hi = np.array([cx.max() + margin, cy.max() + margin])
+    nx, ny = (np.ceil((hi - lo) / res).astype(int) + 1)
+    gx = lo[0] + np.arange(nx) * res
+    gy = lo[1] + np.arange(ny) * res
+    X, Y = np.meshgrid(gx, gy, indexing='ij')
+    i = _nearest_sample(cx, cy, lo, res, (nx, ny), X, Y)
+    lat = (X - cx[i]) * right[i, 0] + (Y - cy[i]) * right[i, 1]
+    d = np.abs(lat) - half_width
+    h_track = elev[i] + bank[i] * np.clip(lat, -half_width - 0.5, half_width + 0.5)
+    # Per side: a slope up (hillside) or down (valley), a shallow ditch, rolling hills.
+    slope_l, slope_r = rng.uniform(-0.06, 0.2, size=2)
+    side_slope = np.where(lat < 0, slope_l, slope_r)
+    dpos = np.maximum(d, 0.0)
+    ditch = -0.14 * np.exp(-((d - 0.6) / 0.45) ** 2)
+    coarse = rng.normal(size=(nx // 24 + 3, ny // 24 + 3)).astype(np.float32)
+    hills = cv2.resize(coarse, (ny, nx), interpolation=cv2.INTER_CUBIC)
+    medium = rng.normal(size=(nx // 8 + 3, ny // 8 + 3)).astype(np.float32)
+    bumps = cv2.resize(medium, (ny, nx), interpolation=cv2.INTER_CUBIC)
+    rough = (1.0 - np.exp(-dpos / 6.0))
+    height = (h_track + ditch + side_slope * dpos
+              + rough * (rng.uniform(0.6, 2.5) * hills + 0.25 * bumps))
+    # Far from the track the nearest-centre construction can jump (medial axis): smooth there.
+    smooth = gaussian_filter(height, 4.0 / res)
+    wfar = np.clip((d - 5.0) / 10.0, 0.0, 1.0)
+    height = (height * (1 - wfar) + smooth * wfar).astype(np.float32)
+    gxh, gyh = np.gradient(height, res)
+    az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(35, 60))
+    sun = np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+    lam = (-gxh * sun[0] - gyh * sun[1] + sun[2]) / np.sqrt(gxh ** 2 + gyh ** 2 + 1.0)
+    shade = (0.5 + 0.5 * np.clip(lam, 0.0, 1.0)) / (0.5 + 0.5 * sun[2])
+    terrain = Terrain(origin=lo, res=res, height=height, lateral=lat.astype(np.float32),
+                      shade=np.clip(shade, 0.55, 1.25).astype(np.float32),
+                      half_width=half_width, obstacles=obstacles)
+    return terrain
+
+
+# ------------------------------------------------------------------------ per-frame products
+
+def occupancy(drive: Drive, T_world: np.ndarray) -> np.ndarray:
+    """Dense uint8 [100, 100, 16] semantic voxels in the frame's vehicle frame, 255 = empty."""
+    xs = OCC_ORIGIN[0] + (np.arange(OCC_SHAPE[0]) + 0.5) * OCC_RES
+    ys = OCC_ORIGIN[1] + (np.arange(OCC_SHAPE[1]) + 0.5) * OCC_RES
+    VX, VY = np.meshgrid(xs, ys, indexing='ij')
+    R, t = T_world[:3, :3], T_world[:3, 3]
+    ter = drive.terrain
+    # Columns are vertical in the vehicle frame, so where one meets the ground depends on the
+    # ground's height there (the vehicle is pitched and rolled): two fixed-point steps.
+    zv = np.zeros_like(VX)
+    for _ in range(2):
+        WX = t[0] + R[0, 0] * VX + R[0, 1] * VY + R[0, 2] * zv
+        WY = t[1] + R[1, 0] * VX + R[1, 1] * VY + R[1, 2] * zv
+        g = ter.ground(WX, WY).astype(np.float64)
+        zv = R[0, 2] * (WX - t[0]) + R[1, 2] * (WY - t[1]) + R[2, 2] * (g - t[2])
+    lat = ter.sample(ter.lateral, WX, WY)
+    label = np.where(np.abs(lat) < ter.half_width, LABEL_ROAD, LABEL_GRASS).astype(np.uint8)
+    top = np.zeros_like(g)
+    solid = np.full(g.shape, OCC_EMPTY, dtype=np.uint8)
+    for ob in ter.obstacles:
+        # Only the block of columns the obstacle can reach (grid axes = vehicle x, y).
+        lx, ly = R[:2, :2].T @ (np.array([ob.x, ob.y]) - t[:2])
+        r = ob.radius + 0.5
+        i0, i1 = (np.array([lx - r, lx + r]) - OCC_ORIGIN[0]) / OCC_RES
+        j0, j1 = (np.array([ly - r, ly + r]) - OCC_ORIGIN[1]) / OCC_RES
+        i0, j0 = max(int(i0), 0), max(int(j0), 0)
+        i1, j1 = min(int(np.ceil(i1)) + 1, OCC_SHAPE[0]), min(int(np.ceil(j1)) + 1, OCC_SHAPE[1])
+        if i1 <= i0 or j1 <= j0:
+            continue
+        blk = (slice(i0, i1), slice(j0, j1))
+        # A voxel column is occupied if the obstacle covers any of four points inside it, so
+        # rocks smaller than a voxel still show up.
+        h = inside = None
+        for ox, oy in ((-0.125, -0.125), (-0.125, 0.125), (0.125, -0.125), (0.125, 0.125)):
+            dx = R[0, 0] * ox + R[0, 1] * oy
+            dy = R[1, 0] * ox + R[1, 1] * oy
+            hq, iq = ob.profile(WX[blk] + dx, WY[blk] + dy)
+            h = hq if h is None else np.maximum(h, hq)
+            inside = iq if inside is None else inside | iq
+        if not np.any(inside):
+            continue
+        if ob.kind in SOLID_KINDS:
+            better = inside & (h > top[blk])
+            top[blk] = np.where(better, h, top[blk])
+            solid[blk] = np.where(better, ob.label, solid[blk])
+        else:
+            label[blk] = np.where(inside & (solid[blk] == OCC_EMPTY), ob.label, label[blk])
+
+    def to_vehicle_z(z_world: np.ndarray) -> np.ndarray:
+        return R[0, 2] * (WX - t[0]) + R[1, 2] * (WY - t[1]) + R[2, 2] * (z_world - t[2])
+
+    kz = np.arange(OCC_SHAPE[2])
+    k_ground = np.floor((to_vehicle_z(g) - OCC_ORIGIN[2]) / OCC_RES).astype(int)
+    k_top = np.floor((to_vehicle_z(g + top) - 1e-3 - OCC_ORIGIN[2]) / OCC_RES).astype(int)
+    occ = np.full(OCC_SHAPE, OCC_EMPTY, dtype=np.uint8)
+    ground = kz[None, None, :] == k_ground[..., None]
+    occ = np.where(ground, label[..., None], occ)
+    has = solid != OCC_EMPTY
+    body = has[..., None] & (kz[None, None, :] >= k_ground[..., None]) \
+        & (kz[None, None, :] <= np.maximum(k_top, k_ground)[..., None])
+    occ = np.where(body, solid[..., None], occ)
+    return occ.astype(np.uint8)
+
+
+def local_positions(T_rel: np.ndarray, i: int, idx: Sequence[int]) -> np.ndarray:
+    """Positions of frames ``idx`` in frame i's vehicle frame: (inv(T_i) @ T_j)[:3, 3]."""
+    inv = np.linalg.inv(T_rel[i])
+    if len(idx) == 0:
+        return np.zeros((0, 3))
+    return np.einsum('ab,nbc->nac', inv, T_rel[list(idx)])[:, :3, 3]
+
+
+def kept_frames(T_rel: np.ndarray, step: float = LOCAL_PATH_STEP) -> List[int]:
+    """Frames kept for ``local_path``: each more than ``step`` m from the previous kept one."""
+    kept = [0]
+    last = T_rel[0, :3, 3]
+    for j in range(1, len(T_rel)):
+        if np.linalg.norm(T_rel[j, :3, 3] - last) > step:
+            kept.append(j)
+            last = T_rel[j, :3, 3]
+    return kept
+
+
+def local_path_record(T_rel: np.ndarray, i: int, ts: int, kept: Sequence[int],
+                      rng: np.random.Generator) -> Optional[dict]:
+    """The frame's ``local_path`` JSON, or None when <10 future or <2 past points exist."""
+    future = [j for j in kept if j > i]
+    past = [j for j in kept if j <= i][-PAST_KEEP:]
+    if len(future) < 10 or len(past) < 2:
+        return None
+    fut = local_positions(T_rel, i, future)
+    pst = local_positions(T_rel, i, past)
+    shift = np.array([rng.uniform(-1.5, 1.5), 0.0, 0.0])
+    r = lambda a: [[round(float(v), 6) for v in p] for p in a]  # noqa: E731
+    return {'trajectory_ins': r(fut), 'trajectory_ins_past': r(pst),
+            'trajectory_hmi': r(fut + shift), 'trajectory_hmi_past': r(pst + shift),
+            'timestamp': int(ts), 'curvature': 0.0, 'utm_pose': [0.0, 0.0, 0.0]}
+
+
+_CAPTION_OPEN = [
+    'The image shows {place} with {road} running through {veg}.',
+    'The picture depicts {place}, where {road} crosses {veg}.',
+    'This is {place} with {road} surrounded by {veg}.',
+    'The scene captures {road} in {place}, bordered by {veg}.',
+]
+_PLACES = ['a rural countryside scene', 'an open field', 'a remote off-road area',
+           'a quiet country landscape', 'a wide natural area']
+_ROADS = {'dirt': ['a dirt track', 'an unpaved dirt road', 'a narrow earthen path'],
+          'gravel': ['a gravel road', 'a loose gravel track', 'a stony unpaved road'],
+          'concrete': ['a narrow concrete road', 'a worn concrete path', 'a paved lane'],
+          'mud': ['a muddy track', 'a soft, muddy dirt road', 'a wet earthen path']}
+_VEGS = {'grassland': ['green grass', 'grassy meadows', 'low green vegetation'],
+         'crops': ['cultivated fields', 'crops and farmland', 'rows of crops'],
+         'trees and bushes': ['trees and bushes', 'shrubs and scattered trees',
+                              'dense bushes'],
+         'dry grass': ['dry grass', 'yellowed grassland', 'withered vegetation']}
+_WEATHER = {'clear': ['The weather looks clear and sunny.', 'The sky is clear with good '
+                      'visibility.', 'It appears to be a bright, dry day.'],
+            'overcast': ['The sky is overcast and gray.', 'The weather seems cloudy, '
+                         'suggesting a cool day.', 'Heavy clouds cover the sky.'],
+            'hazy': ['The air is hazy and the distance looks washed out.', 'A light haze '
+                     'hangs over the landscape.'],
+            'foggy': ['Fog reduces the visibility considerably.', 'The scene is foggy, '
+                      'with distant objects fading away.'],
+            'snowy': ['Patches of snow suggest cold weather.', 'It looks cold, with snow '
+                      'lying on the ground in places.']}
+_SURFACE_TAIL = [
+    'The road is {cond} and appears passable, though caution is advised.',
+    'The surface is {cond}; vehicles can pass if they drive carefully.',
+    'Driving is possible, but the {cond} surface calls for a moderate speed.',
+    'The path seems passable for off-road vehicles despite being {cond}.',
+]
+_CONDS = ['uneven in places', 'bumpy', 'relatively smooth', 'rough with some loose material',
+          'slightly rutted', 'mostly flat with minor bumps']
+# Said at random, independent of the drive: raw captions must carry no motion signal.
+_RANDOM_MOTION = ['The road seems to curve to the left further ahead.',
+                  'The road seems to curve to the right further ahead.',
+                  'The road appears to run fairly straight.',
+                  'The terrain looks gently rolling.', 'The ground looks mostly level.',
+                  'There may be a slight climb in the distance.']
+_OBSTACLE_HINTS = ['Some rocks or debris may be scattered along the way.',
+                   'Puddles may form on the road after rain.',
+                   'Watch out for stones on the surface.']
+
+
+def caption(style: Mapping[str, str], rng: np.random.Generator) -> str:
+    """A generic scene caption in the spirit of ORAD-3D's ``scene_data`` (weather, surface)."""
+    first = str(rng.choice(_CAPTION_OPEN)).format(
+        place=rng.choice(_PLACES), road=rng.choice(_ROADS[style['surface']]),
+        veg=rng.choice(_VEGS[style['vegetation']]))
+    parts = [first[0].upper() + first[1:], str(rng.choice(_WEATHER[style['weather']]))]
+    if rng.random() < 0.35:
+        parts.append(str(rng.choice(_RANDOM_MOTION)))
+    if rng.random() < 0.3:
+        parts.append(str(rng.choice(_OBSTACLE_HINTS)))
+    parts.append(str(rng.choice(_SURFACE_TAIL)).format(cond=rng.choice(_CONDS)))
+    return ' '.join(parts)
+
+
+# ----------------------------------------------------------------------------------- writing
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    write_atomic(path, data)
+
+
+def _write_text(path: Path, text: str) -> None:
+    _write_bytes(path, text.encode('utf-8'))
+
+
+def _fmt(values: Iterable[float]) -> str:
+    return ' '.join(f'{float(v):.9g}' for v in values)
+
+
+def format_poses(stamps: Sequence[int], T_rel: np.ndarray) -> Tuple[str, np.ndarray]:
+    """poses.txt text (``ts,x,y,z,roll,pitch,yaw``, degrees, Euler 'xyz') and the poses it
+    encodes once parsed back (so derived files match what readers compute from the text)."""
+    eul = Rotation.from_matrix(T_rel[:, :3, :3]).as_euler('xyz', degrees=True)
+    lines, back = [], np.tile(np.eye(4), (len(stamps), 1, 1))
+    for k, ts in enumerate(stamps):
+        vals = [f'{v:.6f}' for v in (*T_rel[k, :3, 3], *eul[k])]
+        lines.append(f'{ts},' + ','.join(vals))
+        num = np.array([float(v) for v in vals])
+        back[k, :3, :3] = Rotation.from_euler('xyz', num[3:], degrees=True).as_matrix()
+        back[k, :3, 3] = num[:3]
+    return '\n'.join(lines) + '\n', back
+
+
+def default_supersample(width: int, height: int) -> int:
+    """Anti-alias (2x) only small images, where edge lines would otherwise break up."""
+    return 2 if width * height <= 160 * 120 else 1
+
+
+def write_drive(drive: Drive, root: Path, bags_dir: Optional[Path] = None,
+                bag_image: str = 'raw', supersample: Optional[int] = None) -> Path:
+    """Write one drive in the ORAD-3D layout under ``root/<split>/<sequence>`` (and its bag)."""
+    seq_dir = Path(root) / drive.split / drive.sequence
+    dirs = {k: seq_dir / k for k in ('image_data', 'calib', 'local_path', 'scene_data',
+                                     'occupancy', 'gt_image')}
+    for d in dirs.values():
+        d.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([drive.rng_seed, 1])
+    T0_inv = np.linalg.inv(drive.poses_world[0])
+    T_rel_exact = T0_inv[None] @ drive.poses_world
+    poses_text, T_rel = format_poses(drive.timestamps, T_rel_exact)
+    _write_text(seq_dir / 'poses.txt', poses_text)
+    kept = kept_frames(T_rel)
+    K, RT = drive.K, drive.RT
+    calib_text = (f'cam_K: {_fmt(K.ravel())}\ncam_RT: {_fmt(RT.ravel())}\n'
+                  f'lidar_R: {_fmt(np.eye(3).ravel())}\nlidar_T: {_fmt([0.0, 0.0, 1.9])}\n')
+    R_vc = RT[:3, :3]
+    cam_centre = -R_vc.T @ RT[:3, 3]
+    ss = supersample if supersample is not None else default_supersample(drive.width,
+                                                                         drive.height)
+    _write_world_json(drive, seq_dir / 'synthetic_world.json', T0_inv)
+
+    bag = None
+    if bags_dir is not None:
+        from offroad_vla_training.data.synthetic_bags import DriveBagWriter
+        bag = DriveBagWriter(Path(bags_dir) / drive.split / drive.sequence, K, drive.width,
+                             drive.height, image=bag_image)
+    t0_ns = drive.timestamps[0] * 1_000_000
+    t_end_ns = drive.timestamps[-1] * 1_000_000
+    odom_ns = np.arange(t0_ns, t_end_ns + 1, ODOM_PERIOD_NS, dtype=np.int64)
+    if bag is not None:
+        odom = _odometry(drive, T0_inv, odom_ns, t0_ns)
+    next_odom = 0
+    try:
+        for k, ts in enumerate(drive.timestamps[:drive.image_count]):
+            T_w = drive.poses_world[k]
+            R_cw = T_w[:3, :3] @ R_vc.T
+            cam_pos = T_w[:3, :3] @ cam_centre + T_w[:3, 3]
+            rgb, mask = render_view(drive.terrain, drive.palette, K, R_cw, cam_pos,
+                                    drive.width, drive.height, supersample=ss)
+            name = str(ts)
+            ok, png = cv2.imencode('.png', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                                   [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            _write_bytes(dirs['image_data'] / f'{name}.png', png.tobytes())
+            ok, mpng = cv2.imencode('.png', mask, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            _write_bytes(dirs['gt_image'] / f'{name}_fillcolor.png', mpng.tobytes())
+            _write_text(dirs['calib'] / f'{name}.txt', calib_text)
+            _write_text(dirs['scene_data'] / f'{name}.txt', caption(drive.style, rng) + '\n')
+            buf = io.BytesIO()
+            np.save(buf, occupancy(drive, T_w))
+            _write_bytes(dirs['occupancy'] / f'{name}.npy', buf.getvalue())
+            rec = local_path_record(T_rel, k, ts, kept, rng)
+            if rec is not None:
+                _write_text(dirs['local_path'] / f'{name}.json', json.dumps(rec))
+            if bag is not None:
+                stamp = ts * 1_000_000
+                while next_odom < len(odom_ns) and odom_ns[next_odom] <= stamp:
+                    bag.write_pose(int(odom_ns[next_odom]), *(o[next_odom] for o in odom))
+                    next_odom += 1
+                bag.write_image(stamp, rgb)
+        if bag is not None:
+            while next_odom < len(odom_ns):
+                bag.write_pose(int(odom_ns[next_odom]), *(o[next_odom] for o in odom))
+                next_odom += 1
+            bag.close()
+            bag = None
+    finally:
+        if bag is not None:
+            bag.abort()
+    return seq_dir
+
+
+def _odometry(drive: Drive, T0_inv: np.ndarray, stamps_ns: np.ndarray, t0_ns: int):
+    """Poses (first frame = origin) and body-frame twists (model axes) at the given stamps."""
+    t = (stamps_ns - t0_ns) / 1e9
+    h = 0.005
+    T = T0_inv[None] @ drive.pose_at_time(np.concatenate([t - h, t, t + h]))
+    n = len(t)
+    Tm, Tc, Tp = T[:n], T[n:2 * n], T[2 * n:]
+    R = Tc[:, :3, :3]
+    Rt = np.transpose(R, (0, 2, 1))
+    lin = np.einsum('nab,nb->na', Rt, (Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h))
+    dR = Rt @ (Tp[:, :3, :3] - Tm[:, :3, :3]) / (2 * h)
+    ang = np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
+                    dR[:, 1, 0] - dR[:, 0, 1]], axis=1) / 2.0
+    return Tc, lin, ang
+
+
+def _write_world_json(drive: Drive, path: Path, T0_inv: np.ndarray) -> None:
+    obs = []
+    ter = drive.terrain
+    for ob in ter.obstacles:
+        g = float(ter.ground(np.array([ob.x]), np.array([ob.y]))[0])
+        p = T0_inv @ np.array([ob.x, ob.y, g, 1.0])
+        obs.append({'kind': ob.kind, 'label': KIND_LABEL[ob.kind],
+                    'centre': [round(float(v), 4) for v in p[:3]],
+                    'half_extents': [round(ob.a, 4), round(ob.b, 4)],
+                    'height': round(ob.height, 4), 'on_track': bool(ob.on_track)})
+    info = {'generator': 'offroad_vla_training.synthetic', 'split': drive.split,
+            'sequence': drive.sequence, 'seed': int(drive.rng_seed), 'style': drive.style,
+            'track_half_width': round(ter.half_width, 4),
+            'frame': 'first frame vehicle frame (x right, y forward, z up)',
+            'obstacles': obs}
+    _write_text(path, json.dumps(info, indent=1))
+
+
+# ------------------------------------------------------------------------------ entry points
+
+def _scene_counts(scenes: Union[int, Mapping[str, int], Sequence[int]],
+                  splits: Sequence[str]) -> Dict[str, int]:
+    if isinstance(scenes, Mapping):
+        counts = {sp: int(scenes.get(sp, 0)) for sp in splits}
+    elif isinstance(scenes, (list, tuple)):
+        if len(scenes) != len(splits):
+            raise ValueError(f'scenes has {len(scenes)} counts for {len(splits)} splits')
+        counts = {sp: int(n) for sp, n in zip(splits, scenes)}
+    else:
+        counts = {sp: int(scenes) for sp in splits}
+    for sp, n in counts.items():
+        if n < 0:
+            raise ValueError(f'scenes for split {sp!r} must be >= 0, got {n}')
+    return counts
+
+
+# Clear turns and slopes as the evaluation counts them: the final waypoint (4 s ahead) more
+# than 1.5 m to one side, or more than 0.4 m up or down.
+BALANCE_HORIZON_S = 4.0
+CLEAR_TURN_M = 1.5
+CLEAR_SLOPE_M = 0.4
+
+
+def turn_and_slope_counts(drive: Drive) -> Tuple[int, int]:
+    """(right minus left clear turns, climbs minus descents) over the drive's image frames."""
+    end = drive.future_ends(BALANCE_HORIZON_S)
+    x, z = end[:, 0], end[:, 2]
+    return (int(np.sum(x > CLEAR_TURN_M) - np.sum(x < -CLEAR_TURN_M)),
+            int(np.sum(z > CLEAR_SLOPE_M) - np.sum(z < -CLEAR_SLOPE_M)))
+
+
+@dataclass(frozen=True)
+class DrivePlan:
+    """Everything ``make_drive`` needs for one drive of a world."""
+
+    split: str
+    sequence: str
+    start: _dt.datetime
+    frames: int
+    seed: int
+    width: int
+    height: int
+    pose_tail_s: float = 0.0
+    frame_ms: int = FRAME_MS
+    mirror: bool = False
+    flip_grade: bool = False
+
+
+def plan_world(scenes, frames, seed: int = 0, splits: Sequence[str] = SPLITS,
+               width: int = 256, height: int = 144, pose_tail_s: float = 0.0,
+               balance: bool = True, frame_ms: int = FRAME_MS) -> List[DrivePlan]:
+    """The drives of a world, in order. With ``balance`` each drive is mirrored and/or its
+    grades flipped when that brings its split's count of clear right vs left turns (and of
+    climbs vs descents) closer to even (greedy, drive by drive, from the cheap motion-only
+    plan of each drive)."""
+    counts = _scene_counts(scenes, splits)
+    per_split = _frame_counts(frames, splits)
+    taken: set = set()
+    names_rng = np.random.default_rng([int(seed), 7919])
+    plans = []
+    for split in splits:
+        salt = _SPLIT_SALT.get(split, zlib.crc32(split.encode()) & 0xFFFF)
+        lr = ud = 0
+        for scene in range(counts[split]):
+            sequence, day = _sequence_name(names_rng, taken)
+            drive_seed = int(np.random.default_rng([int(seed), salt, scene]).integers(2 ** 62))
+            plan = DrivePlan(split, sequence, day, per_split[split], drive_seed, int(width),
+                             int(height), float(pose_tail_s), int(frame_ms))
+            if balance:
+                d_lr, d_ud = turn_and_slope_counts(_make(plan, plan_only=True))
+                mirror, flip = lr * d_lr > 0, ud * d_ud > 0
+                if mirror or flip:
+                    plan = dataclasses.replace(plan, mirror=mirror, flip_grade=flip)
+                    # Mirrored swerves and thresholds make it not quite the negation.
+                    d_lr, d_ud = turn_and_slope_counts(_make(plan, plan_only=True))
+                lr += d_lr
+                ud += d_ud
+            plans.append(plan)
+    return plans
+
+
+def _make(plan: DrivePlan, plan_only: bool = False) -> Drive:
+    return make_drive(plan.split, plan.sequence, plan.start, plan.frames, plan.seed, plan.width,
+                      plan.height, pose_tail_s=plan.pose_tail_s, mirror=plan.mirror,
+                      flip_grade=plan.flip_grade, plan_only=plan_only, frame_ms=plan.frame_ms)
+
+
+def _frame_counts(frames, splits: Sequence[str]) -> Dict[str, int]:
+    if isinstance(frames, Mapping):
+        missing = [sp for sp in splits if sp not in frames]
+        if missing:
+            raise ValueError(f'frames has no count for split(s) {missing}')
+        out = {sp: int(frames[sp]) for sp in splits}
+    else:
+        out = {sp: int(frames) for sp in splits}
+    for sp, n in out.items():
+        if n < 2:
+            raise ValueError(f'frames must be >= 2, got {n} for split {sp!r}')
+    return out
+
+
+def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2,
+                   frames: Union[int, Mapping[str, int]] = 70, seed: int = 0, width: int = 256,
+                   height: int = 144, bags_dir=None, splits: Sequence[str] = SPLITS,
+                   bag_image: str = 'raw', progress: bool = False,
+                   supersample: Optional[int] = None, pose_tail_s: float = 0.0,
+                   balance: bool = True, bag_splits: Optional[Sequence[str]] = None,
+                   workers: int = 1, frame_ms: int = FRAME_MS) -> Path:
+    """Generate a synthetic ORAD-3D root at ``out`` (``out/<split>/<sequence>/...``).
+
+    Args:
+        out: the dataset root to write (created; existing drives of the same name are
+            overwritten).
+        scenes: drives per split (an int for all, or a mapping / sequence per split).
+        frames: image frames per drive, an int or a mapping per split.
+        seed: everything is a deterministic function of it (and of the other arguments).
+        width, height: image size; the calibration scales with it.
+        bags_dir: when given, each drive is also written as a rosbag2 MCAP folder at
+            ``bags_dir/<split>/<sequence>``.
+        splits: split folder names.
+        bag_image: ``raw`` (sensor_msgs/Image rgb8) or ``compressed`` (CompressedImage jpeg).
+        progress: print one line per drive.
+        supersample: render at this factor and downsample (default: 2 for images up to
+            160x120, else 1).
+        pose_tail_s: seconds of poses (and odometry) after each drive's last image, so that
+            every image frame has its future trajectory (0: one pose per image, as ORAD-3D).
+        balance: mirror drives / flip their grades so that each split holds about as many
+            clear left as right turns and climbs as descents (see ``plan_world``).
+        bag_splits: the splits written as bags (default: all, when ``bags_dir`` is given).
+        workers: processes writing drives (Linux; the world is the same for any number).
+        frame_ms: time between frames (and poses), ms: 100 is ORAD-3D's 10 Hz.
+
+    Returns:
+        The root path.
+
+    Raises:
+        ValueError: on a bad count, size or bag image mode.
+    """
+    if bag_image not in ('raw', 'compressed'):
+        raise ValueError(f"bag_image must be 'raw' or 'compressed', got {bag_image!r}")
+    camera_calibration(int(width), int(height))   # validates the size
+    plans = plan_world(scenes, frames, seed, splits, int(width), int(height),
+                       float(pose_tail_s), balance, int(frame_ms))
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    for split in splits:
+        (root / split).mkdir(exist_ok=True)
+    bag_for = set(splits if bag_splits is None else bag_splits)
+
+    def write(part: Sequence[DrivePlan], first: bool) -> List[str]:
+        lines = []
+        for plan in part:
+            start = time.perf_counter()
+            drive = _make(plan)
+            bags = Path(bags_dir) if bags_dir is not None and plan.split in bag_for else None
+            write_drive(drive, root, bags, bag_image, supersample=supersample)
+            lines.append(f'{plan.split}/{plan.sequence}: {plan.frames} frames in '
+                         f'{time.perf_counter() - start:.1f} s')
+            if progress and first:
+                print(lines[-1], file=sys.stderr, flush=True)
+        return lines
+
+    from offroad_vla_training.data.forked import can_fork, map_parts
+
+    if int(workers) > 1 and len(plans) > 1 and can_fork():
+        # Interleaved, so every process gets drives of every split.
+        order = [plans[i::int(workers)] for i in range(int(workers))]
+        flat = [p for group in order for p in group]
+        results = map_parts(write, flat, parts=int(workers), min_part=1)
+        if progress:
+            for lines in results[1:]:
+                for line in lines:
+                    print(line, file=sys.stderr, flush=True)
+    else:
+        write(plans, True)
+    return root
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog='offroad_vla_synthetic',
+        description='Write a synthetic off-road world in the ORAD-3D layout '
+                    '(and optionally as rosbag2 MCAP bags).')
+    parser.add_argument('--out', required=True, type=Path, help='dataset root to write')
+    parser.add_argument('--scenes', type=int, default=2, help='drives per split')
+    parser.add_argument('--frames', type=int, default=200, help='frames per drive (10 Hz)')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--width', type=int, default=640)
+    parser.add_argument('--height', type=int, default=360)
+    parser.add_argument('--splits', nargs='+', default=list(SPLITS))
+    parser.add_argument('--bags', type=Path, default=None,
+                        help='also write each drive as a rosbag2 MCAP folder under this dir')
+    parser.add_argument('--bag-image', choices=('raw', 'compressed'), default='raw')
+    parser.add_argument('--pose-tail', type=float, default=0.0, metavar='SECONDS',
+                        help='poses logged this long after the last image of each drive, so '
+                             'every image has its future (default: 0, one pose per image)')
+    parser.add_argument('--no-balance', action='store_true',
+                        help='do not mirror drives to balance left/right turns and slopes')
+    parser.add_argument('--workers', type=int, default=1, help='processes writing drives')
+    parser.add_argument('--frame-ms', type=int, default=FRAME_MS,
+                        help='time between frames in ms (default: %(default)s, 10 Hz)')
+    parser.add_argument('--quiet', action='store_true')
+    args = parser.parse_args(argv)
+    try:
+        generate_world(args.out, scenes=args.scenes, frames=args.frames, seed=args.seed,
+                       width=args.width, height=args.height, bags_dir=args.bags,
+                       splits=args.splits, bag_image=args.bag_image, progress=not args.quiet,
+                       pose_tail_s=args.pose_tail, balance=not args.no_balance,
+                       workers=args.workers, frame_ms=args.frame_ms)
+    except ValueError as exc:
+        parser.error(str(exc))
+    return 0

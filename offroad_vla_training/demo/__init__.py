@@ -1,0 +1,1 @@
+"""The end-to-end demo behind ``make demo`` (``python -m offroad_vla_training.demo``)."""

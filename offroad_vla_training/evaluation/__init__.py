@@ -1,0 +1,1 @@
+"""Evaluation: metrics, predictions (in-process or through the node), replay, reports."""

@@ -1,0 +1,828 @@
+"""Evaluate a planner on ORAD-3D frames or a rosbag2 drive: predictions, the paper's metrics,
+Markdown tables and pictures.
+
+    # in-process, batched
+    python -m offroad_vla_training.evaluate --dataset /data/ORAD-3D --split testing \\
+        --model Qwen/Qwen3-VL-2B-Instruct --adapter runs/sft --out eval/sft
+    # over DDS: the bag is replayed into a running planner_node and its Paths recorded
+    python -m offroad_vla_training.evaluate --bag drive/ --model M --adapter A \\
+        --through-node --out eval/node
+    # a base model with in-context demos, parsed leniently (the paper's baselines)
+    python -m offroad_vla_training.evaluate --dataset ROOT --model M \\
+        --baseline records/train.jsonl --out eval/base
+    # several runs in one table
+    python -m offroad_vla_training.evaluate --compare eval/sft eval/node --out eval
+
+Writes to ``--out``: ``predictions.jsonl`` (one row per frame: ground truth, prediction, text,
+per-frame metrics), ``metrics.json`` (DESIGN.md section 5 through ``metrics.MetricsAccumulator``,
+with the conventions, thresholds and counts used, the skip report and the run settings),
+``results.md`` (the paper's two tables: L2 at 1/2/3 s, average and failure rate; S_trav and
+S_z), ``plots/<key>_{xy,elevation,camera}.png`` for a spread of samples and ``summary.png``.
+
+Python API: ``run_evaluation(args)`` (argv list or namespace) and ``evaluate_frames(frames,
+predictions, out_dir, ...)`` for frames and predictions made elsewhere.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Union
+
+import numpy as np
+
+from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.data.frames import Frame, SkipReport
+
+PATH_TOPIC = '/planner/path'
+REASONING_TOPIC = '/planner/reasoning'
+NODE_INPUT_TOPIC = '/camera/image_raw'
+
+
+@dataclass
+class Prediction:
+    """What a planner answered for one frame (waypoints in the model frame, or None)."""
+
+    waypoints: Optional[np.ndarray]
+    description: str = ''
+    raw_text: str = ''
+    error: Optional[str] = None
+    timings: Dict[str, float] = field(default_factory=dict)
+    num_generated_tokens: int = 0
+
+    @classmethod
+    def from_plan(cls, plan) -> 'Prediction':
+        return cls(waypoints=plan.waypoints if plan.valid else None,
+                   description=plan.description, raw_text=plan.raw_text,
+                   error=plan.error, timings=dict(plan.timings or {}),
+                   num_generated_tokens=int(plan.num_generated_tokens))
+
+
+# --------------------------------------------------------------------------------------------
+# Arguments
+# --------------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='offroad_vla_evaluate', description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_argument_group('frames')
+    src.add_argument('--dataset', help='ORAD-3D root (with --split)')
+    src.add_argument('--split', default='testing')
+    src.add_argument('--target', default=None, choices=('poses', 'local_path'),
+                     help='ground truth: timed poses or the local_path polyline (default: the '
+                     "adapter's contract, else poses)")
+    src.add_argument('--bag', help='rosbag2 directory, .db3 or .mcap file')
+    src.add_argument('--image-topic', default=None)
+    src.add_argument('--pose-topic', default=None)
+    src.add_argument('--camera-xyz', type=float, nargs=3, default=(0.0, 0.0, 1.5),
+                     help='camera mount in base_link for bags without a camera transform')
+    src.add_argument('--camera-rpy', type=float, nargs=3, default=(0.0, 0.0, 0.0))
+    src.add_argument('--max-frames', type=int, default=None,
+                     help='evaluate this many frames, evenly spread over the set')
+    src.add_argument('--num-waypoints', type=int, default=None,
+                     help="default: the adapter's contract (answer_format.json), else 8")
+    src.add_argument('--dt', type=float, default=None,
+                     help="seconds between waypoints (default: the contract's, else 0.5)")
+    model = p.add_argument_group('planner')
+    model.add_argument('--model', help='base model: Hugging Face id or local folder')
+    model.add_argument('--adapter', default=None, help='LoRA adapter folder')
+    model.add_argument('--baseline', default=None, metavar='RECORDS',
+                       help='SFT records to pick in-context demos from; lenient parsing')
+    model.add_argument('--mode', default=None, choices=('reason', 'trajectory_only'),
+                       help="default: the adapter's contract, else reason")
+    model.add_argument('--decimals', type=int, default=None,
+                       help="decimals of the trajectory text (default: the adapter's "
+                            'contract, else 2)')
+    model.add_argument('--image-max-pixels', type=int, default=None,
+                       help="image budget (default: the contract's, else 65536)")
+    model.add_argument('--image-min-pixels', type=int, default=None,
+                       help="least pixels the processor resizes to (default: the contract's)")
+    model.add_argument('--force-descriptions', default=None, metavar='RECORDS',
+                       help='SFT records of the evaluated frames (reason mode): their '
+                       'descriptions are forced in and only the trajectory is decoded '
+                       '(teacher-forced language; frames without a record are left out)')
+    model.add_argument('--allow-contract-mismatch', action='store_true',
+                       help='accept settings that contradict the adapter\'s contract '
+                       '(warned loudly; plans will suffer)')
+    model.add_argument('--decoding', default='auto', choices=('auto', 'constrained', 'free'),
+                       help='constrained trajectory grammar or free text; auto: free with '
+                            '--baseline (the paper\'s protocol), constrained otherwise')
+    model.add_argument('--device', default='auto')
+    model.add_argument('--dtype', default='auto')
+    model.add_argument('--max-new-tokens', type=int, default=None)
+    model.add_argument('--batch-size', type=int, default=4)
+    node = p.add_argument_group('through the node')
+    node.add_argument('--through-node', action='store_true',
+                      help='replay into a planner_node process and record its Paths')
+    node.add_argument('--rate', type=float, default=1.0, help='replay speed factor')
+    node.add_argument('--node-timeout', type=float, default=300.0,
+                      help='seconds for the node to load its model and subscribe')
+    node.add_argument('--step-timeout', type=float, default=120.0,
+                      help='seconds to wait for the node to answer one frame')
+    out = p.add_argument_group('output')
+    out.add_argument('--out', required=True, help='output folder')
+    out.add_argument('--name', default=None, help='method name in the tables')
+    out.add_argument('--plots', type=int, default=12, help='samples to draw (0: none)')
+    out.add_argument('--failure-threshold', type=float, default=2.0)
+    out.add_argument('--compare', nargs='+', default=None, metavar='RUN',
+                     help='only tabulate these earlier runs (folders with metrics.json)')
+    out.add_argument('--no-progress', action='store_true')
+    return p
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if args.compare:
+        return
+    if bool(args.dataset) == bool(args.bag):
+        raise ValueError('give exactly one of --dataset ROOT or --bag BAG')
+    if not args.model:
+        raise ValueError('--model is required (a Hugging Face id or a local folder)')
+    if args.through_node and args.baseline:
+        raise ValueError('--baseline cannot go --through-node: planner_node has no in-context '
+                         'demo parameter; evaluate baselines in-process')
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError(f'--max-frames must be >= 1, got {args.max_frames}')
+    if args.batch_size < 1:
+        raise ValueError(f'--batch-size must be >= 1, got {args.batch_size}')
+
+
+def run_name(args: argparse.Namespace) -> str:
+    if args.name:
+        return args.name
+    base = Path(str(args.adapter or args.model).rstrip('/')).name or 'model'
+    if args.baseline:
+        base += ' (in-context)'
+    if args.through_node:
+        base += ' via node'
+    return base
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+# --------------------------------------------------------------------------------------------
+
+def load_frames(args: argparse.Namespace, out: Path, report: SkipReport) -> tuple:
+    """(frames, source description) from ``--dataset``/``--split`` or ``--bag``."""
+    if args.dataset:
+        from offroad_vla_training.data.orad3d import OradDataset
+
+        dataset = OradDataset(args.dataset)
+        frames = list(_progress(dataset.iter_frames(args.split, target=args.target,
+                                                    num_waypoints=args.num_waypoints,
+                                                    dt=args.dt, report=report),
+                                args, desc=f'reading {args.split}', unit='frame'))
+        return frames, {'kind': 'orad3d', 'root': str(dataset.root), 'split': args.split,
+                        'target': args.target}
+    from offroad_vla_training.data.bags import read_bag_frames
+
+    got = read_bag_frames(args.bag, out / 'images', image_topic=args.image_topic,
+                          pose_topic=args.pose_topic, num_waypoints=args.num_waypoints,
+                          dt=args.dt, report=report, camera_xyz=tuple(args.camera_xyz),
+                          camera_rpy=tuple(args.camera_rpy), progress=not args.no_progress)
+    source = {'kind': 'bag', **{k: v for k, v in got.info.items() if k != 'messages'},
+              'messages': got.info.get('messages')}
+    if got.error is not None:
+        # The readable part is evaluated; the error is reported, not swallowed.
+        print(f'offroad_vla_evaluate: warning: {got.error}', file=sys.stderr)
+        source['error'] = str(got.error)
+    return got.frames, source
+
+
+def select_frames(frames: Sequence[Frame], max_frames: Optional[int]) -> List[Frame]:
+    """At most ``max_frames`` frames, evenly spread (first and last included)."""
+    frames = list(frames)
+    if max_frames is None or len(frames) <= max_frames:
+        return frames
+    idx = np.unique(np.round(np.linspace(0, len(frames) - 1, max_frames)).astype(int))
+    return [frames[i] for i in idx]
+
+
+def _progress(iterable, args, **kw):
+    if getattr(args, 'no_progress', False):
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, **kw)
+
+
+def read_rgb(path) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f'cannot read image {path}')
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+# --------------------------------------------------------------------------------------------
+# Predictions: in-process
+# --------------------------------------------------------------------------------------------
+
+def resolve_contract(args: argparse.Namespace) -> dict:
+    """Fill the unset contract settings of ``args`` from the adapter's (or model's)
+    ``answer_format.json``; returns what the report records (source, contract, settings,
+    and which settings were given).
+
+    Raises:
+        ValueError (answer_format.ContractMismatch): a given setting contradicts the contract.
+    """
+    from offroad_vla_planner import answer_format
+
+    contract, where = answer_format.find_contract(args.adapter, args.model)
+    # Each setting of the contract (answer_format.SETTINGS) is an option of the same name.
+    given = {name: getattr(args, name) for name in answer_format.SETTINGS}
+    settings = answer_format.resolve(contract, given, source=where,
+                                     allow_mismatch=args.allow_contract_mismatch)
+    args.given_settings = {k: v for k, v in given.items() if v is not None}
+    for name, value in settings.items():
+        setattr(args, name, value)
+    return {'source': where, 'contract': None if contract is None else contract.to_dict(),
+            'settings': settings, 'given': args.given_settings}
+
+
+def make_planner(args: argparse.Namespace):
+    from offroad_vla_planner.policy import VlaPlanner
+
+    # Settings resolved from the contract are passed as given: they equal the contract's.
+    return VlaPlanner(args.model, adapter=args.adapter, device=args.device, dtype=args.dtype,
+                      num_waypoints=args.num_waypoints, mode=args.mode, dt=args.dt,
+                      decimals=args.decimals, target=args.target,
+                      max_pixels=args.image_max_pixels, min_pixels=args.image_min_pixels,
+                      max_new_tokens=args.max_new_tokens, baseline_demos=args.baseline,
+                      constrained=constrained_decoding(args),
+                      allow_contract_mismatch=args.allow_contract_mismatch)
+
+
+def constrained_decoding(args: argparse.Namespace) -> bool:
+    """Whether the planner decodes with the trajectory grammar (see ``--decoding``)."""
+    if args.decoding == 'auto':
+        return not args.baseline
+    return args.decoding == 'constrained'
+
+
+def record_descriptions(path: Union[str, Path]) -> Dict[tuple, str]:
+    """{(sequence, timestamp): description} of SFT records (the text before the marker)."""
+    from offroad_vla_planner.trajectory import split_completion
+    from offroad_vla_training.common.jsonl import read_jsonl
+
+    out = {}
+    for record in read_jsonl(path):
+        meta = record.get('meta') or {}
+        text = ''.join(part.get('text', '') for message in record.get('completion') or ()
+                       for part in message.get('content') or () if isinstance(part, dict))
+        description, body = split_completion(text)
+        if body is not None and description and 'sequence' in meta:
+            out[(str(meta['sequence']), str(meta['timestamp']))] = description
+    return out
+
+
+def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
+                       progress: bool = True,
+                       descriptions: Optional[Dict[tuple, str]] = None
+                       ) -> Dict[str, Prediction]:
+    """Batched ``plan_batch`` over the frames' images; {frame key: Prediction}.
+
+    ``descriptions`` ({(sequence, timestamp): text}, every frame's) are forced in before the
+    trajectory (``VlaPlanner.plan_batch``).
+    """
+    out: Dict[str, Prediction] = {}
+    batches = [frames[i:i + batch_size] for i in range(0, len(frames), batch_size)]
+    if progress:
+        from tqdm import tqdm
+
+        batches = tqdm(batches, desc='planning', unit='batch')
+    for batch in batches:
+        images, ok = [], []
+        for frame in batch:
+            try:
+                images.append(read_rgb(frame.image_path))
+                ok.append(frame)
+            except ValueError as exc:
+                out[frame.key] = Prediction(None, error=str(exc))
+        if not images:
+            continue
+        try:
+            if descriptions is None:
+                plans = planner.plan_batch(images)
+            else:
+                plans = planner.plan_batch(images, [
+                    descriptions[(f.sequence, str(f.timestamp))] for f in ok])
+        except Exception as exc:  # a failing batch fails its frames, not the run
+            for frame in ok:
+                out[frame.key] = Prediction(None, error=f'planner raised {type(exc).__name__}: '
+                                                        f'{exc}')
+            continue
+        for frame, plan in zip(ok, plans):
+            out[frame.key] = Prediction.from_plan(plan)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Predictions: through planner_node over DDS
+# --------------------------------------------------------------------------------------------
+
+class _Child:
+    """A child process with its output in a log file, stopped by PID (SIGINT, then SIGKILL)."""
+
+    def __init__(self, name: str, cmd: List[str], log: Path, env: dict):
+        self.name = name
+        self.log = log
+        handle = open(log, 'w')
+        self.proc = subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env)
+        handle.close()
+
+    def output(self, tail: int = 3000) -> str:
+        try:
+            return self.log.read_text(errors='replace')[-tail:]
+        except OSError:
+            return ''
+
+    def stop(self, timeout: float = 15.0) -> Optional[int]:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                segments = _shm_of(self.proc.pid)
+                self.proc.kill()
+                self.proc.wait(10)
+                _remove_orphaned(segments)
+        return self.proc.returncode
+
+
+def _shm_of(pid: int) -> set:
+    """/dev/shm files a process maps (Fast DDS segments), to clean up after a SIGKILL."""
+    found = set()
+    try:
+        with open(f'/proc/{pid}/maps') as maps:
+            for line in maps:
+                idx = line.find('/dev/shm/')
+                if idx >= 0:
+                    found.add(line[idx:].strip().replace(' (deleted)', ''))
+    except OSError:
+        pass
+    return found
+
+
+def _remove_orphaned(paths: set) -> None:
+    used = set()
+    for entry in os.listdir('/proc'):
+        if entry.isdigit():
+            used |= _shm_of(int(entry)) & paths
+    for path in paths - used:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+
+def write_frames_bag(frames: Sequence[Frame], path: Path, topic: str = NODE_INPUT_TOPIC) -> Path:
+    """A bag of the frames' images (rgb8 Image at their own stamps), to replay into the node."""
+    from offroad_vla_training.data.bag_writer import BagWriter, Messages
+
+    with BagWriter(path) as bag:
+        msgs = Messages(bag.store)
+        for frame in frames:
+            ns = int(frame.timestamp) * 1_000_000
+            bag.write(topic, 'sensor_msgs/msg/Image', ns,
+                      msgs.image(ns, read_rgb(frame.image_path)))
+    return path
+
+
+def node_topic_settings(image_topic: str, image_type: str) -> Dict[str, str]:
+    """planner_node parameters that make it subscribe to ``image_topic`` of ``image_type``.
+
+    Raises:
+        ValueError: for a CompressedImage topic not ending in ``/compressed`` (the node always
+            appends it).
+    """
+    if image_type.endswith('CompressedImage'):
+        if not image_topic.endswith('/compressed'):
+            raise ValueError(f'planner_node reads CompressedImage from <image_topic>/compressed; '
+                             f'the bag topic {image_topic!r} does not end that way')
+        return {'image_topic': image_topic[:-len('/compressed')], 'compressed': 'true'}
+    return {'image_topic': image_topic, 'compressed': 'false'}
+
+
+def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], source: dict,
+                         out: Path) -> tuple:
+    """Replay the frames' images into a planner_node process; ({key: Prediction}, info).
+
+    The node runs with ``--model``/``--adapter``; replay runs in step mode (one frame, then
+    wait for the node's answer), records ``/planner/path`` and ``/planner/reasoning`` and
+    marks each frame it sent, so every answer is matched to its frame: Paths by their header
+    stamp (the image's), texts by the frame sent last.
+    """
+    from offroad_vla_training.evaluation.replay import ensure_ros_env
+
+    env = ensure_ros_env(dict(os.environ))
+    env['PYTHONUNBUFFERED'] = '1'
+    work = Path(tempfile.mkdtemp(prefix='through_node_', dir=out))
+    if source.get('kind') == 'bag':
+        bag = Path(source['bag'])
+        image_topic, image_type = source['image_topic'], source['image_type']
+    else:
+        bag = write_frames_bag(frames, work / 'input_bag')
+        image_topic, image_type = NODE_INPUT_TOPIC, 'sensor_msgs/msg/Image'
+    settings = node_topic_settings(image_topic, image_type)
+    # use_sim_time: the node's clock is the bag's (replay --clock), so old stamps are fresh.
+    params = {'model': str(args.model), 'device': args.device, 'dtype': args.dtype,
+              'path_topic': PATH_TOPIC, 'reasoning_topic': REASONING_TOPIC,
+              'use_sim_time': 'true', **settings}
+    # Only what the user gave: the node reads the same contract for everything else.
+    given = getattr(args, 'given_settings', {})
+    for name in ('mode', 'num_waypoints', 'decimals', 'image_max_pixels'):
+        if name in given:
+            params[name] = str(given[name])
+    if args.adapter:
+        params['adapter'] = str(args.adapter)
+    if args.max_new_tokens:
+        params['max_new_tokens'] = str(args.max_new_tokens)
+    node_cmd = [sys.executable, '-m', 'offroad_vla_planner.planner_node', '--ros-args']
+    for key, value in params.items():
+        node_cmd += ['-p', f'{key}:={value}']
+    stamps = work / 'stamps.txt'
+    stamps.write_text(''.join(f'{f.timestamp}\n' for f in frames))
+    record = work / 'recording'
+    replay_cmd = [sys.executable, '-m', 'offroad_vla_training.replay', str(bag),
+                  '--topics', image_topic, '--record', str(record), '--record-topics',
+                  f'{PATH_TOPIC}:nav_msgs/msg/Path', f'{REASONING_TOPIC}:std_msgs/msg/String',
+                  '--wait-for', image_topic, PATH_TOPIC, '--wait-timeout', str(args.node_timeout),
+                  '--step-topic', REASONING_TOPIC, '--step-on', image_topic,
+                  '--step-timeout', str(args.step_timeout), '--stamps', str(stamps),
+                  '--rate', str(args.rate), '--linger', '1.0', '--progress', '--clock',
+                  '--stats', str(work / 'replay_stats.json')]
+    node = _Child('planner_node', node_cmd, work / 'planner_node.log', env)
+    replay = None
+    try:
+        replay = _Child('replay', replay_cmd, work / 'replay.log', env)
+        _follow(replay, node, len(frames), args)
+        code = replay.proc.returncode
+        if code not in (0, 1):
+            raise RuntimeError(f'replay failed (exit {code}):\n{replay.output()}\n'
+                               f'--- planner_node:\n{node.output()}')
+    finally:
+        if replay is not None:
+            replay.stop()
+        node.stop()
+    stats = json.loads((work / 'replay_stats.json').read_text())
+    predictions = read_node_recording(record, {f.timestamp: f.key for f in frames})
+    info = {'replay': stats, 'node_command': node_cmd, 'workdir': str(work),
+            'answered': len(predictions)}
+    return predictions, info
+
+
+def _follow(replay: _Child, node: _Child, total: int, args) -> None:
+    """Wait for the replay to end (progress from its step lines); fail fast if the node dies."""
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc='planning via node', unit='frame')
+    seen = 0
+    try:
+        while replay.proc.poll() is None:
+            if node.proc.poll() is not None:
+                raise RuntimeError(f'planner_node exited with {node.proc.returncode}:\n'
+                                   f'{node.output()}')
+            steps = replay.output(tail=10**9).count('"event": "step"')
+            if bar is not None and steps > seen:
+                bar.update(steps - seen)
+            seen = steps
+            time.sleep(0.1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def read_node_recording(record: Path, keys_by_timestamp: Dict[str, str]
+                        ) -> Dict[str, Prediction]:
+    """Predictions from a recording of the node's outputs (see ``predict_through_node``)."""
+    from offroad_vla_planner.trajectory import ros_to_model
+    from offroad_vla_training.data.bags import ms_timestamp, open_bag
+    from offroad_vla_training.evaluation.replay import SENT_TOPIC
+
+    predictions: Dict[str, Prediction] = {}
+    sent_at: Dict[str, int] = {}
+    current = None
+    with open_bag(record) as source:
+        for raw in source.messages():
+            msg = source.decode(raw)
+            if raw.topic == SENT_TOPIC:
+                current = ms_timestamp(int(msg.stamp.sec) * 1_000_000_000
+                                       + int(msg.stamp.nanosec))
+                sent_at[current] = raw.log_ns
+            elif raw.topic == PATH_TOPIC:
+                ts = ms_timestamp(int(msg.header.stamp.sec) * 1_000_000_000
+                                  + int(msg.header.stamp.nanosec))
+                key = keys_by_timestamp.get(ts)
+                if key is None:
+                    continue
+                ros = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
+                                for p in msg.poses], dtype=np.float64).reshape(-1, 3)
+                pred = predictions.setdefault(key, Prediction(None))
+                pred.waypoints = ros_to_model(ros) if len(ros) else None
+            elif raw.topic == REASONING_TOPIC and current is not None:
+                key = keys_by_timestamp.get(current)
+                if key is None:
+                    continue
+                pred = predictions.setdefault(key, Prediction(None))
+                pred.raw_text = str(msg.data)
+                if pred.raw_text.startswith('[no valid trajectory'):
+                    pred.error = pred.raw_text.split(']', 1)[0].lstrip('[')
+                    pred.description = pred.raw_text.split(']', 1)[-1].strip()
+                else:
+                    pred.description = pred.raw_text
+                if current in sent_at:
+                    pred.timings['node_latency_s'] = (raw.log_ns - sent_at[current]) / 1e9
+    for pred in predictions.values():
+        if pred.waypoints is None and pred.error is None:
+            pred.error = 'no Path received'
+    return predictions
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring, files, plots
+# --------------------------------------------------------------------------------------------
+
+def _jsonable(value):
+    from offroad_vla_training.evaluation.metrics import to_jsonable
+
+    return to_jsonable(value)
+
+
+def _write_text(path: Path, text: str) -> None:
+    write_text_atomic(path, text)
+
+
+def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction], out_dir,
+                    name: str = 'run', run_info: Optional[dict] = None,
+                    report: Optional[SkipReport] = None, num_plots: int = 12,
+                    failure_threshold: float = 2.0, progress: bool = True) -> dict:
+    """Score predictions against the frames and write every output into ``out_dir``.
+
+    A frame without a prediction counts as a failure (no valid trajectory). Returns the
+    content of ``metrics.json`` plus ``outputs`` (the files written).
+    """
+    from offroad_vla_training.evaluation.metrics import MetricsAccumulator, load_occupancy
+    from offroad_vla_training.evaluation import plots
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dt = frames[0].dt if frames else 0.5
+    acc = MetricsAccumulator(dt=dt, failure_threshold=failure_threshold)
+    rows = []
+    occupancy_errors = 0
+    items = _maybe_tqdm(frames, progress, desc='scoring', unit='frame')
+    for frame in items:
+        pred = predictions.get(frame.key) or Prediction(None, error='no answer')
+        occupancy = None
+        if frame.occupancy_path is not None:
+            try:
+                occupancy = load_occupancy(frame.occupancy_path)
+            except (ValueError, OSError):
+                occupancy_errors += 1
+        per_frame = acc.add(pred.waypoints, frame.waypoints, occupancy=occupancy, key=frame.key)
+        rows.append({
+            'key': frame.key, 'dataset': frame.dataset, 'split': frame.split,
+            'sequence': frame.sequence, 'timestamp': frame.timestamp,
+            'image': str(frame.image_path), 'gt': frame.waypoints,
+            'pred': pred.waypoints, 'description': pred.description,
+            'raw_text': pred.raw_text, 'error': pred.error, 'timings': pred.timings,
+            'num_generated_tokens': pred.num_generated_tokens,
+            **{k: v for k, v in per_frame.items() if k != 'key'}})
+    result = acc.result()
+    result['num_occupancy_unreadable'] = occupancy_errors
+    outputs = [out / 'predictions.jsonl', out / 'metrics.json', out / 'results.md']
+    _write_text(out / 'predictions.jsonl',
+                ''.join(json.dumps(_jsonable(r)) + '\n' for r in rows))
+    content = {'name': name, 'run': run_info or {}, 'metrics': result,
+               'skips': report.as_dict() if report is not None else None}
+    _write_text(out / 'metrics.json', json.dumps(_jsonable(content), indent=1))
+    _write_text(out / 'results.md', results_markdown([(name, result)], run_info, report))
+
+    plotted = []
+    if num_plots > 0 and rows:
+        picks = np.unique(np.round(np.linspace(0, len(rows) - 1, min(num_plots, len(rows))))
+                          .astype(int))
+        for i in _maybe_tqdm(picks, progress, desc='plots', unit='sample'):
+            row, frame = rows[i], frames[i]
+            plotted.append(plot_sample(frame, row, out / 'plots'))
+        for sample in plotted:
+            outputs += [Path(p) for p in sample['files']]
+    rows_json = [_jsonable(r) for r in rows]
+    plots.plot_summary(rows_json, _jsonable(result), out / 'summary.png', title=name)
+    outputs.append(out / 'summary.png')
+    content['outputs'] = [str(p) for p in outputs]
+    content['plotted'] = plotted
+    return content
+
+
+def plot_sample(frame: Frame, row: dict, folder: Path) -> dict:
+    """XY, elevation and camera-image pictures of one frame; their files and drawn pixels."""
+    from offroad_vla_training.evaluation import plots
+
+    folder.mkdir(parents=True, exist_ok=True)
+    gt, pred = frame.waypoints, row['pred']
+    title = f'{frame.key}  final L2 ' + (f'{row["final_l2"]:.2f} m' if row.get('final_l2')
+                                         is not None else 'n/a')
+    sample = {'key': frame.key, 'files': [], 'pixels': {}}
+    xy = plots.plot_xy(gt, pred, folder / f'{frame.key}_xy.png', title=title)
+    elev = plots.plot_elevation(gt, pred, folder / f'{frame.key}_elevation.png', title=title)
+    sample['files'] += [xy['path'], elev['path']]
+    sample['pixels'].update(xy=xy['pixels'], elevation=elev['pixels'])
+    if frame.calib is not None:
+        try:
+            cam = plots.plot_on_image(frame.image_path, frame.calib, gt, pred,
+                                      folder / f'{frame.key}_camera.png')
+            sample['files'].append(cam['path'])
+            sample['pixels']['camera'] = cam['pixels']
+        except ValueError as exc:
+            sample['camera_error'] = str(exc)
+    return sample
+
+
+def _maybe_tqdm(items, progress: bool, **kw):
+    if not progress:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, **kw)
+
+
+# --------------------------------------------------------------------------------------------
+# Tables
+# --------------------------------------------------------------------------------------------
+
+def _num(value, digits: int = 2, scale: float = 1.0) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return 'n/a'
+    return f'{scale * value:.{digits}f}'
+
+
+def results_markdown(runs: Sequence[tuple], run_info: Optional[dict] = None,
+                     report: Optional[SkipReport] = None, convention: str = 'window') -> str:
+    """The paper's two tables for one or more ``(name, metrics result)`` runs, with notes."""
+    lines = ['# Evaluation results', '']
+    if run_info:
+        src = run_info.get('source', {})
+        what = (f'bag `{src.get("bag")}`' if src.get('kind') == 'bag'
+                else f'ORAD-3D `{src.get("root")}` split `{src.get("split")}`'
+                if src.get('kind') == 'orad3d' else '')
+        if what:
+            lines += [f'Frames from {what}; model `{run_info.get("model")}`'
+                      + (f', adapter `{run_info["adapter"]}`' if run_info.get('adapter') else '')
+                      + (', in-context demos' if run_info.get('baseline') else '')
+                      + ('; through planner_node over DDS' if run_info.get('through_node')
+                         else '; in-process') + '.', '']
+    lines += ['## Planar accuracy', '',
+              '| Method | L2 1s (m) | L2 2s (m) | L2 3s (m) | L2 avg (m) | Failure rate (%) |',
+              '|---|---:|---:|---:|---:|---:|']
+    for name, m in runs:
+        l2 = m['l2'][convention]
+        lines.append(f'| {name} | {_num(l2["1s"])} | {_num(l2["2s"])} | {_num(l2["3s"])} | '
+                     f'{_num(l2["avg"])} | {_num(m["failure_rate"], 2, 100.0)} |')
+    lines += ['', '## Terrain awareness', '',
+              '| Method | S_trav (higher is better) | S_z (lower is better) |', '|---|---:|---:|']
+    for name, m in runs:
+        lines.append(f'| {name} | {_num(m["s_trav"]["mean"], 3)} | '
+                     f'{_num(m["s_z"]["mean"], 3)} |')
+    lines += ['', '## Conventions and counts', '']
+    first = runs[0][1]['parameters'] if runs else {}
+    if first:
+        lines.append(f'- L2: XY distance per waypoint of the same time index (waypoint i at '
+                     f'(i + 1) x {first["l2"]["dt"]:g} s); `{convention}` convention (mean over '
+                     'waypoints with time in (T-1, T]); `cumulative` and `point` are in '
+                     'metrics.json. avg = mean of 1/2/3 s.')
+        lines.append(f'- Failure: no parseable trajectory, or final-waypoint XY L2 > '
+                     f'{first["failure"]["threshold_m"]:g} m.')
+        trav = first['s_trav']
+        lines.append(f'- S_trav: alpha {trav["alpha"]:g}, K {trav["k"]}, D '
+                     f'{trav["thresholds"]}, lambda {trav["lam"]:g}; non-traversable labels '
+                     f'{trav["non_traversable_labels"]}. S_z: weights {first["s_z"]["weights"]}'
+                     f', step {first["s_z"]["step"]:g} m, up to {first["s_z"]["max_dist"]:g} m.')
+    for name, m in runs:
+        lines.append(f'- {name}: {m["num_frames"]} frames, {m["num_parse_failures"]} without a '
+                     f'valid trajectory, {m["num_failures"]} failures; S_trav defined for '
+                     f'{m["s_trav"]["num_defined"]} ({m["s_trav"]["num_undefined"]} undefined, '
+                     f'{m["s_trav"]["num_without_occupancy"]} without occupancy); S_z defined '
+                     f'for {m["s_z"]["num_defined"]}.')
+    if report is not None and report.skipped:
+        reasons = ', '.join(f'{n} {r}' for r, n in report.counts.most_common())
+        lines.append(f'- Frames skipped before evaluation: {report.skipped} ({reasons}).')
+    return '\n'.join(lines) + '\n'
+
+
+def compare_runs(run_dirs: Sequence[Union[str, Path]], out_dir=None) -> str:
+    """One table over several runs' ``metrics.json``; written to ``out_dir/comparison.md``.
+
+    Raises:
+        ValueError: naming a run folder without a readable metrics.json.
+    """
+    runs = []
+    for run in run_dirs:
+        path = Path(run) / 'metrics.json'
+        try:
+            content = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f'--compare {run}: cannot read {path}: {exc}') from None
+        runs.append((content.get('name') or Path(run).name, _restore_nan(content['metrics'])))
+    text = results_markdown(runs)
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        _write_text(Path(out_dir) / 'comparison.md', text)
+    return text
+
+
+def _restore_nan(value):
+    if isinstance(value, dict):
+        return {k: _restore_nan(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_restore_nan(v) for v in value]
+    return math.nan if value is None else value
+
+
+# --------------------------------------------------------------------------------------------
+# Entry points
+# --------------------------------------------------------------------------------------------
+
+def run_evaluation(args: Union[argparse.Namespace, Sequence[str], None] = None) -> dict:
+    """Run one evaluation (or a comparison) as the CLI would; returns the metrics.json content
+    (with ``outputs``), or ``{'comparison': markdown}`` for ``--compare``.
+
+    Raises:
+        ValueError: bad arguments (named) or unreadable inputs.
+    """
+    if not isinstance(args, argparse.Namespace):
+        args = build_parser().parse_args(args)
+    _check_args(args)
+    if args.compare:
+        return {'comparison': compare_runs(args.compare, args.out)}
+    out = Path(args.out)
+    contract = resolve_contract(args)
+    if args.force_descriptions and (args.mode != 'reason' or args.baseline
+                                    or not constrained_decoding(args)):
+        raise ValueError('--force-descriptions needs reason mode with constrained decoding '
+                         f'and no --baseline (mode is {args.mode!r})')
+    out.mkdir(parents=True, exist_ok=True)
+    report = SkipReport()
+    frames, source = load_frames(args, out, report)
+    selected = select_frames(frames, args.max_frames)
+    descriptions = None
+    if args.force_descriptions:
+        descriptions = record_descriptions(args.force_descriptions)
+        described = [f for f in selected if (f.sequence, str(f.timestamp)) in descriptions]
+        print(f'forced descriptions from {args.force_descriptions}: {len(described)} of '
+              f'{len(selected)} frames have one', file=sys.stderr)
+        selected = described
+    if not selected:
+        raise ValueError(f'no usable frames to evaluate:\n{report.summary()}')
+    run_info = {'model': args.model, 'adapter': args.adapter, 'baseline': args.baseline,
+                'mode': args.mode, 'constrained_decoding': constrained_decoding(args),
+                'through_node': bool(args.through_node), 'source': source,
+                'num_frames_available': len(frames), 'num_frames_evaluated': len(selected),
+                'num_waypoints': args.num_waypoints, 'dt': args.dt, 'contract': contract,
+                'forced_descriptions': args.force_descriptions}
+    t0 = time.perf_counter()
+    if args.through_node:
+        predictions, node_info = predict_through_node(args, selected, source, out)
+        run_info['node'] = node_info
+    else:
+        planner = make_planner(args)
+        predictions = predict_in_process(planner, selected, args.batch_size,
+                                         progress=not args.no_progress,
+                                         descriptions=descriptions)
+    run_info['planning_s'] = time.perf_counter() - t0
+    return evaluate_frames(selected, predictions, out, name=run_name(args), run_info=run_info,
+                           report=report, num_plots=args.plots,
+                           failure_threshold=args.failure_threshold,
+                           progress=not args.no_progress)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Console script ``offroad_vla_evaluate``."""
+    from offroad_vla_training.data.bags import BagReadError
+
+    try:
+        result = run_evaluation(argv)
+    except (ValueError, FileNotFoundError, BagReadError, RuntimeError) as exc:
+        print(f'offroad_vla_evaluate: error: {exc}', file=sys.stderr)
+        return 2
+    if 'comparison' in result:
+        print(result['comparison'])
+        return 0
+    metrics = result['metrics']
+    l2 = metrics['l2']['window']
+    print(f'{metrics["num_frames"]} frames: L2 avg {_num(l2["avg"])} m, failure rate '
+          f'{_num(metrics["failure_rate"], 2, 100.0)} %, S_trav '
+          f'{_num(metrics["s_trav"]["mean"], 3)}, S_z {_num(metrics["s_z"]["mean"], 3)}; '
+          f'outputs in {result["outputs"][0].rsplit("/", 1)[0]}')
+    return 1 if result['run'].get('source', {}).get('error') else 0

@@ -1,0 +1,1 @@
+"""Language: the two-stage refinement of captions into action-aligned descriptions."""

@@ -1,0 +1,1 @@
+"""Records: SFT records and ORPO preference pairs (with hard negatives) from frames."""

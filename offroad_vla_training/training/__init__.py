@@ -1,0 +1,1 @@
+"""Training: configs, collators, LoRA SFT and ORPO, the tiny test model."""
