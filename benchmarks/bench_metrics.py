@@ -24,8 +24,8 @@ os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 import numpy as np  # noqa: E402
 
-from offroad_vla_training.evaluation import metrics as M  # noqa: E402
 from offroad_vla_training.data import occupancy as G  # noqa: E402
+from offroad_vla_training.evaluation import metrics as M  # noqa: E402
 
 
 def make_grid(rng: np.random.Generator) -> np.ndarray:

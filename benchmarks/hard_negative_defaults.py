@@ -25,8 +25,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offroad_vla_training.records import preference  # noqa: E402
 from offroad_vla_training.data.orad3d import OradDataset, local_path_target  # noqa: E402
+from offroad_vla_training.records import preference  # noqa: E402
 
 REAL = REPO / 'test' / 'data' / 'orad3d_real' / 'test_frames_claude_haiku_outputs.jsonl'
 EXCLUDE = preference.DEFAULT_EXCLUDE_S

@@ -1,6 +1,6 @@
 """The one source of the planner's prompt text and chat messages (no torch, no ROS).
 
-Training records (``offroad_vla_training.records.format``) and the onboard planner
+Training records (``offroad_vla_training.records``) and the onboard planner
 (``offroad_vla_planner.policy``) both build their messages here, so the text a model was
 trained on is exactly the text it sees on the vehicle. Messages use the TRL / Hugging Face
 conversational layout: ``{"role": ..., "content": [{"type": "image"} | {"type": "text", ...}]}``.

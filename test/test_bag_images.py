@@ -141,7 +141,7 @@ def test_png_level_words_and_the_builder_flags(tmp_path, capsys):
 def test_a_bag_is_read_once_and_later_passes_replay_it(tmp_path):
     import shutil
 
-    from offroad_vla_training.records.format import BagSource
+    from offroad_vla_training.data.sources import BagSource
 
     bag = tmp_path / 'drive'
     write_arc_bag(bag, duration=5.0, image_kind='jpeg')

@@ -64,7 +64,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     # adapters -> evaluate: every run scored the same held-out frames with its own model.
     keys = None
     for name, (adapter, *_) in demo.EVAL_RUNS.items():
-        folder = demo._eval_dir(layout, name)
+        folder = demo.eval_dir(layout, name)
         content = json.loads((folder / 'metrics.json').read_text())
         assert content['metrics']['num_frames'] == scale.eval_frames
         assert (content['run']['adapter'] or None) == (
@@ -115,7 +115,7 @@ def test_equal_budgets_and_seed_folders(tmp_path):
     layout = demo.Layout(tmp_path)
     assert demo.adapter_dir(layout, 'orpo', 0) == tmp_path / 'models' / 'orpo'
     assert demo.adapter_dir(layout, 'orpo', 2) == tmp_path / 'models' / 'orpo_seed2'
-    assert demo._eval_dir(layout, 'SFT, raw language', 1).name == 'sft_raw_language_seed1'
+    assert demo.eval_dir(layout, 'SFT, raw language', 1).name == 'sft_raw_language_seed1'
     # More seeds redo the arms, not the world, records or base.
     one, three = demo.SCALES['tiny'], dataclasses.replace(demo.SCALES['tiny'], seeds=3)
     for stage in demo.STAGES:

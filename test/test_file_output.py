@@ -38,7 +38,7 @@ def test_streamed_and_text_outputs_are_atomic_and_get_the_usual_permissions(tmp_
     """``open_atomic`` and ``write_text_atomic`` (records, metrics, plots, reports): the file
     appears whole or not at all, an error keeps the older file, and new files get 0666 less
     the umask like any other file (``tempfile.mkstemp`` made them 0600)."""
-    from offroad_vla_training.records import format as records
+    from offroad_vla_training.records import cli as records
 
     old_umask = os.umask(0o022)
     try:

@@ -161,7 +161,7 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
                 'settings': {'mode': 'reason', 'num_waypoints': 8, 'decimals': 1,
                              'image_max_pixels': 12288}}
     for name, predictions in answers.items():
-        evaluate.evaluate_frames(frames, predictions, demo._eval_dir(layout, name), name=name,
+        evaluate.evaluate_frames(frames, predictions, demo.eval_dir(layout, name), name=name,
                                  run_info={**run_info, 'contract': contract}, num_plots=0,
                                  progress=False)
     # An extra floor folder the demo may provide (a model, not image-blind).
@@ -173,7 +173,7 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
     for kind in floors.KINDS:
         assert floors.floor_is_current(floors.floor_dir(layout.evals, kind),
                                        layout.records / 'sft_refined_train.jsonl',
-                                       demo._eval_dir(layout, 'SFT, raw language'))
+                                       demo.eval_dir(layout, 'SFT, raw language'))
         row = next(line for line in text.splitlines()
                    if line.startswith(f'| {floors.NAMES[kind]} | image-blind floor |'))
         assert row.count('[') >= 3 and f'| {len(frames)} / 2 |' in row

@@ -10,8 +10,8 @@ from hypothesis import given, settings, strategies as st
 from scipy import ndimage
 
 from offroad_vla_planner.trajectory import parse_trajectory_lenient
-from offroad_vla_training.evaluation import metrics as M
 from offroad_vla_training.data import occupancy as G
+from offroad_vla_training.evaluation import metrics as M
 
 ROAD, ROCK, WATER, GRASS = 0, 7, 4, 6
 

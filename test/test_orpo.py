@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from offroad_vla_training.training.config import OrpoConfig, SftConfig, parse_config
 from offroad_vla_planner.answer_format import read_format
 from offroad_vla_planner.prompting import user_prompt
+from offroad_vla_training.training.config import OrpoConfig, SftConfig, parse_config
 from training_records import DECIMALS, NUM_WAYPOINTS, write_records
 
 

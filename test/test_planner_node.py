@@ -1102,8 +1102,8 @@ def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
     plans from the same contract."""
     from helpers.camera import frame
     from offroad_vla_planner.policy import VlaPlanner
-    from offroad_vla_training.training.sft import run_sft
     from offroad_vla_training.training.config import SftConfig, parse_config
+    from offroad_vla_training.training.sft import run_sft
     from training_records import NUM_WAYPOINTS, write_records
 
     records = write_records(tmp_path / 'records')

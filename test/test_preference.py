@@ -9,8 +9,8 @@ import pytest
 
 from offroad_vla_planner.prompting import prompt_messages
 from offroad_vla_planner.trajectory import parse_trajectory, split_completion
-from offroad_vla_training.records import build_orpo
 from offroad_vla_training.data.orad3d import local_path_target
+from offroad_vla_training.records import build_orpo
 from offroad_vla_training.records.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
                                                      DEFAULT_MIN_DZ, SCENE_WINDOW_S, distances,
                                                      frame_times, hard_negatives, negatives,

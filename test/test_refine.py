@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offroad_vla_training.language import refine
 from offroad_vla_training.data.frames import SkipReport
 from offroad_vla_training.data.orad3d import OradDataset
+from offroad_vla_training.language import refine
 from offroad_vla_training.language.refine import (MotionPool, OfflineRefiner, RefineConfig,
                                                   motion_features, obstacles_near_path)
 

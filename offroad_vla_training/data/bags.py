@@ -36,6 +36,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from offroad_vla_planner.trajectory import ros_to_model
+from offroad_vla_training.common.progress import progress_bar
 from offroad_vla_training.data.bag_images import (DEFAULT_CAMERA_XYZ, DEFAULT_PNG,
                                                   calibration_from, default_camera_pose,
                                                   image_file, png_params, write_image)
@@ -298,11 +299,7 @@ class _Converter:
 
     def run(self, progress: bool, png_level, workers: int) -> Iterator[Frame]:
         """Read the bag, yielding each kept frame once its image file exists."""
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=self.source.message_count, desc=f'bag {self.sequence}', unit='msg')
+        bar = progress_bar(self.source.message_count, progress, f'bag {self.sequence}', unit='msg')
         pool = None
         if workers > 0 and not self.compressed:
             from concurrent.futures import ThreadPoolExecutor

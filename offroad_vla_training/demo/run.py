@@ -38,11 +38,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import itertools
 import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -52,6 +52,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.common.jsonl import iter_jsonl
+from offroad_vla_training.common.processes import Child, log_tail, loopback_env
+from offroad_vla_training.evaluation.report import eval_dir
 
 STAGES = ('world', 'records', 'base', 'adapters', 'evaluate', 'node', 'report')
 
@@ -209,13 +212,9 @@ def stage_done(layout: Layout, stage: str, scale: DemoScale) -> Optional[dict]:
 def mark_done(layout: Layout, stage: str, scale: DemoScale, seconds: float,
               info: Optional[dict] = None) -> None:
     layout.stages.mkdir(parents=True, exist_ok=True)
-    atomic_write(_stage_file(layout, stage), json.dumps(
+    write_text_atomic(_stage_file(layout, stage), json.dumps(
         {'stage': stage, 'settings': _settings_hash(stage, scale), 'seconds': seconds,
          **(info or {})}, indent=1))
-
-
-def atomic_write(path: Path, text: str) -> None:
-    write_text_atomic(path, text)
 
 
 def say(message: str) -> None:
@@ -235,15 +234,10 @@ class Job:
 
 
 def child_env(threads: int) -> dict:
-    env = dict(os.environ)
+    env = loopback_env(dict(os.environ))
     env.update({'OMP_NUM_THREADS': str(threads), 'MKL_NUM_THREADS': str(threads),
                 'TOKENIZERS_PARALLELISM': 'false', 'HF_HUB_OFFLINE': '1',
-                'TRANSFORMERS_OFFLINE': '1', 'PYTHONUNBUFFERED': '1',
-                # DESIGN.md section 8: DDS stays on this machine.
-                'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-                'FASTDDS_BUILTIN_TRANSPORTS': os.environ.get(
-                    'FASTDDS_BUILTIN_TRANSPORTS', 'SHM?max_msg_size=4MB&sockets_size=16MB')})
-    env.setdefault('ROS_DOMAIN_ID', str(int.from_bytes(os.urandom(2), 'little') % 100 + 1))
+                'TRANSFORMERS_OFFLINE': '1', 'PYTHONUNBUFFERED': '1'})
     return env
 
 
@@ -261,51 +255,37 @@ def run_jobs(jobs: Sequence[Job], parallel: int = 2) -> Dict[str, float]:
         while pending or running:
             while pending and len(running) < parallel:
                 job = pending.pop(0)
-                job.log.parent.mkdir(parents=True, exist_ok=True)
-                handle = open(job.log, 'w')
-                proc = subprocess.Popen([sys.executable, *job.argv], stdout=handle,
-                                        stderr=subprocess.STDOUT, env=child_env(job.threads))
-                running[job.name] = (proc, handle, time.monotonic(), job)
+                child = Child(job.name, [sys.executable, *job.argv], job.log,
+                              child_env(job.threads))
+                running[job.name] = (child, time.monotonic(), job)
                 say(f'  started {job.name} (log: {job.log})')
             time.sleep(0.5)
             for name in list(running):
-                proc, handle, t0, job = running[name]
-                code = proc.poll()
+                child, t0, job = running[name]
+                code = child.poll()
                 if code is None:
                     continue
-                handle.close()
                 del running[name]
                 seconds[name] = time.monotonic() - t0
                 if code != 0:
                     raise StageFailed(f'{name} exited with code {code}; end of {job.log}:\n'
-                                      + _tail(job.log))
+                                      + (log_tail(job.log) or '(no log)'))
                 say(f'  finished {name} in {seconds[name]:.0f} s')
             if running and time.monotonic() - last_note > 30:
                 last_note = time.monotonic()
-                for name, (_, _, t0, job) in running.items():
+                for name, (_, t0, job) in running.items():
                     say(f'  {name} ({time.monotonic() - t0:.0f} s): {_last_line(job.log)}')
     finally:
         # Failure, Ctrl-C or SIGTERM: no child outlives the demo.
-        for proc, handle, _, _ in running.values():
-            proc.terminate()
-        for proc, handle, _, _ in running.values():
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            handle.close()
+        for child, _, _ in running.values():
+            child.proc.terminate()
+        for child, _, _ in running.values():
+            child.stop(timeout=20, first=signal.SIGTERM)
     return seconds
 
 
-def _tail(path: Path, chars: int = 3000) -> str:
-    try:
-        return path.read_text(errors='replace')[-chars:]
-    except OSError:
-        return '(no log)'
-
-
 def _last_line(path: Path) -> str:
-    text = _tail(path, 2000).replace('\r', '\n').strip().splitlines()
+    text = log_tail(path, 2000).replace('\r', '\n').strip().splitlines()
     return text[-1][:160] if text else ''
 
 
@@ -573,49 +553,47 @@ def pretrain_records(sft_raw_path: Path, out_path: Path, per_frame: int = 2, see
     others = sorted(n for n in TASK_MIX if n not in ('caption',) + ALWAYS_ASKED)
     weights = np.array([TASK_MIX[n] for n in others])
     lines, counts, examples = [], {n: 0 for n in TASK_MIX}, {}
-    with open(sft_raw_path) as handle:
-        for line in handle:
-            record = json.loads(line)
-            meta = record['meta']
-            image = record['images'][0]
-            folder = Path(image).parents[1]
-            seq = sequences.get(str(folder))
-            if seq is None:
-                seq = sequences[str(folder)] = _Sequence(folder)
-            text = record['completion'][0]['content'][0]['text']
-            frame = {'timestamp': meta['timestamp'],
-                     'caption': text.split('\n<trajectory>')[0].strip()}
-            for _ in range(per_frame):
-                if rng.random() < TASK_MIX['caption']:
-                    tasks = ['caption']
-                else:
-                    extra = max(bundle - len(ALWAYS_ASKED), 0)
-                    tasks = list(ALWAYS_ASKED) + [str(n) for n in rng.choice(
-                        others, size=min(extra, len(others)), replace=False,
-                        p=weights / weights.sum())]
-                    tasks = [str(n) for n in rng.permutation(tasks[:max(bundle, 1)])]
-                qas = [(task, generic_tasks(frame, seq, rng, task)) for task in tasks]
-                qas = [(task, qa) for task, qa in qas if qa is not None]
-                if not qas:
-                    continue
-                for task, qa in qas:
-                    counts[task] += 1
-                    examples.setdefault(task, {'question': qa[0], 'answer': qa[1]})
-                if len(qas) == 1:
-                    question, answer = qas[0][1]
-                else:
-                    # One answer per line, in order (lines start like the planner's answer
-                    # lines do, with a word or a bracket).
-                    question = 'Answer each question on its own line, in order.\n' + '\n'.join(
-                        qa[0] for _, qa in qas)
-                    answer = '\n'.join(qa[1] for _, qa in qas)
-                lines.append(json.dumps(_pretrain_record(
-                    image, question, answer,
-                    {'split': meta['split'], 'sequence': meta['sequence'],
-                     'timestamp': meta['timestamp'], 'task': qas[0][0] if len(qas) == 1
-                     else 'questions', 'tasks': [task for task, _ in qas]})))
+    for record in iter_jsonl(sft_raw_path):
+        meta = record['meta']
+        image = record['images'][0]
+        folder = Path(image).parents[1]
+        seq = sequences.get(str(folder))
+        if seq is None:
+            seq = sequences[str(folder)] = _Sequence(folder)
+        text = record['completion'][0]['content'][0]['text']
+        frame = {'timestamp': meta['timestamp'],
+                 'caption': text.split('\n<trajectory>')[0].strip()}
+        for _ in range(per_frame):
+            if rng.random() < TASK_MIX['caption']:
+                tasks = ['caption']
+            else:
+                extra = max(bundle - len(ALWAYS_ASKED), 0)
+                tasks = list(ALWAYS_ASKED) + [str(n) for n in rng.choice(
+                    others, size=min(extra, len(others)), replace=False,
+                    p=weights / weights.sum())]
+                tasks = [str(n) for n in rng.permutation(tasks[:max(bundle, 1)])]
+            qas = [(task, generic_tasks(frame, seq, rng, task)) for task in tasks]
+            qas = [(task, qa) for task, qa in qas if qa is not None]
+            if not qas:
+                continue
+            for task, qa in qas:
+                counts[task] += 1
+                examples.setdefault(task, {'question': qa[0], 'answer': qa[1]})
+            if len(qas) == 1:
+                question, answer = qas[0][1]
+            else:
+                # One answer per line, in order (lines start like the planner's answer
+                # lines do, with a word or a bracket).
+                question = 'Answer each question on its own line, in order.\n' + '\n'.join(
+                    qa[0] for _, qa in qas)
+                answer = '\n'.join(qa[1] for _, qa in qas)
+            lines.append(json.dumps(_pretrain_record(
+                image, question, answer,
+                {'split': meta['split'], 'sequence': meta['sequence'],
+                 'timestamp': meta['timestamp'], 'task': qas[0][0] if len(qas) == 1
+                 else 'questions', 'tasks': [task for task, _ in qas]})))
     rng.shuffle(lines)
-    atomic_write(out_path, '\n'.join(lines) + '\n')
+    write_text_atomic(out_path, '\n'.join(lines) + '\n')
     return {'records': len(lines), 'tasks': counts, 'examples': examples,
             'per_frame': per_frame, 'questions_per_record': bundle,
             'taught': {n: PRETRAIN_TASKS[n] for n in TASK_MIX if counts[n]}}
@@ -640,14 +618,10 @@ def _corpus(layout: Layout) -> List[str]:
               for d in (1, 2)] * 50
     questions = set()
     for name in ('sft_raw_train.jsonl', 'sft_refined_train.jsonl', 'pretrain_train.jsonl'):
-        with open(layout.records / name) as handle:
-            for i, line in enumerate(handle):
-                if i >= 600:
-                    break
-                record = json.loads(line)
-                text = record['completion'][0]['content'][0]['text']
-                texts.append(text.split('\n<trajectory>')[0])
-                questions.add(record['prompt'][-1]['content'][-1]['text'])
+        for record in itertools.islice(iter_jsonl(layout.records / name), 600):
+            text = record['completion'][0]['content'][0]['text']
+            texts.append(text.split('\n<trajectory>')[0])
+            questions.add(record['prompt'][-1]['content'][-1]['text'])
     # Questions of the generic tasks (their numbers stay digits: the tokenizer never merges
     # digits).
     texts += sorted(questions) * 10
@@ -746,12 +720,6 @@ EVAL_RUNS = {
 }
 
 
-def _eval_dir(layout: Layout, name: str, seed_index: int = 0) -> Path:
-    folder = name.lower().replace(' ', '_').replace(',', '').replace('+', 'plus')
-    folder = folder.replace('(', '').replace(')', '')
-    return layout.evals / (folder if seed_index == 0 else f'{folder}_seed{seed_index}')
-
-
 def _evaluate_options() -> set:
     from offroad_vla_training.evaluation.evaluate import build_parser
 
@@ -765,7 +733,7 @@ def stage_evaluate(layout: Layout, scale: DemoScale) -> dict:
         adapter, baseline = spec[0], spec[1]
         model = layout.models / (spec[2] if len(spec) > 2 else 'base')
         for k in range(max(1, scale.seeds) if adapter else 1):
-            out = _eval_dir(layout, name, k)
+            out = eval_dir(layout, name, k)
             runs.setdefault(name, []).append(str(out))
             argv = ['--dataset', layout.root, '--split', 'testing', '--model', model,
                     '--out', out, '--name', name if k == 0 else f'{name} (seed {k})',

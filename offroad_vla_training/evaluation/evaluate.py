@@ -26,10 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -40,6 +37,9 @@ from typing import Dict, List, Optional, Sequence, Union
 import numpy as np
 
 from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.common.numbers import fixed
+from offroad_vla_training.common.processes import Child, loopback_env
+from offroad_vla_training.common.progress import progress as with_progress, progress_bar
 from offroad_vla_training.data.frames import Frame, SkipReport
 
 PATH_TOPIC = '/planner/path'
@@ -175,10 +175,10 @@ def load_frames(args: argparse.Namespace, out: Path, report: SkipReport) -> tupl
         from offroad_vla_training.data.orad3d import OradDataset
 
         dataset = OradDataset(args.dataset)
-        frames = list(_progress(dataset.iter_frames(args.split, target=args.target,
-                                                    num_waypoints=args.num_waypoints,
-                                                    dt=args.dt, report=report),
-                                args, desc=f'reading {args.split}', unit='frame'))
+        frames = list(with_progress(dataset.iter_frames(args.split, target=args.target,
+                                                        num_waypoints=args.num_waypoints,
+                                                        dt=args.dt, report=report),
+                                    not args.no_progress, f'reading {args.split}'))
         return frames, {'kind': 'orad3d', 'root': str(dataset.root), 'split': args.split,
                         'target': args.target}
     from offroad_vla_training.data.bags import read_bag_frames
@@ -203,14 +203,6 @@ def select_frames(frames: Sequence[Frame], max_frames: Optional[int]) -> List[Fr
         return frames
     idx = np.unique(np.round(np.linspace(0, len(frames) - 1, max_frames)).astype(int))
     return [frames[i] for i in idx]
-
-
-def _progress(iterable, args, **kw):
-    if getattr(args, 'no_progress', False):
-        return iterable
-    from tqdm import tqdm
-
-    return tqdm(iterable, **kw)
 
 
 def read_rgb(path) -> np.ndarray:
@@ -295,11 +287,7 @@ def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
     """
     out: Dict[str, Prediction] = {}
     batches = [frames[i:i + batch_size] for i in range(0, len(frames), batch_size)]
-    if progress:
-        from tqdm import tqdm
-
-        batches = tqdm(batches, desc='planning', unit='batch')
-    for batch in batches:
+    for batch in with_progress(batches, progress, 'planning', unit='batch'):
         images, ok = [], []
         for frame in batch:
             try:
@@ -328,61 +316,6 @@ def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
 # --------------------------------------------------------------------------------------------
 # Predictions: through planner_node over DDS
 # --------------------------------------------------------------------------------------------
-
-class _Child:
-    """A child process with its output in a log file, stopped by PID (SIGINT, then SIGKILL)."""
-
-    def __init__(self, name: str, cmd: List[str], log: Path, env: dict):
-        self.name = name
-        self.log = log
-        handle = open(log, 'w')
-        self.proc = subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env)
-        handle.close()
-
-    def output(self, tail: int = 3000) -> str:
-        try:
-            return self.log.read_text(errors='replace')[-tail:]
-        except OSError:
-            return ''
-
-    def stop(self, timeout: float = 15.0) -> Optional[int]:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                segments = _shm_of(self.proc.pid)
-                self.proc.kill()
-                self.proc.wait(10)
-                _remove_orphaned(segments)
-        return self.proc.returncode
-
-
-def _shm_of(pid: int) -> set:
-    """/dev/shm files a process maps (Fast DDS segments), to clean up after a SIGKILL."""
-    found = set()
-    try:
-        with open(f'/proc/{pid}/maps') as maps:
-            for line in maps:
-                idx = line.find('/dev/shm/')
-                if idx >= 0:
-                    found.add(line[idx:].strip().replace(' (deleted)', ''))
-    except OSError:
-        pass
-    return found
-
-
-def _remove_orphaned(paths: set) -> None:
-    used = set()
-    for entry in os.listdir('/proc'):
-        if entry.isdigit():
-            used |= _shm_of(int(entry)) & paths
-    for path in paths - used:
-        try:
-            os.unlink(path)
-        except OSError:
-            pass
-
 
 def write_frames_bag(frames: Sequence[Frame], path: Path, topic: str = NODE_INPUT_TOPIC) -> Path:
     """A bag of the frames' images (rgb8 Image at their own stamps), to replay into the node."""
@@ -421,9 +354,7 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
     marks each frame it sent, so every answer is matched to its frame: Paths by their header
     stamp (the image's), texts by the frame sent last.
     """
-    from offroad_vla_training.evaluation.replay import ensure_ros_env
-
-    env = ensure_ros_env(dict(os.environ))
+    env = loopback_env(dict(os.environ))
     env['PYTHONUNBUFFERED'] = '1'
     work = Path(tempfile.mkdtemp(prefix='through_node_', dir=out))
     if source.get('kind') == 'bag':
@@ -460,10 +391,10 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
                   '--step-timeout', str(args.step_timeout), '--stamps', str(stamps),
                   '--rate', str(args.rate), '--linger', '1.0', '--progress', '--clock',
                   '--stats', str(work / 'replay_stats.json')]
-    node = _Child('planner_node', node_cmd, work / 'planner_node.log', env)
+    node = Child('planner_node', node_cmd, work / 'planner_node.log', env)
     replay = None
     try:
-        replay = _Child('replay', replay_cmd, work / 'replay.log', env)
+        replay = Child('replay', replay_cmd, work / 'replay.log', env)
         _follow(replay, node, len(frames), args)
         code = replay.proc.returncode
         if code not in (0, 1):
@@ -480,13 +411,10 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
     return predictions, info
 
 
-def _follow(replay: _Child, node: _Child, total: int, args) -> None:
+def _follow(replay: Child, node: Child, total: int, args) -> None:
     """Wait for the replay to end (progress from its step lines); fail fast if the node dies."""
     bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc='planning via node', unit='frame')
+    bar = progress_bar(total, not args.no_progress, 'planning via node')
     seen = 0
     try:
         while replay.proc.poll() is None:
@@ -572,8 +500,9 @@ def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction],
     A frame without a prediction counts as a failure (no valid trajectory). Returns the
     content of ``metrics.json`` plus ``outputs`` (the files written).
     """
-    from offroad_vla_training.evaluation.metrics import MetricsAccumulator, load_occupancy
+    from offroad_vla_training.data.occupancy import load_occupancy
     from offroad_vla_training.evaluation import plots
+    from offroad_vla_training.evaluation.metrics import MetricsAccumulator
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -581,8 +510,7 @@ def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction],
     acc = MetricsAccumulator(dt=dt, failure_threshold=failure_threshold)
     rows = []
     occupancy_errors = 0
-    items = _maybe_tqdm(frames, progress, desc='scoring', unit='frame')
-    for frame in items:
+    for frame in with_progress(frames, progress, 'scoring'):
         pred = predictions.get(frame.key) or Prediction(None, error='no answer')
         occupancy = None
         if frame.occupancy_path is not None:
@@ -613,7 +541,7 @@ def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction],
     if num_plots > 0 and rows:
         picks = np.unique(np.round(np.linspace(0, len(rows) - 1, min(num_plots, len(rows))))
                           .astype(int))
-        for i in _maybe_tqdm(picks, progress, desc='plots', unit='sample'):
+        for i in with_progress(picks, progress, 'plots', unit='sample'):
             row, frame = rows[i], frames[i]
             plotted.append(plot_sample(frame, row, out / 'plots'))
         for sample in plotted:
@@ -650,22 +578,9 @@ def plot_sample(frame: Frame, row: dict, folder: Path) -> dict:
     return sample
 
 
-def _maybe_tqdm(items, progress: bool, **kw):
-    if not progress:
-        return items
-    from tqdm import tqdm
-
-    return tqdm(items, **kw)
-
-
 # --------------------------------------------------------------------------------------------
 # Tables
 # --------------------------------------------------------------------------------------------
-
-def _num(value, digits: int = 2, scale: float = 1.0) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return 'n/a'
-    return f'{scale * value:.{digits}f}'
 
 
 def results_markdown(runs: Sequence[tuple], run_info: Optional[dict] = None,
@@ -688,13 +603,13 @@ def results_markdown(runs: Sequence[tuple], run_info: Optional[dict] = None,
               '|---|---:|---:|---:|---:|---:|']
     for name, m in runs:
         l2 = m['l2'][convention]
-        lines.append(f'| {name} | {_num(l2["1s"])} | {_num(l2["2s"])} | {_num(l2["3s"])} | '
-                     f'{_num(l2["avg"])} | {_num(m["failure_rate"], 2, 100.0)} |')
+        lines.append(f'| {name} | {fixed(l2["1s"])} | {fixed(l2["2s"])} | {fixed(l2["3s"])} | '
+                     f'{fixed(l2["avg"])} | {fixed(m["failure_rate"], 2, 100.0)} |')
     lines += ['', '## Terrain awareness', '',
               '| Method | S_trav (higher is better) | S_z (lower is better) |', '|---|---:|---:|']
     for name, m in runs:
-        lines.append(f'| {name} | {_num(m["s_trav"]["mean"], 3)} | '
-                     f'{_num(m["s_z"]["mean"], 3)} |')
+        lines.append(f'| {name} | {fixed(m["s_trav"]["mean"], 3)} | '
+                     f'{fixed(m["s_z"]["mean"], 3)} |')
     lines += ['', '## Conventions and counts', '']
     first = runs[0][1]['parameters'] if runs else {}
     if first:
@@ -727,6 +642,8 @@ def compare_runs(run_dirs: Sequence[Union[str, Path]], out_dir=None) -> str:
     Raises:
         ValueError: naming a run folder without a readable metrics.json.
     """
+    from offroad_vla_training.evaluation.metrics import from_jsonable
+
     runs = []
     for run in run_dirs:
         path = Path(run) / 'metrics.json'
@@ -734,20 +651,12 @@ def compare_runs(run_dirs: Sequence[Union[str, Path]], out_dir=None) -> str:
             content = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f'--compare {run}: cannot read {path}: {exc}') from None
-        runs.append((content.get('name') or Path(run).name, _restore_nan(content['metrics'])))
+        runs.append((content.get('name') or Path(run).name, from_jsonable(content['metrics'])))
     text = results_markdown(runs)
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         _write_text(Path(out_dir) / 'comparison.md', text)
     return text
-
-
-def _restore_nan(value):
-    if isinstance(value, dict):
-        return {k: _restore_nan(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_restore_nan(v) for v in value]
-    return math.nan if value is None else value
 
 
 # --------------------------------------------------------------------------------------------
@@ -821,8 +730,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0
     metrics = result['metrics']
     l2 = metrics['l2']['window']
-    print(f'{metrics["num_frames"]} frames: L2 avg {_num(l2["avg"])} m, failure rate '
-          f'{_num(metrics["failure_rate"], 2, 100.0)} %, S_trav '
-          f'{_num(metrics["s_trav"]["mean"], 3)}, S_z {_num(metrics["s_z"]["mean"], 3)}; '
+    print(f'{metrics["num_frames"]} frames: L2 avg {fixed(l2["avg"])} m, failure rate '
+          f'{fixed(metrics["failure_rate"], 2, 100.0)} %, S_trav '
+          f'{fixed(metrics["s_trav"]["mean"], 3)}, S_z {fixed(metrics["s_z"]["mean"], 3)}; '
           f'outputs in {result["outputs"][0].rsplit("/", 1)[0]}')
     return 1 if result['run'].get('source', {}).get('error') else 0

@@ -581,3 +581,12 @@ def to_jsonable(value):
     if isinstance(value, np.bool_):
         return bool(value)
     return value
+
+
+def from_jsonable(value):
+    """metrics.json back to numbers: None (a NaN or inf written as null) becomes NaN."""
+    if isinstance(value, dict):
+        return {k: from_jsonable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [from_jsonable(v) for v in value]
+    return math.nan if value is None else value

@@ -13,6 +13,7 @@ the paper's own regex) and S_z. The real data has no occupancy, so S_trav is not
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -23,6 +24,7 @@ import numpy as np
 
 from offroad_vla_planner.trajectory import parse_trajectory_lenient
 from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.common.numbers import fixed
 from offroad_vla_training.evaluation.metrics import (DEFAULT_FAILURE_THRESHOLD_M,
                                                      MetricsAccumulator, resample_by_index,
                                                      to_jsonable)
@@ -77,31 +79,26 @@ def score_answers(path: Path, gt_points: int = 0, dt: float = 0.5,
     return result
 
 
-def _fmt(value: object, digits: int = 3) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return '-'
-    return f'{value:.{digits}f}'
-
-
 def format_table(result: Dict[str, object]) -> str:
+    num = functools.partial(fixed, missing='-')
     lines: List[str] = [f"frames {result['num_frames']}  parsed {result['num_parsed']}  "
                         f"skipped rows {result.get('num_skipped_rows', 0)}",
                         f"{'L2 (m)':<12}{'1s':>8}{'2s':>8}{'3s':>8}{'avg':>8}   n(1s/2s/3s)"]
     for convention, entry in result['l2'].items():
         counts = '/'.join(str(entry['counts'][h]) for h in ('1s', '2s', '3s'))
-        values = ''.join(f'{_fmt(entry[h]):>8}' for h in ('1s', '2s', '3s', 'avg'))
+        values = ''.join(f'{num(entry[h], 3):>8}' for h in ('1s', '2s', '3s', 'avg'))
         lines.append(f'{convention:<12}{values}   {counts}')
     threshold = result['parameters']['failure']['threshold_m']
-    lines.append(f"parse failure rate   {_fmt(100 * result['parse_failure_rate'], 2)} %  "
-                 f"(paper regex: {_fmt(100 * result.get('regex_parse_failure_rate', math.nan), 2)}"
-                 ' %)')
-    lines.append(f"failure rate         {_fmt(100 * result['failure_rate'], 2)} %  "
+    regex_rate = result.get('regex_parse_failure_rate', math.nan)
+    lines.append(f"parse failure rate   {num(result['parse_failure_rate'], 2, 100.0)} %  "
+                 f"(paper regex: {num(regex_rate, 2, 100.0)} %)")
+    lines.append(f"failure rate         {num(result['failure_rate'], 2, 100.0)} %  "
                  f"(unparsed or final-waypoint L2 > {threshold:g} m)")
     s_z = result['s_z']
-    lines.append(f"S_z (lower better)   {_fmt(s_z['mean'])}  "
+    lines.append(f"S_z (lower better)   {num(s_z['mean'], 3)}  "
                  f"(defined {s_z['num_defined']}, undefined {s_z['num_undefined']})")
     s_trav = result['s_trav']
-    lines.append(f"S_trav               {_fmt(s_trav['mean'])}  "
+    lines.append(f"S_trav               {num(s_trav['mean'], 3)}  "
                  f"(no occupancy for {s_trav['num_without_occupancy']} frames)")
     return '\n'.join(lines)
 

@@ -15,6 +15,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 
 from offroad_vla_training.common.file_output import open_atomic, write_atomic
+from offroad_vla_training.common.numbers import fixed
 
 GT_COLOR = (0, 160, 0)      # RGB
 PRED_COLOR = (220, 0, 0)
@@ -196,7 +197,7 @@ def plot_summary(records: Sequence[dict], metrics: dict, path, title: str = ''
         shown = [v if v is not None and math.isfinite(v) else 0.0 for v in values]
         ax.bar(['1 s', '2 s', '3 s'], shown, color=_hex(PRED_COLOR))
         for i, v in enumerate(values):
-            ax.text(i, shown[i], 'n/a' if v is None or not math.isfinite(v) else f'{v:.2f}',
+            ax.text(i, shown[i], fixed(v),
                     ha='center', va='bottom', fontsize=8)
         ax.set_ylabel('L2 (m), window convention')
         rate = metrics.get('failure_rate')
@@ -237,9 +238,10 @@ def plot_summary(records: Sequence[dict], metrics: dict, path, title: str = ''
                  f'failures: {metrics.get("num_failures")}']
         s_trav = metrics.get('s_trav', {})
         s_z = metrics.get('s_z', {})
-        lines.append(f'S_trav mean: {_fmt(s_trav.get("mean"))} '
+        lines.append(f'S_trav mean: {fixed(s_trav.get("mean"), 3)} '
                      f'({s_trav.get("num_defined", 0)} defined)')
-        lines.append(f'S_z mean: {_fmt(s_z.get("mean"))} ({s_z.get("num_defined", 0)} defined)')
+        lines.append(f'S_z mean: {fixed(s_z.get("mean"), 3)} '
+                     f'({s_z.get("num_defined", 0)} defined)')
         ax.text(0.0, 1.0, '\n'.join(lines), va='top', family='monospace', fontsize=9)
         fig.suptitle(title, fontsize=11)
         fig.tight_layout()
@@ -247,12 +249,6 @@ def plot_summary(records: Sequence[dict], metrics: dict, path, title: str = ''
     finally:
         plt.close(fig)
     return {'path': str(path)}
-
-
-def _fmt(value, digits: int = 3) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return 'n/a'
-    return f'{value:.{digits}f}'
 
 
 def read_png_rgb(path) -> np.ndarray:

@@ -29,8 +29,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
-import random
 import signal
 import sys
 import threading
@@ -38,26 +36,13 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
+from offroad_vla_training.common.processes import loopback_env
+
 SENT_TOPIC = '/replay/sent'
 SENT_TYPE = 'std_msgs/msg/Header'
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 # Sleep until this close to a deadline, then spin: time.sleep overshoots by ~0.1-1 ms.
 SPIN_WAIT_S = 0.002
-
-
-def ensure_ros_env(env: Optional[dict] = None) -> dict:
-    """Loopback-only DDS settings (DESIGN.md section 8), filled in where not set; returns env.
-
-    Acts on ``os.environ`` when ``env`` is None, so call it before importing rclpy.
-    """
-    target = os.environ if env is None else env
-    target['ROS_AUTOMATIC_DISCOVERY_RANGE'] = target.get('ROS_AUTOMATIC_DISCOVERY_RANGE',
-                                                         'LOCALHOST') or 'LOCALHOST'
-    if not target.get('ROS_DOMAIN_ID'):
-        target['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 100))
-    target.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'SHM?max_msg_size=4MB&sockets_size=16MB')
-    target.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    return target
 
 
 def message_class(msgtype: str):
@@ -225,7 +210,7 @@ def run(opts: argparse.Namespace) -> dict:
         raise ValueError('give a bag to play, or --record-topics to record')
     if opts.record_topics and not opts.record and opts.bag is None:
         raise ValueError('recording without a bag needs --record OUT')
-    ensure_ros_env()
+    loopback_env()
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions

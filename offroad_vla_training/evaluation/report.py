@@ -18,6 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
+from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.common.numbers import fixed, percent
+
 
 def _load(path: Path) -> Optional[dict]:
     try:
@@ -31,9 +34,9 @@ def _nan(value) -> float:
 
 
 def _restore(metrics: dict) -> dict:
-    from offroad_vla_training.evaluation.evaluate import _restore_nan
+    from offroad_vla_training.evaluation.metrics import from_jsonable
 
-    return _restore_nan(metrics)
+    return from_jsonable(metrics)
 
 
 def training_curves(layout, names: Dict[str, str], out: Path) -> Optional[Path]:
@@ -125,10 +128,12 @@ class MeasuredRun:
     missing: Optional[str] = None
 
 
-def _eval_folder(layout, name: str) -> Path:
-    from offroad_vla_training.demo.run import _eval_dir
-
-    return _eval_dir(layout, name)
+def eval_dir(layout, name: str, seed_index: int = 0) -> Path:
+    """The folder of evaluation run ``name`` (its ``seed_index``-th seed) under the demo's
+    ``layout.evals``."""
+    folder = name.lower().replace(' ', '_').replace(',', '').replace('+', 'plus')
+    folder = folder.replace('(', '').replace(')', '')
+    return layout.evals / (folder if seed_index == 0 else f'{folder}_seed{seed_index}')
 
 
 def _has_rows(folder: Path) -> bool:
@@ -146,7 +151,7 @@ def ensure_floors(layout, eval_runs: Dict[str, tuple]) -> Optional[str]:
         return f'no training SFT records in {layout.records}'
     # The frames of a trained arm first (all in-process runs score the same frames).
     names = sorted(eval_runs, key=lambda n: not _spec(eval_runs[n])[0])
-    like = next((_eval_folder(layout, n) for n in names if _has_rows(_eval_folder(layout, n))),
+    like = next((eval_dir(layout, n) for n in names if _has_rows(eval_dir(layout, n))),
                 None)
     if like is None:
         return 'no in-process evaluation run to take the test frames from'
@@ -218,16 +223,12 @@ def gather_runs(layout, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple],
                                           ROLE_BLIND if blind else ROLE_MODEL_FLOOR)))
     for name, value in eval_runs.items():
         adapter, _ = _spec(value)
-        run = MeasuredRun(name, _eval_folder(layout, name),
+        run = MeasuredRun(name, eval_dir(layout, name),
                           ROLE_ARM if adapter else ROLE_MODEL_FLOOR)
         if adapter:
             run.kind, run.language = _arm_kind(adapter, adapters)
         runs.append(_load_run(run))
     return {'runs': runs, 'floor_error': floor_error}
-
-
-def _pct(value: float) -> str:
-    return 'n/a' if not math.isfinite(value) else f'{100 * value:.1f} %'
 
 
 def _diff_text(entry: dict, digits: int = 2, scale: float = 1.0, unit: str = '') -> str:
@@ -310,7 +311,7 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
         lines.append(
             f'| {run.name} | {run.role} | {intervals.format_interval(b["l2_avg"])} | '
             f'{intervals.format_interval(b["failure_rate"], 1, 100.0)} | '
-            f'{m["num_parse_failures"]} ({_pct(m["parse_failure_rate"])}) | '
+            f'{m["num_parse_failures"]} ({percent(m["parse_failure_rate"])}) | '
             f'{intervals.format_interval(b["s_trav"], 3)} | '
             f'{intervals.format_interval(b["s_z"], 3)} | {b["num_frames"]} / '
             f'{b["num_scenes"]} |')
@@ -362,12 +363,13 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
         best = boot[best_l2.name]['l2_avg']['value']
         for arm in arms:
             m = arm.metrics
+            ratio = fixed(ratios[arm.name], unit='x', missing='n/a x')
             lines.append(f'- {arm.name}: beats every image-blind floor on L2 avg and failure rate '
                          f'(paired intervals below 0): **{"yes" if beats[arm.name] else "no"}**; '
-                         f'L2 avg {_ratio_text(ratios[arm.name])} the best floor\'s '
+                         f'L2 avg {ratio} the best floor\'s '
                          f'({best:.2f} m; goal: at most 0.6x), failure rate '
-                         f'{_pct(m["failure_rate"])} (goal: under 20 %), parse failures '
-                         f'{_pct(m["parse_failure_rate"])}.')
+                         f'{percent(m["failure_rate"])} (goal: under 20 %), parse failures '
+                         f'{percent(m["parse_failure_rate"])}.')
 
     lines += ['', '### Does the answer follow the image? Turn side and slope sign', '',
               f'On the test frames whose final ground-truth waypoint lies more than '
@@ -418,10 +420,6 @@ def _finite(value: float) -> float:
     return value if math.isfinite(value) else math.inf
 
 
-def _ratio_text(ratio: float) -> str:
-    return 'n/a x' if not math.isfinite(ratio) else f'{ratio:.2f}x'
-
-
 def contract_section(contents: Dict[str, dict]) -> List[str]:
     """Which train/serve contract (answer_format.json) each evaluated run followed."""
     lines = ['', '### The train/serve contract each run followed', '',
@@ -445,13 +443,12 @@ def contract_section(contents: Dict[str, dict]) -> List[str]:
 
 
 def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple]) -> Path:
-    from offroad_vla_training.demo.run import _eval_dir, atomic_write
     from offroad_vla_training.evaluation.evaluate import results_markdown
 
     runs: List[Tuple[str, dict]] = []
     contents: Dict[str, dict] = {}
     for name in eval_runs:
-        content = _load(_eval_dir(layout, name) / 'metrics.json')
+        content = _load(eval_dir(layout, name) / 'metrics.json')
         if content:
             contents[name] = content
             runs.append((name, _restore(content['metrics'])))
@@ -565,7 +562,7 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     if curves:
         lines.append(f'![training curves]({curves.relative_to(layout.out)})')
         lines.append('')
-    folders = [(name, _eval_dir(layout, name)) for name in contents]
+    folders = [(name, eval_dir(layout, name)) for name in contents]
     folders += [(name, folder) for name, _, _, folder in node_runs]
     for name, folder in folders:
         summary = folder / 'summary.png'
@@ -580,5 +577,5 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     lines += ['## Settings', '', '```json',
               json.dumps(dataclasses.asdict(scale), indent=1, default=str), '```', '']
     path = layout.out / 'REPORT.md'
-    atomic_write(path, '\n'.join(lines))
+    write_text_atomic(path, '\n'.join(lines))
     return path

@@ -32,10 +32,10 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.language import refine_obstacles
 from offroad_vla_training.data.frames import Frame
 from offroad_vla_training.data.occupancy import (GRID_ORIGIN, GRID_RESOLUTION,
                                                  NON_TRAVERSABLE_LABELS)
+from offroad_vla_training.language import refine_obstacles
 from offroad_vla_training.language.refine_obstacles import Obstacle
 
 TURNS = ('left', 'right', 'straight', 'still')
@@ -261,7 +261,7 @@ class MotionPool:
     def from_frames(cls, frames: Iterable[Frame], config: RefineConfig = RefineConfig()
                     ) -> 'MotionPool':
         """A pool of frames, added a run of consecutive same-sequence frames at a time."""
-        from offroad_vla_training.records.format import targets_of_frames
+        from offroad_vla_training.data.sources import targets_of_frames
 
         pool = cls(config)
         for sequence, _, waypoints in targets_of_frames(frames):

@@ -39,15 +39,16 @@ from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.records.build_sft import Describer, make_describer
+from offroad_vla_training.common.progress import progress
 from offroad_vla_training.data.frames import Frame, SkipReport
+from offroad_vla_training.data.sources import chunks
+from offroad_vla_training.records.build_sft import Describer, make_describer
+from offroad_vla_training.records.cli import (add_source_arguments, atomic_output, check_arguments,
+                                              source_from_args, write_report)
+from offroad_vla_training.records.format import drop, dumps, preference_record
 from offroad_vla_training.records.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
                                                      DEFAULT_MIN_DZ, FLIP_PIVOTS, SCENE_WINDOW_S,
                                                      distances, frame_times, negatives, z_flip)
-from offroad_vla_training.records.format import (add_source_arguments, atomic_output,
-                                                 check_arguments, chunks, drop, dumps,
-                                                 preference_record, progress, source_from_args,
-                                                 write_report)
 
 
 def _negative_meta(sequence: str, timestamp: str, kind: str, fallback: bool, score: float,

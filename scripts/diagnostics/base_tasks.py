@@ -61,8 +61,8 @@ def main(argv=None):
     import torch
 
     from offroad_vla_planner.model_io import load_model, load_processor, render_prompt
-    from offroad_vla_training.training.collate import load_image
     from offroad_vla_training.demo.run import pretrain_records
+    from offroad_vla_training.training.collate import load_image
 
     tmp = Path(tempfile.mkdtemp()) / 'tasks.jsonl'
     pretrain_records(Path(args.records), tmp, per_frame=3, seed=99, bundle=args.bundle)

@@ -39,9 +39,9 @@ def features(model, processor, frames, max_pixels, want_llm=True, batch=8):
     """{name: (N, D)} feature matrices for the frames."""
     import torch
 
+    from offroad_vla_planner.model_io import render_prompt
     from offroad_vla_planner.prompting import prompt_messages
     from offroad_vla_training.training.collate import load_image
-    from offroad_vla_planner.model_io import render_prompt
 
     out = {'pixels': [], 'vision_mean': [], 'vision_flat': [], 'llm_last': []}
     prompt = render_prompt(processor, prompt_messages('reason', 8, 0.5, 1), True)
