@@ -52,7 +52,7 @@ tokenizer-derived automaton built here, so the tables are kept and no engine is 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, FrozenSet, List, Optional, Sequence, Tuple
+from typing import Dict, FrozenSet, List, Optional, Tuple
 
 import torch
 from transformers import LogitsProcessor
@@ -867,20 +867,3 @@ class TrajectoryLogitsProcessor(LogitsProcessor):
                 self.constraint.advance(row, token_id)
         self._last_len = length
         return self.constraint.restrict(scores)
-
-
-def trajectory_logits_processor(tokenizer, num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
-                                decimals: int = DEFAULT_DECIMALS, mode: str = 'reason',
-                                max_new_tokens: Optional[int] = None, int_digits: int = 2,
-                                eos_token_id: Optional[int] = None
-                                ) -> TrajectoryLogitsProcessor:
-    """Convenience: the (cached) grammar for ``tokenizer`` and a fresh processor over it."""
-    config = GrammarConfig(num_waypoints=num_waypoints, decimals=decimals,
-                           int_digits=int_digits)
-    return TrajectoryLogitsProcessor(grammar_for(tokenizer, config, eos_token_id), mode=mode,
-                                     max_new_tokens=max_new_tokens)
-
-
-def count_trajectory_tokens(tokenizer, texts: Sequence[str]) -> List[int]:
-    """Tokens each text costs with this tokenizer (no special tokens)."""
-    return [len(tokenizer(t, add_special_tokens=False)['input_ids']) for t in texts]

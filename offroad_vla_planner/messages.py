@@ -33,8 +33,7 @@ from std_msgs.msg import ColorRGBA, Header, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from offroad_vla_planner import pixels
-from offroad_vla_planner.pixels import (COMPRESSED_FORMATS, MAX_IMAGE_SIDE,  # noqa: F401
-                                        RAW_ENCODINGS, InvalidImageError)
+from offroad_vla_planner.pixels import COMPRESSED_FORMATS
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.trajectory import model_to_ros, path_orientations, validate_waypoints
 

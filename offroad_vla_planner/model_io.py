@@ -25,7 +25,6 @@ from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLIm
 from transformers.models.qwen3_vl.processing_qwen3_vl import Qwen3VLProcessor
 
 # The one resize rule lives with the pixel conversion (training, planner and node share it).
-from offroad_vla_planner.pixels import fit_pixel_budget  # noqa: F401
 
 HOW_TO_PROVIDE = (
     'Pass a local folder written by save_pretrained (a test model comes from '

@@ -21,7 +21,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from offroad_vla_planner import answer_format, model_io
+from offroad_vla_planner import answer_format, model_io, pixels
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.prompting import check_mode, prompt_messages
 from offroad_vla_planner.trajectory import (parse_trajectory, parse_trajectory_lenient,
@@ -52,7 +52,7 @@ def _to_pil(source, max_pixels: Optional[int]):
         image = Image.fromarray(np.ascontiguousarray(source)).convert('RGB')
     else:
         image = source.convert('RGB')
-    return model_io.fit_pixel_budget(image, max_pixels)
+    return pixels.fit_pixel_budget(image, max_pixels)
 
 
 class VlaPlanner:

@@ -7,7 +7,8 @@ import pytest
 
 from offroad_vla_training.evaluation import evaluate
 from offroad_vla_training.evaluation import floors
-from offroad_vla_training.evaluation.metrics import MetricsAccumulator, load_occupancy
+from offroad_vla_training.data.occupancy import load_occupancy
+from offroad_vla_training.evaluation.metrics import MetricsAccumulator
 
 
 def _lines(path):

@@ -11,7 +11,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from offroad_vla_planner import messages
-from offroad_vla_planner.messages import InvalidImageError
+from offroad_vla_planner.pixels import InvalidImageError
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.trajectory import model_to_ros
 

@@ -121,14 +121,9 @@ def test_every_fuzz_kind_is_classified_as_the_fuzzer_expects():
 
 
 def _extract_like_the_bag_reader(msg, msgtype, stem):
-    """The image file the bag reader writes for a frame (bag_images.write_image, or the
-    older bags.extract_image)."""
-    try:
-        from offroad_vla_training.data.bag_images import image_file, write_image
-    except ImportError:
-        from offroad_vla_training.data import bags
+    """The image file the bag reader writes for a frame (``bag_images.write_image``)."""
+    from offroad_vla_training.data.bag_images import image_file, write_image
 
-        return bags.extract_image(msg, msgtype, stem)
     compressed = msgtype.endswith('CompressedImage')
     path = image_file(msg, compressed, str(stem))
     write_image(msg, compressed, path)
@@ -164,13 +159,11 @@ def test_the_node_sees_what_training_saw(tmp_path):
 
 
 def test_fit_pixel_budget_is_one_function():
-    from offroad_vla_planner import model_io
     from offroad_vla_training.training import collate
 
-    assert model_io.fit_pixel_budget is pixels.fit_pixel_budget
+    assert collate.fit_pixel_budget is pixels.fit_pixel_budget
     image = PILImage.fromarray(_photo(300, 400))
-    assert collate.fit_pixel_budget(image, 10000).size == pixels.fit_pixel_budget(
-        image, 10000).size == (115, 86)
+    assert pixels.fit_pixel_budget(image, 10000).size == (115, 86)
     assert pixels.fit_pixel_budget(image, None) is image
     with pytest.raises(ValueError, match='max_pixels must be > 0'):
         pixels.fit_pixel_budget(image, 0)

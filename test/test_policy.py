@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from offroad_vla_planner.decoding import GrammarConfig, reason_token_budget
-from offroad_vla_planner.model_io import ModelNotFoundError, fit_pixel_budget, render_prompt
+from offroad_vla_planner.model_io import ModelNotFoundError, render_prompt
+from offroad_vla_planner.pixels import fit_pixel_budget
 from offroad_vla_planner.plan import Plan
 from offroad_vla_planner.policy import VlaPlanner
 from offroad_vla_planner.prompting import message_text, prompt_messages
@@ -153,13 +154,6 @@ def test_pixel_budget_shrinks_large_images(small):
     assert shrunk.size[0] * shrunk.size[1] <= 65536
     assert abs(shrunk.size[0] / shrunk.size[1] - 1280 / 720) < 0.02
     assert fit_pixel_budget(shrunk, 65536) is shrunk
-    try:
-        from offroad_vla_training.training.collate import fit_pixel_budget as training_fit
-    except ImportError:
-        training_fit = None
-    if training_fit is not None:
-        # Training and inference must see images at the same size.
-        assert training_fit(big, 65536).size == shrunk.size
     plan = small.plan(np.zeros((720, 1280, 3), np.uint8))
     assert plan.valid
     assert small.processor.image_processor.size['longest_edge'] <= 65536

@@ -41,7 +41,7 @@ _PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 _PNG_IEND = b'\x00\x00\x00\x00IEND\xaeB`\x82'
 _CALIB_SIZES = {'cam_K': 9, 'cam_RT': 16, 'lidar_R': 9, 'lidar_T': 3}
 _POSE_FIELDS = ('ts', 'x', 'y', 'z', 'roll', 'pitch', 'yaw')
-_OCC_SUFFIXES = ('.npy', '.npz')  # read by metrics.load_occupancy (dense or (N, 4))
+_OCC_SUFFIXES = ('.npy', '.npz')  # read by occupancy.load_occupancy (dense or (N, 4))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -31,6 +31,7 @@ import json
 import sys
 import time
 import zlib
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
@@ -903,6 +904,15 @@ def _frame_counts(frames, splits: Sequence[str]) -> Dict[str, int]:
     return out
 
 
+def _write_planned(plan: DrivePlan, root: Path, bags: Optional[Path], bag_image: str,
+                   supersample: Optional[int]) -> str:
+    """Make and write one planned drive; its progress line."""
+    start = time.perf_counter()
+    write_drive(_make(plan), root, bags, bag_image, supersample=supersample)
+    seconds = time.perf_counter() - start
+    return f'{plan.split}/{plan.sequence}: {plan.frames} frames in {seconds:.1f} s'
+
+
 def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2,
                    frames: Union[int, Mapping[str, int]] = 70, seed: int = 0, width: int = 256,
                    height: int = 144, bags_dir=None, splits: Sequence[str] = SPLITS,
@@ -951,32 +961,18 @@ def generate_world(out, scenes: Union[int, Mapping[str, int], Sequence[int]] = 2
         (root / split).mkdir(exist_ok=True)
     bag_for = set(splits if bag_splits is None else bag_splits)
 
-    def write(part: Sequence[DrivePlan], first: bool) -> List[str]:
-        lines = []
-        for plan in part:
-            start = time.perf_counter()
-            drive = _make(plan)
-            bags = Path(bags_dir) if bags_dir is not None and plan.split in bag_for else None
-            write_drive(drive, root, bags, bag_image, supersample=supersample)
-            lines.append(f'{plan.split}/{plan.sequence}: {plan.frames} frames in '
-                         f'{time.perf_counter() - start:.1f} s')
-            if progress and first:
-                print(lines[-1], file=sys.stderr, flush=True)
-        return lines
-
-    from offroad_vla_training.data.forked import can_fork, map_parts
-
-    if int(workers) > 1 and len(plans) > 1 and can_fork():
-        # Interleaved, so every process gets drives of every split.
-        order = [plans[i::int(workers)] for i in range(int(workers))]
-        flat = [p for group in order for p in group]
-        results = map_parts(write, flat, parts=int(workers), min_part=1)
-        if progress:
-            for lines in results[1:]:
-                for line in lines:
-                    print(line, file=sys.stderr, flush=True)
+    jobs = [(plan, root, Path(bags_dir) if bags_dir is not None and plan.split in bag_for
+             else None, bag_image, supersample) for plan in plans]
+    if int(workers) > 1 and len(jobs) > 1:
+        # Each drive is a pure function of its plan, written to its own files: any number of
+        # processes writes the same world.
+        with ProcessPoolExecutor(max_workers=min(int(workers), len(jobs))) as pool:
+            lines = list(pool.map(_write_planned, *zip(*jobs)))
     else:
-        write(plans, True)
+        lines = [_write_planned(*job) for job in jobs]
+    if progress:
+        for line in lines:
+            print(line, file=sys.stderr, flush=True)
     return root
 
 

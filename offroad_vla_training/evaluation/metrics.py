@@ -25,7 +25,6 @@ from offroad_vla_training.data.occupancy import (EMPTY_LABEL, GRID_ORIGIN, GRID_
                                                  NON_TRAVERSABLE_LABELS, bev_nontraversable,
                                                  clearance_at)
 # Read through metrics by evaluate (and test_floors) until they import it from occupancy.
-from offroad_vla_training.data.occupancy import load_occupancy  # noqa: F401
 
 HORIZONS_S = (1, 2, 3)
 L2_CONVENTIONS = ('window', 'cumulative', 'point')

@@ -26,6 +26,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from offroad_vla_planner.pixels import fit_pixel_budget
+
 LOG = logging.getLogger(__name__)
 IGNORE_INDEX = -100
 SFT_KEYS = ('prompt', 'completion', 'images')
@@ -33,13 +35,6 @@ ORPO_KEYS = ('prompt', 'chosen', 'rejected', 'images')
 
 
 # ----- images -----
-
-def fit_pixel_budget(image, max_pixels: int):
-    """The planner's pixel-budget resize (``model_io.fit_pixel_budget``): one rule for both."""
-    from offroad_vla_planner.model_io import fit_pixel_budget as fit
-
-    return fit(image, max_pixels)
-
 
 def load_image(source, max_pixels: int):
     """A path or an RGB uint8 array -> an RGB PIL image within the pixel budget."""
