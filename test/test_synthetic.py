@@ -517,7 +517,7 @@ def test_pose_tail_gives_every_image_its_future(tmp_path):
 
 
 def test_splits_are_balanced_between_left_and_right_turns(tmp_path):
-    from offroad_vla_training.data.synthetic import (CLEAR_TURN_M, _make, plan_world,
+    from offroad_vla_training.data.synthetic import (CLEAR_TURN_M, make_planned, plan_world,
                                                      turn_and_slope_counts)
 
     plans = plan_world({'testing': 12}, 3, seed=5, splits=('testing',), width=64, height=48,
@@ -525,7 +525,7 @@ def test_splits_are_balanced_between_left_and_right_turns(tmp_path):
     assert any(p.mirror for p in plans) and not all(p.mirror for p in plans)
     lr = ud = clear = 0
     for plan in plans:
-        drive = _make(plan, plan_only=True)
+        drive = make_planned(plan, plan_only=True)
         d_lr, d_ud = turn_and_slope_counts(drive)
         lr, ud = lr + d_lr, ud + d_ud
         clear += int(np.sum(np.abs(drive.future_ends()[:, 0]) > CLEAR_TURN_M))
@@ -533,8 +533,8 @@ def test_splits_are_balanced_between_left_and_right_turns(tmp_path):
     # Mirroring turns the other way and keeps everything else.
     plan = plans[0]
     import dataclasses
-    a = _make(dataclasses.replace(plan, mirror=False))
-    b = _make(dataclasses.replace(plan, mirror=True))
+    a = make_planned(dataclasses.replace(plan, mirror=False))
+    b = make_planned(dataclasses.replace(plan, mirror=True))
     ea, eb = a.future_ends(), b.future_ends()
     np.testing.assert_allclose(eb[:, 0], -ea[:, 0], atol=0.15)
     np.testing.assert_allclose(eb[:, 1], ea[:, 1], atol=0.05)
@@ -542,7 +542,7 @@ def test_splits_are_balanced_between_left_and_right_turns(tmp_path):
 
 
 def test_speed_is_set_by_what_the_driver_sees():
-    from offroad_vla_training.data.synthetic import SPEED_RANGE, SURFACE_SPEED, speed_profile
+    from offroad_vla_training.data.synthetic_drive import SPEED_RANGE, SURFACE_SPEED, speed_profile
 
     n = 2000
     flat = speed_profile(np.zeros(n), np.zeros(n), 'dirt', 0.0)
