@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from offroad_vla_training.demo import run as demo
+from offroad_vla_training.demo.pretrain import PRETRAIN_TASKS
 
 
 def _lines(path: Path) -> list:
@@ -45,9 +46,9 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     assert raw[0]['completion'] != refined[0]['completion']
     assert all('<trajectory>' not in r['completion'][0]['content'][0]['text'] for r in pretrain)
     # Generic tasks, never the plan; the base stage says what it was taught.
-    assert {t for r in pretrain for t in r['meta']['tasks']} <= set(demo.PRETRAIN_TASKS)
+    assert {t for r in pretrain for t in r['meta']['tasks']} <= set(PRETRAIN_TASKS)
     base_info = json.loads((layout.stages / 'base.json').read_text())
-    assert base_info['taught'] and set(base_info['taught']) <= set(demo.PRETRAIN_TASKS)
+    assert base_info['taught'] and set(base_info['taught']) <= set(PRETRAIN_TASKS)
     assert all(p['chosen'] != p['rejected'] for p in pairs)
 
     # records -> base -> adapters: the base is a full model, adapters are LoRA on it.

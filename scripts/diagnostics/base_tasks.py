@@ -1,6 +1,6 @@
 """How well a demo base answers its generic pretraining tasks on held-out frames (diagnostic).
 
-Makes the generic task records (``demo.pretrain_records``) for the frames of a validation
+Makes the generic task records (``demo.pretrain.pretrain_records``) for the frames of a validation
 SFT record file, answers them greedily with the model, and scores each task: track edges and
 track top (mean absolute error, percent of the image), locate (metres, on frames where the
 object exists and the answer is a position), count (exact). Next to each: the same score for
@@ -61,7 +61,7 @@ def main(argv=None):
     import torch
 
     from offroad_vla_planner.model_io import load_model, load_processor, render_prompt
-    from offroad_vla_training.demo.run import pretrain_records
+    from offroad_vla_training.demo.pretrain import pretrain_records
     from offroad_vla_training.training.collate import load_image
 
     tmp = Path(tempfile.mkdtemp()) / 'tasks.jsonl'

@@ -1,0 +1,80 @@
+"""How big the demo is: the settings of each ``--scale`` (``full`` for ``make demo``)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict
+
+
+@dataclass(frozen=True)
+class DemoScale:
+    """Sizes of one demo run; ``full`` is the README's demo, ``tiny`` the test suite's.
+
+    ``frames`` is the number of image frames of a training drive and ``eval_drive_frames``
+    that of a validation or testing drive (many short drives, so a model must read the image
+    rather than recognise the drive); ``node_drives`` longer drives of ``node_drive_frames``
+    are written as bags for the node stage. Every arm sees ``adapter_steps`` x
+    ``batch_size`` supervised examples (an ORPO step holds ``batch_size`` pairs).
+    """
+
+    train_scenes: int
+    val_scenes: int
+    test_scenes: int
+    frames: int
+    width: int
+    height: int
+    image_max_pixels: int
+    decimals: int
+    pretrain_steps: int
+    adapter_steps: int
+    orpo_steps: int
+    batch_size: int
+    learning_rate: float
+    pretrain_learning_rate: float
+    lora_r: int
+    eval_frames: int
+    node_frames: int
+    model: Dict[str, object]
+    seed: int = 0
+    eval_drive_frames: int = 4
+    frame_ms: int = 200
+    pose_tail_s: float = 8.6
+    node_drives: int = 2
+    node_drive_frames: int = 20
+    pretrain_per_frame: int = 2
+    pretrain_batch_size: int = 16
+    seeds: int = 1
+
+    def __post_init__(self) -> None:
+        if self.orpo_steps != self.adapter_steps:
+            raise ValueError(f'equal budgets: orpo_steps ({self.orpo_steps}) must equal '
+                             f'adapter_steps ({self.adapter_steps})')
+
+
+SCALES = {
+    'full': DemoScale(
+        train_scenes=96, val_scenes=32, test_scenes=40, frames=16, eval_drive_frames=3,
+        width=256, height=192,
+        image_max_pixels=128 * 96, decimals=1, pretrain_steps=800, adapter_steps=300,
+        orpo_steps=300, batch_size=8, learning_rate=4e-3, pretrain_learning_rate=1e-3,
+        lora_r=32, eval_frames=120, node_frames=40,
+        model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
+                   num_key_value_heads=2, head_dim=32, text_intermediate_size=384,
+                   mrope_section=(8, 4, 4), vision_depth=2, vision_hidden_size=64,
+                   vision_heads=2, vision_intermediate_size=128, patch_size=16,
+                   spatial_merge_size=2, num_position_embeddings=64, rope_theta=10_000.0,
+                   deepstack_visual_indexes=(1,), min_pixels=1024, max_pixels=128 * 96,
+                   byte_merges=1000)),
+    'tiny': DemoScale(
+        train_scenes=2, val_scenes=0, test_scenes=2, frames=12, eval_drive_frames=2,
+        width=128, height=96, node_drives=1, node_drive_frames=4,
+        image_max_pixels=128 * 96, decimals=1, pretrain_steps=2, adapter_steps=2,
+        orpo_steps=2, batch_size=2, learning_rate=1e-3, pretrain_learning_rate=1e-3,
+        lora_r=8, eval_frames=4, node_frames=3, pretrain_batch_size=2,
+        model=dict(text_hidden_size=64, text_layers=1, num_attention_heads=2,
+                   num_key_value_heads=1, head_dim=32, text_intermediate_size=128,
+                   mrope_section=(8, 4, 4), vision_depth=1, vision_hidden_size=32,
+                   vision_heads=2, vision_intermediate_size=64, patch_size=16,
+                   spatial_merge_size=2, num_position_embeddings=64, rope_theta=10_000.0,
+                   deepstack_visual_indexes=(0,), min_pixels=1024, max_pixels=128 * 96,
+                   byte_merges=100)),
+}
