@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bag_drives import write_arc_bag  # noqa: E402
 
 from offroad_vla_planner.plan import Plan  # noqa: E402
-from offroad_vla_training.evaluation import evaluate  # noqa: E402
+from offroad_vla_training.evaluation import evaluate, through_node  # noqa: E402
 from offroad_vla_training.evaluation.plots import (GT_COLOR, PRED_COLOR,  # noqa: E402
                                                    color_near, read_png_rgb)
 
@@ -129,7 +129,7 @@ def test_node_recording_is_matched_to_frames(tmp_path):
         bag.write('/planner/reasoning', 'std_msgs/msg/String', t2 + 7,
                   T['std_msgs/msg/String'](data='[no valid trajectory: 3 waypoints] hm'))
     keys = {'1700000000100': 'k1', '1700000000200': 'k2'}
-    preds = evaluate.read_node_recording(tmp_path / 'rec', keys)
+    preds = through_node.read_node_recording(tmp_path / 'rec', keys)
     # REP-103 (x forward, y left) -> model frame (x right, y forward).
     np.testing.assert_allclose(preds['k1'].waypoints, [[-1.0, 5.0, 0.1], [-2.0, 10.0, 0.2]])
     assert preds['k1'].description == 'turn left ahead' and preds['k1'].error is None
@@ -173,9 +173,9 @@ def test_argument_errors_are_named(tmp_path):
         evaluate.run_evaluation(['--bag', 'b', '--model', 'm', '--through-node', '--baseline',
                                  'r.jsonl', '--out', str(tmp_path)])
     with pytest.raises(ValueError, match='/compressed'):
-        evaluate.node_topic_settings('/cam/jpeg', 'sensor_msgs/msg/CompressedImage')
-    assert evaluate.node_topic_settings('/c/image_raw/compressed',
-                                        'sensor_msgs/msg/CompressedImage') == {
+        through_node.node_topic_settings('/cam/jpeg', 'sensor_msgs/msg/CompressedImage')
+    assert through_node.node_topic_settings('/c/image_raw/compressed',
+                                            'sensor_msgs/msg/CompressedImage') == {
         'image_topic': '/c/image_raw', 'compressed': 'true'}
 
 

@@ -26,11 +26,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Union
 
@@ -38,37 +35,17 @@ import numpy as np
 
 from offroad_vla_training.common.file_output import write_text_atomic
 from offroad_vla_training.common.numbers import fixed
-from offroad_vla_training.common.processes import Child, loopback_env
-from offroad_vla_training.common.progress import progress as with_progress, progress_bar
+from offroad_vla_training.common.progress import progress as with_progress
 from offroad_vla_training.data.frames import Frame, SkipReport
-
-PATH_TOPIC = '/planner/path'
-REASONING_TOPIC = '/planner/reasoning'
-NODE_INPUT_TOPIC = '/camera/image_raw'
-
-
-@dataclass
-class Prediction:
-    """What a planner answered for one frame (waypoints in the model frame, or None)."""
-
-    waypoints: Optional[np.ndarray]
-    description: str = ''
-    raw_text: str = ''
-    error: Optional[str] = None
-    timings: Dict[str, float] = field(default_factory=dict)
-    num_generated_tokens: int = 0
-
-    @classmethod
-    def from_plan(cls, plan) -> 'Prediction':
-        return cls(waypoints=plan.waypoints if plan.valid else None,
-                   description=plan.description, raw_text=plan.raw_text,
-                   error=plan.error, timings=dict(plan.timings or {}),
-                   num_generated_tokens=int(plan.num_generated_tokens))
-
+from offroad_vla_training.evaluation.metrics import to_jsonable
+from offroad_vla_training.evaluation.prediction import Prediction, read_rgb
+from offroad_vla_training.evaluation.tables import compare_runs, results_markdown
+from offroad_vla_training.evaluation.through_node import predict_through_node
 
 # --------------------------------------------------------------------------------------------
 # Arguments
 # --------------------------------------------------------------------------------------------
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='offroad_vla_evaluate', description=__doc__.split('\n\n')[0],
@@ -205,15 +182,6 @@ def select_frames(frames: Sequence[Frame], max_frames: Optional[int]) -> List[Fr
     return [frames[i] for i in idx]
 
 
-def read_rgb(path) -> np.ndarray:
-    import cv2
-
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f'cannot read image {path}')
-    return np.ascontiguousarray(bgr[..., ::-1])
-
-
 # --------------------------------------------------------------------------------------------
 # Predictions: in-process
 # --------------------------------------------------------------------------------------------
@@ -314,182 +282,8 @@ def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
 
 
 # --------------------------------------------------------------------------------------------
-# Predictions: through planner_node over DDS
-# --------------------------------------------------------------------------------------------
-
-def write_frames_bag(frames: Sequence[Frame], path: Path, topic: str = NODE_INPUT_TOPIC) -> Path:
-    """A bag of the frames' images (rgb8 Image at their own stamps), to replay into the node."""
-    from offroad_vla_training.data.bag_writer import BagWriter, Messages
-
-    with BagWriter(path) as bag:
-        msgs = Messages(bag.store)
-        for frame in frames:
-            ns = int(frame.timestamp) * 1_000_000
-            bag.write(topic, 'sensor_msgs/msg/Image', ns,
-                      msgs.image(ns, read_rgb(frame.image_path)))
-    return path
-
-
-def node_topic_settings(image_topic: str, image_type: str) -> Dict[str, str]:
-    """planner_node parameters that make it subscribe to ``image_topic`` of ``image_type``.
-
-    Raises:
-        ValueError: for a CompressedImage topic not ending in ``/compressed`` (the node always
-            appends it).
-    """
-    if image_type.endswith('CompressedImage'):
-        if not image_topic.endswith('/compressed'):
-            raise ValueError(f'planner_node reads CompressedImage from <image_topic>/compressed; '
-                             f'the bag topic {image_topic!r} does not end that way')
-        return {'image_topic': image_topic[:-len('/compressed')], 'compressed': 'true'}
-    return {'image_topic': image_topic, 'compressed': 'false'}
-
-
-def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], source: dict,
-                         out: Path) -> tuple:
-    """Replay the frames' images into a planner_node process; ({key: Prediction}, info).
-
-    The node runs with ``--model``/``--adapter``; replay runs in step mode (one frame, then
-    wait for the node's answer), records ``/planner/path`` and ``/planner/reasoning`` and
-    marks each frame it sent, so every answer is matched to its frame: Paths by their header
-    stamp (the image's), texts by the frame sent last.
-    """
-    env = loopback_env(dict(os.environ))
-    env['PYTHONUNBUFFERED'] = '1'
-    work = Path(tempfile.mkdtemp(prefix='through_node_', dir=out))
-    if source.get('kind') == 'bag':
-        bag = Path(source['bag'])
-        image_topic, image_type = source['image_topic'], source['image_type']
-    else:
-        bag = write_frames_bag(frames, work / 'input_bag')
-        image_topic, image_type = NODE_INPUT_TOPIC, 'sensor_msgs/msg/Image'
-    settings = node_topic_settings(image_topic, image_type)
-    # use_sim_time: the node's clock is the bag's (replay --clock), so old stamps are fresh.
-    params = {'model': str(args.model), 'device': args.device, 'dtype': args.dtype,
-              'path_topic': PATH_TOPIC, 'reasoning_topic': REASONING_TOPIC,
-              'use_sim_time': 'true', **settings}
-    # Only what the user gave: the node reads the same contract for everything else.
-    given = getattr(args, 'given_settings', {})
-    for name in ('mode', 'num_waypoints', 'decimals', 'image_max_pixels'):
-        if name in given:
-            params[name] = str(given[name])
-    if args.adapter:
-        params['adapter'] = str(args.adapter)
-    if args.max_new_tokens:
-        params['max_new_tokens'] = str(args.max_new_tokens)
-    node_cmd = [sys.executable, '-m', 'offroad_vla_planner.planner_node', '--ros-args']
-    for key, value in params.items():
-        node_cmd += ['-p', f'{key}:={value}']
-    stamps = work / 'stamps.txt'
-    stamps.write_text(''.join(f'{f.timestamp}\n' for f in frames))
-    record = work / 'recording'
-    replay_cmd = [sys.executable, '-m', 'offroad_vla_training.replay', str(bag),
-                  '--topics', image_topic, '--record', str(record), '--record-topics',
-                  f'{PATH_TOPIC}:nav_msgs/msg/Path', f'{REASONING_TOPIC}:std_msgs/msg/String',
-                  '--wait-for', image_topic, PATH_TOPIC, '--wait-timeout', str(args.node_timeout),
-                  '--step-topic', REASONING_TOPIC, '--step-on', image_topic,
-                  '--step-timeout', str(args.step_timeout), '--stamps', str(stamps),
-                  '--rate', str(args.rate), '--linger', '1.0', '--progress', '--clock',
-                  '--stats', str(work / 'replay_stats.json')]
-    node = Child('planner_node', node_cmd, work / 'planner_node.log', env)
-    replay = None
-    try:
-        replay = Child('replay', replay_cmd, work / 'replay.log', env)
-        _follow(replay, node, len(frames), args)
-        code = replay.proc.returncode
-        if code not in (0, 1):
-            raise RuntimeError(f'replay failed (exit {code}):\n{replay.output()}\n'
-                               f'--- planner_node:\n{node.output()}')
-    finally:
-        if replay is not None:
-            replay.stop()
-        node.stop()
-    stats = json.loads((work / 'replay_stats.json').read_text())
-    predictions = read_node_recording(record, {f.timestamp: f.key for f in frames})
-    info = {'replay': stats, 'node_command': node_cmd, 'workdir': str(work),
-            'answered': len(predictions)}
-    return predictions, info
-
-
-def _follow(replay: Child, node: Child, total: int, args) -> None:
-    """Wait for the replay to end (progress from its step lines); fail fast if the node dies."""
-    bar = None
-    bar = progress_bar(total, not args.no_progress, 'planning via node')
-    seen = 0
-    try:
-        while replay.proc.poll() is None:
-            if node.proc.poll() is not None:
-                raise RuntimeError(f'planner_node exited with {node.proc.returncode}:\n'
-                                   f'{node.output()}')
-            steps = replay.output(tail=10**9).count('"event": "step"')
-            if bar is not None and steps > seen:
-                bar.update(steps - seen)
-            seen = steps
-            time.sleep(0.1)
-    finally:
-        if bar is not None:
-            bar.close()
-
-
-def read_node_recording(record: Path, keys_by_timestamp: Dict[str, str]
-                        ) -> Dict[str, Prediction]:
-    """Predictions from a recording of the node's outputs (see ``predict_through_node``)."""
-    from offroad_vla_planner.trajectory import ros_to_model
-    from offroad_vla_training.data.bags import ms_timestamp, open_bag
-    from offroad_vla_training.evaluation.replay import SENT_TOPIC
-
-    predictions: Dict[str, Prediction] = {}
-    sent_at: Dict[str, int] = {}
-    current = None
-    with open_bag(record) as source:
-        for raw in source.messages():
-            msg = source.decode(raw)
-            if raw.topic == SENT_TOPIC:
-                current = ms_timestamp(int(msg.stamp.sec) * 1_000_000_000
-                                       + int(msg.stamp.nanosec))
-                sent_at[current] = raw.log_ns
-            elif raw.topic == PATH_TOPIC:
-                ts = ms_timestamp(int(msg.header.stamp.sec) * 1_000_000_000
-                                  + int(msg.header.stamp.nanosec))
-                key = keys_by_timestamp.get(ts)
-                if key is None:
-                    continue
-                ros = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
-                                for p in msg.poses], dtype=np.float64).reshape(-1, 3)
-                pred = predictions.setdefault(key, Prediction(None))
-                pred.waypoints = ros_to_model(ros) if len(ros) else None
-            elif raw.topic == REASONING_TOPIC and current is not None:
-                key = keys_by_timestamp.get(current)
-                if key is None:
-                    continue
-                pred = predictions.setdefault(key, Prediction(None))
-                pred.raw_text = str(msg.data)
-                if pred.raw_text.startswith('[no valid trajectory'):
-                    pred.error = pred.raw_text.split(']', 1)[0].lstrip('[')
-                    pred.description = pred.raw_text.split(']', 1)[-1].strip()
-                else:
-                    pred.description = pred.raw_text
-                if current in sent_at:
-                    pred.timings['node_latency_s'] = (raw.log_ns - sent_at[current]) / 1e9
-    for pred in predictions.values():
-        if pred.waypoints is None and pred.error is None:
-            pred.error = 'no Path received'
-    return predictions
-
-
-# --------------------------------------------------------------------------------------------
 # Scoring, files, plots
 # --------------------------------------------------------------------------------------------
-
-def _jsonable(value):
-    from offroad_vla_training.evaluation.metrics import to_jsonable
-
-    return to_jsonable(value)
-
-
-def _write_text(path: Path, text: str) -> None:
-    write_text_atomic(path, text)
-
 
 def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction], out_dir,
                     name: str = 'run', run_info: Optional[dict] = None,
@@ -530,12 +324,12 @@ def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction],
     result = acc.result()
     result['num_occupancy_unreadable'] = occupancy_errors
     outputs = [out / 'predictions.jsonl', out / 'metrics.json', out / 'results.md']
-    _write_text(out / 'predictions.jsonl',
-                ''.join(json.dumps(_jsonable(r)) + '\n' for r in rows))
+    write_text_atomic(out / 'predictions.jsonl',
+                      ''.join(json.dumps(to_jsonable(r)) + '\n' for r in rows))
     content = {'name': name, 'run': run_info or {}, 'metrics': result,
                'skips': report.as_dict() if report is not None else None}
-    _write_text(out / 'metrics.json', json.dumps(_jsonable(content), indent=1))
-    _write_text(out / 'results.md', results_markdown([(name, result)], run_info, report))
+    write_text_atomic(out / 'metrics.json', json.dumps(to_jsonable(content), indent=1))
+    write_text_atomic(out / 'results.md', results_markdown([(name, result)], run_info, report))
 
     plotted = []
     if num_plots > 0 and rows:
@@ -546,8 +340,8 @@ def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction],
             plotted.append(plot_sample(frame, row, out / 'plots'))
         for sample in plotted:
             outputs += [Path(p) for p in sample['files']]
-    rows_json = [_jsonable(r) for r in rows]
-    plots.plot_summary(rows_json, _jsonable(result), out / 'summary.png', title=name)
+    rows_json = [to_jsonable(r) for r in rows]
+    plots.plot_summary(rows_json, to_jsonable(result), out / 'summary.png', title=name)
     outputs.append(out / 'summary.png')
     content['outputs'] = [str(p) for p in outputs]
     content['plotted'] = plotted
@@ -576,87 +370,6 @@ def plot_sample(frame: Frame, row: dict, folder: Path) -> dict:
         except ValueError as exc:
             sample['camera_error'] = str(exc)
     return sample
-
-
-# --------------------------------------------------------------------------------------------
-# Tables
-# --------------------------------------------------------------------------------------------
-
-
-def results_markdown(runs: Sequence[tuple], run_info: Optional[dict] = None,
-                     report: Optional[SkipReport] = None, convention: str = 'window') -> str:
-    """The paper's two tables for one or more ``(name, metrics result)`` runs, with notes."""
-    lines = ['# Evaluation results', '']
-    if run_info:
-        src = run_info.get('source', {})
-        what = (f'bag `{src.get("bag")}`' if src.get('kind') == 'bag'
-                else f'ORAD-3D `{src.get("root")}` split `{src.get("split")}`'
-                if src.get('kind') == 'orad3d' else '')
-        if what:
-            lines += [f'Frames from {what}; model `{run_info.get("model")}`'
-                      + (f', adapter `{run_info["adapter"]}`' if run_info.get('adapter') else '')
-                      + (', in-context demos' if run_info.get('baseline') else '')
-                      + ('; through planner_node over DDS' if run_info.get('through_node')
-                         else '; in-process') + '.', '']
-    lines += ['## Planar accuracy', '',
-              '| Method | L2 1s (m) | L2 2s (m) | L2 3s (m) | L2 avg (m) | Failure rate (%) |',
-              '|---|---:|---:|---:|---:|---:|']
-    for name, m in runs:
-        l2 = m['l2'][convention]
-        lines.append(f'| {name} | {fixed(l2["1s"])} | {fixed(l2["2s"])} | {fixed(l2["3s"])} | '
-                     f'{fixed(l2["avg"])} | {fixed(m["failure_rate"], 2, 100.0)} |')
-    lines += ['', '## Terrain awareness', '',
-              '| Method | S_trav (higher is better) | S_z (lower is better) |', '|---|---:|---:|']
-    for name, m in runs:
-        lines.append(f'| {name} | {fixed(m["s_trav"]["mean"], 3)} | '
-                     f'{fixed(m["s_z"]["mean"], 3)} |')
-    lines += ['', '## Conventions and counts', '']
-    first = runs[0][1]['parameters'] if runs else {}
-    if first:
-        lines.append(f'- L2: XY distance per waypoint of the same time index (waypoint i at '
-                     f'(i + 1) x {first["l2"]["dt"]:g} s); `{convention}` convention (mean over '
-                     'waypoints with time in (T-1, T]); `cumulative` and `point` are in '
-                     'metrics.json. avg = mean of 1/2/3 s.')
-        lines.append(f'- Failure: no parseable trajectory, or final-waypoint XY L2 > '
-                     f'{first["failure"]["threshold_m"]:g} m.')
-        trav = first['s_trav']
-        lines.append(f'- S_trav: alpha {trav["alpha"]:g}, K {trav["k"]}, D '
-                     f'{trav["thresholds"]}, lambda {trav["lam"]:g}; non-traversable labels '
-                     f'{trav["non_traversable_labels"]}. S_z: weights {first["s_z"]["weights"]}'
-                     f', step {first["s_z"]["step"]:g} m, up to {first["s_z"]["max_dist"]:g} m.')
-    for name, m in runs:
-        lines.append(f'- {name}: {m["num_frames"]} frames, {m["num_parse_failures"]} without a '
-                     f'valid trajectory, {m["num_failures"]} failures; S_trav defined for '
-                     f'{m["s_trav"]["num_defined"]} ({m["s_trav"]["num_undefined"]} undefined, '
-                     f'{m["s_trav"]["num_without_occupancy"]} without occupancy); S_z defined '
-                     f'for {m["s_z"]["num_defined"]}.')
-    if report is not None and report.skipped:
-        reasons = ', '.join(f'{n} {r}' for r, n in report.counts.most_common())
-        lines.append(f'- Frames skipped before evaluation: {report.skipped} ({reasons}).')
-    return '\n'.join(lines) + '\n'
-
-
-def compare_runs(run_dirs: Sequence[Union[str, Path]], out_dir=None) -> str:
-    """One table over several runs' ``metrics.json``; written to ``out_dir/comparison.md``.
-
-    Raises:
-        ValueError: naming a run folder without a readable metrics.json.
-    """
-    from offroad_vla_training.evaluation.metrics import from_jsonable
-
-    runs = []
-    for run in run_dirs:
-        path = Path(run) / 'metrics.json'
-        try:
-            content = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f'--compare {run}: cannot read {path}: {exc}') from None
-        runs.append((content.get('name') or Path(run).name, from_jsonable(content['metrics'])))
-    text = results_markdown(runs)
-    if out_dir is not None:
-        Path(out_dir).mkdir(parents=True, exist_ok=True)
-        _write_text(Path(out_dir) / 'comparison.md', text)
-    return text
 
 
 # --------------------------------------------------------------------------------------------

@@ -183,7 +183,8 @@ def run_floor(records, like, out, kind: str, name: Optional[str] = None,
         ValueError: unknown kind, unreadable run or records, or records whose trajectories
             have another number of waypoints than the run's frames.
     """
-    from offroad_vla_training.evaluation.evaluate import Prediction, evaluate_frames
+    from offroad_vla_training.evaluation.evaluate import evaluate_frames
+    from offroad_vla_training.evaluation.prediction import Prediction
 
     if kind not in KINDS:
         raise ValueError(f'kind must be one of {KINDS}, got {kind!r}')

@@ -443,7 +443,7 @@ def contract_section(contents: Dict[str, dict]) -> List[str]:
 
 
 def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple]) -> Path:
-    from offroad_vla_training.evaluation.evaluate import results_markdown
+    from offroad_vla_training.evaluation.tables import results_markdown
 
     runs: List[Tuple[str, dict]] = []
     contents: Dict[str, dict] = {}
