@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from offroad_vla_training.data.synthetic import generate_world  # noqa: E402
-from offroad_vla_training.language.refine import MotionPool  # noqa: E402
+from offroad_vla_training.language.motion import MotionPool  # noqa: E402
 from offroad_vla_training.records import build_orpo  # noqa: E402
 from offroad_vla_training.records import build_sft  # noqa: E402
 from offroad_vla_training.records import preference  # noqa: E402

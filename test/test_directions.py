@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from offroad_vla_training.evaluation import directions
-from offroad_vla_training.language.refine import Obstacle, OfflineRefiner
+from offroad_vla_training.language.refine import OfflineRefiner
+from offroad_vla_training.language.refine_obstacles import Obstacle
 
 
 def _gt(x, z):

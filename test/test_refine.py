@@ -14,9 +14,10 @@ import pytest
 
 from offroad_vla_training.data.frames import SkipReport
 from offroad_vla_training.data.orad3d import OradDataset
-from offroad_vla_training.language import refine
-from offroad_vla_training.language.refine import (MotionPool, OfflineRefiner, RefineConfig,
-                                                  motion_features, obstacles_near_path)
+from offroad_vla_training.language import motion as stage
+from offroad_vla_training.language.motion import (MotionPool, RefineConfig, motion_features,
+                                                  obstacles_near_path)
+from offroad_vla_training.language.refine import OfflineRefiner
 
 _TURN_RES = (
     re.compile(r'\b(left|right)(?:ward|-hand)?\s+(?:turn|curve|bend|arc|drift|trajectory)'),
@@ -396,7 +397,7 @@ def test_nearest_drives_with_ties_are_taken_in_pool_order():
     """The k nearest by squared distance, equal distances in pool order, the excluded
     drives (the query's own sequence) never: also where ties sit at the edge of what the
     k-d tree returns and where the own sequence fills the whole neighbourhood."""
-    from offroad_vla_training.language.refine import MotionPool
+    from offroad_vla_training.language.motion import MotionPool
 
     rng = np.random.default_rng(5)
     pool = MotionPool()
@@ -425,14 +426,14 @@ def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_fr
     for f in frames:
         grid = load_occupancy(f.occupancy_path)
         whole = obstacles_near_path(f.waypoints, grid)
-        assert refine.obstacles_near_paths([f.waypoints], [f.occupancy_path]) == [whole]
+        assert stage.obstacles_near_paths([f.waypoints], [f.occupancy_path]) == [whole]
         found += bool(whole)
         if found == 1 and whole:
             np.savez(tmp_path / 'grid.npz', occupancy=grid)  # the fallback reader
-            assert refine.obstacles_near_paths([f.waypoints], [tmp_path / 'grid.npz']) == [whole]
+            assert stage.obstacles_near_paths([f.waypoints], [tmp_path / 'grid.npz']) == [whole]
             data = f.occupancy_path.read_bytes()
             (tmp_path / 'cut.npy').write_bytes(data[:len(data) // 2])
-            assert refine.obstacles_near_paths([f.waypoints], [tmp_path / 'cut.npy']) == [None]
+            assert stage.obstacles_near_paths([f.waypoints], [tmp_path / 'cut.npy']) == [None]
     assert found >= 5, found
     # All at once (as the builders do): the same answers, also with paths of different
     # lengths and an unreadable file among them.
@@ -441,7 +442,7 @@ def test_obstacles_read_from_the_file_equal_those_of_the_whole_grid(synthetic_fr
     files[4] = tmp_path / 'cut.npy'
     expected = [obstacles_near_path(w, load_occupancy(path)) for w, path in zip(paths, files)
                 if path != files[4]]
-    got = refine.obstacles_near_paths(paths, files)
+    got = stage.obstacles_near_paths(paths, files)
     assert got[4] is None and got[:4] + got[5:] == expected
 
 
@@ -485,8 +486,8 @@ def test_obstacles_equal_a_cell_by_cell_reference(synthetic_frames):
     from offroad_vla_training.data.occupancy import load_occupancy
 
     frames = [f for f in synthetic_frames if f.occupancy_path is not None][::2]
-    got = refine.obstacles_near_paths([f.waypoints for f in frames],
-                                      [f.occupancy_path for f in frames])
+    got = stage.obstacles_near_paths([f.waypoints for f in frames],
+                                     [f.occupancy_path for f in frames])
     nonempty = 0
     for f, obstacles in zip(frames, got):
         expected = _reference_obstacles(f.waypoints, load_occupancy(f.occupancy_path))

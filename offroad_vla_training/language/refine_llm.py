@@ -29,7 +29,8 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from offroad_vla_training.data.frames import Frame
-from offroad_vla_training.language.refine import MotionPool, OfflineRefiner, RefineConfig
+from offroad_vla_training.language.motion import MotionPool, RefineConfig
+from offroad_vla_training.language.refine import OfflineRefiner
 
 BACKENDS = ('offline', 'llm')
 ENV_URL = 'OFFROAD_REFINE_URL'

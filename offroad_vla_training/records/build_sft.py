@@ -23,7 +23,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 from offroad_vla_training.common.progress import progress
 from offroad_vla_training.data.frames import Frame, SkipReport
 from offroad_vla_training.data.sources import chunks, targets_of_frames
-from offroad_vla_training.language.refine import MotionPool
+from offroad_vla_training.language.motion import MotionPool
 from offroad_vla_training.records.cli import (add_source_arguments, atomic_output, check_arguments,
                                               source_from_args, write_report)
 from offroad_vla_training.records.format import drop, dumps, sft_record
