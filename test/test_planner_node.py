@@ -101,7 +101,7 @@ def _assert_stops(procs, sig, name='node', limit=EXIT_LIMIT_S):
 # ---------------------------------------------------------------------------- in-process
 
 def test_declared_defaults_match_the_parameters_file(repo_root):
-    from offroad_vla_planner.planner_node import PARAMETER_DEFAULTS, PARAMETER_DESCRIPTIONS
+    from offroad_vla_planner.node_parameters import PARAMETER_DEFAULTS, PARAMETER_DESCRIPTIONS
 
     config = yaml.safe_load((repo_root / 'config' / 'planner.yaml').read_text())
     # '/**': the file applies whatever the node's name and namespace.
@@ -203,7 +203,7 @@ def test_parameters_have_ranges_read_only_flags_and_take_ints_for_floats():
 
 
 def test_latest_slot_keeps_only_the_newest_item():
-    from offroad_vla_planner.planner_node import LatestSlot
+    from offroad_vla_planner.node_state import LatestSlot
 
     slot = LatestSlot()
     assert slot.put(1) is False
@@ -301,7 +301,7 @@ def test_launch_file_has_namespace_remappings_sim_time_and_the_parameters_file(r
     for call in node_calls:
         keywords = {k.arg for k in call.keywords}
         assert {'namespace', 'remappings', 'parameters', 'executable', 'name'} <= keywords
-    from offroad_vla_planner.planner_node import PARAMETER_DEFAULTS
+    from offroad_vla_planner.node_parameters import PARAMETER_DEFAULTS
 
     overridable = next(n.value for n in tree.body if isinstance(n, ast.Assign)
                        and n.targets[0].id == 'OVERRIDABLE')
