@@ -67,7 +67,9 @@ RAW_ENCODINGS = {
     'yuv422': (2, 1), 'uyvy': (2, 1), 'yuv422_yuy2': (2, 1), 'yuyv': (2, 1),
 }
 # cv_bridge's naming: ROS bayer_rggb8 is OpenCV's BayerBG, and so on (looked up lazily).
-_CV2_CODES = {'bayer_rggb8': 'COLOR_BayerBG2RGB', 'bayer_bggr8': 'COLOR_BayerRG2RGB',
+_CV2_CODES = {'bgr8': 'COLOR_BGR2RGB', 'bgra8': 'COLOR_BGRA2RGB', 'rgba8': 'COLOR_RGBA2RGB',
+              'mono8': 'COLOR_GRAY2RGB', '8uc1': 'COLOR_GRAY2RGB',
+              'bayer_rggb8': 'COLOR_BayerBG2RGB', 'bayer_bggr8': 'COLOR_BayerRG2RGB',
               'bayer_gbrg8': 'COLOR_BayerGR2RGB', 'bayer_grbg8': 'COLOR_BayerGB2RGB',
               'yuv422': 'COLOR_YUV2RGB_UYVY', 'uyvy': 'COLOR_YUV2RGB_UYVY',
               'yuv422_yuy2': 'COLOR_YUV2RGB_YUY2', 'yuyv': 'COLOR_YUV2RGB_YUY2'}
@@ -163,20 +165,16 @@ def _raw_to_rgb(layout: RawLayout, data) -> np.ndarray:
     if layout.itemsize == 2:
         order = '>' if layout.bigendian else '<'
         pixels = np.ascontiguousarray(rows).view(np.dtype(order + 'u2'))
-        grey = ((pixels.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
-        return np.ascontiguousarray(np.repeat(grey.reshape(h, w, 1), 3, axis=2))
-    px = rows.reshape(h, w, layout.channels)
-    if enc in ('rgb8', '8uc3'):
-        return np.ascontiguousarray(px)
-    if enc in ('bgr8', 'bgra8'):
-        return np.ascontiguousarray(px[:, :, 2::-1])
-    if enc == 'rgba8':
-        return np.ascontiguousarray(px[:, :, :3])
-    if enc in ('mono8', '8uc1'):
-        return np.ascontiguousarray(np.repeat(px, 3, axis=2))
+        # OpenCV's 16-to-8-bit conversion truncates; this rounds (what training saw).
+        src = ((pixels.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
+        enc = 'mono8'
+    else:
+        px = rows.reshape(h, w, layout.channels)
+        if enc in ('rgb8', '8uc3'):
+            return np.ascontiguousarray(px)
+        src = np.ascontiguousarray(px[..., 0] if layout.channels == 1 else px)
     import cv2
 
-    src = np.ascontiguousarray(px[..., 0] if layout.channels == 1 else px)
     try:
         return cv2.cvtColor(src, getattr(cv2, _CV2_CODES[enc]))
     except cv2.error as exc:
