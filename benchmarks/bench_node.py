@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import random
 import statistics
 import subprocess
 import sys
@@ -54,9 +53,10 @@ SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 
 def ros_environment(shm_segment_mb: int = 0) -> None:
     """DESIGN.md section 8, set in-process before rclpy is imported (children inherit it)."""
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 100)))
-    os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    sys.path.insert(0, str(REPO))
+    from offroad_vla_training.common.processes import loopback_env
+
+    loopback_env()
     os.environ['PYTHONUNBUFFERED'] = '1'
     if shm_segment_mb:
         # Shared memory only, as with FASTDDS_BUILTIN_TRANSPORTS=SHM, but a larger segment.
@@ -64,9 +64,6 @@ def ros_environment(shm_segment_mb: int = 0) -> None:
         profile = Path(tempfile.mkdtemp(prefix='bench_node_')) / 'shm.xml'
         profile.write_text(SHM_PROFILE.format(segment=shm_segment_mb * 2 ** 20))
         os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profile)
-    else:
-        os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS',
-                              'SHM?max_msg_size=4MB&sockets_size=16MB')
 
 
 def echo_main() -> int:
