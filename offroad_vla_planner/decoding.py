@@ -39,15 +39,12 @@ Speed: each state's admissible tokens are one row of a boolean table (identical 
 built once per tokenizer and configuration, so constraining a whole batch costs one gather and
 one masked fill per step; advancing a row is a dictionary lookup.
 
-Why no grammar engine (measured on this CPU, the same 8-point trajectory_only answer, one row,
-151,936-wide logits): xgrammar 0.2.9's EBNF has no token-level terminals, so it can only admit
-every spelling of the text, and its own jump-forward tokens are not the tokenizer's (it forces
-``'<tr' 'aje' 'ctor' 'y' '>\\n'`` where training saw ``'<' 'trajectory' '>\\n'``); llguidance
-1.9.1 runs this very automaton written as token-id rules (``<[id]>``), with the same forced
-tokens, but its mask, consume and forced-token calls cost ~15-180 us per token against ~2 us
-for these tables, and applying its bitmask ~7-11 ms (its torch helper) or ~0.85 ms (xgrammar's
-kernel) against ~0.25 ms for a masked fill from the table. Either engine would still need the
-tokenizer-derived automaton built here, so the tables are kept and no engine is a dependency.
+Why no grammar engine: xgrammar's EBNF has no token-level terminals, so it admits every
+spelling of the text and forces its own tokens (``'<tr' 'aje' 'ctor' 'y' '>\\n'`` where training
+saw ``'<' 'trajectory' '>\\n'``); llguidance can run this automaton as token-id rules, with the
+same forced tokens, but it would still need the tokenizer-derived automaton built here and
+its per-token calls and bitmask cost more than a row lookup and a masked fill. So the tables
+are kept and no engine is a dependency.
 """
 from __future__ import annotations
 
