@@ -231,7 +231,7 @@ def _corpus(layout: Layout) -> List[str]:
 
 def _train_argv(kind: str, model: Path, train_file: Path, out: Path, scale: DemoScale,
                 steps: int, lr: float, modules: str, extra: Sequence[str] = ()) -> List[str]:
-    config = Path(__file__).resolve().parents[1] / 'config' / f'{kind}.yaml'
+    config = Path(__file__).resolve().parents[2] / 'config' / f'{kind}.yaml'
     return module(
         f'offroad_vla_training.{kind}', '--config', config, '--model_name_or_path', model,
         '--train_file', train_file, '--output_dir', out, '--max_steps', steps,

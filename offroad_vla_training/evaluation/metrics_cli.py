@@ -32,7 +32,7 @@ from offroad_vla_training.evaluation.metrics import (DEFAULT_FAILURE_THRESHOLD_M
 ANSWERS_FILE = 'test_frames_claude_haiku_outputs.jsonl'
 # The copy in a source checkout's test data (test/data/orad3d_real/README.md says where it is
 # from); an installed package has none, so --real-data is needed there.
-DEFAULT_REAL_DATA = Path(__file__).resolve().parents[1] / 'test' / 'data' / 'orad3d_real'
+DEFAULT_REAL_DATA = Path(__file__).resolve().parents[2] / 'test' / 'data' / 'orad3d_real'
 
 
 def score_answers(path: Path, gt_points: int = 0, dt: float = 0.5,
