@@ -1,5 +1,6 @@
 # Language refinement for offroad_vla_build_sft / offroad_vla_build_orpo (--refine-config).
-# The offline refiner is the default: deterministic, no network (offroad_vla_training/refine.py).
+# The offline refiner is the default: deterministic, no network
+# (offroad_vla_training/language/refine.py).
 backend: offline            # offline | llm
 use_occupancy: true         # Stage 1 obstacles from occupancy/<ts>.npy when present
 use_caption: true           # carry surface / light words over from the raw caption
