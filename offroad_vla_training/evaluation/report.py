@@ -20,6 +20,7 @@ from typing import Dict, List, Optional, Tuple
 
 from offroad_vla_training.common.file_output import write_text_atomic
 from offroad_vla_training.common.numbers import fixed, percent
+from offroad_vla_training.evaluation.metrics import from_jsonable
 
 
 def _load(path: Path) -> Optional[dict]:
@@ -31,12 +32,6 @@ def _load(path: Path) -> Optional[dict]:
 
 def _nan(value) -> float:
     return math.nan if value is None else float(value)
-
-
-def _restore(metrics: dict) -> dict:
-    from offroad_vla_training.evaluation.metrics import from_jsonable
-
-    return from_jsonable(metrics)
 
 
 def training_curves(layout, names: Dict[str, str], out: Path) -> Optional[Path]:
@@ -193,7 +188,7 @@ def _load_run(run: MeasuredRun) -> MeasuredRun:
     try:
         content = json.loads((run.folder / 'metrics.json').read_text())
         run.rows = read_rows(run.folder)
-        run.metrics = _restore(content['metrics'])
+        run.metrics = from_jsonable(content['metrics'])
     except (OSError, json.JSONDecodeError, KeyError) as exc:
         run.rows = run.metrics = None
         run.missing = f'unreadable run in {run.folder}: {exc}'
@@ -451,12 +446,12 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         content = _load(eval_dir(layout, name) / 'metrics.json')
         if content:
             contents[name] = content
-            runs.append((name, _restore(content['metrics'])))
+            runs.append((name, from_jsonable(content['metrics'])))
     node_runs = []
     for folder in sorted(layout.evals.glob('node_*')):
         content = _load(folder / 'metrics.json')
         if content:
-            node_runs.append((content.get('name', folder.name), _restore(content['metrics']),
+            node_runs.append((content.get('name', folder.name), from_jsonable(content['metrics']),
                               content, folder))
     stages = {p.stem: _load(p) or {} for p in sorted(layout.stages.glob('*.json'))}
 
