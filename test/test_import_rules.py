@@ -205,19 +205,27 @@ def problems(root: Path) -> List[str]:
 
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# The commands users run (``python -m``, console scripts): thin modules at the top.
+COMMANDS = tuple(f'offroad_vla_training.{name}' for name in (
+    'build_sft', 'build_orpo', 'sft', 'orpo', 'evaluate', 'replay', 'synthetic', 'metrics_cli',
+    'tiny_model'))
 
 
 def test_the_packages_keep_the_import_rules():
     assert problems(REPO_ROOT) == []
 
 
-def test_every_module_has_a_layer_and_the_commands_stay_on_top():
+def test_every_module_has_a_layer_and_the_commands_are_thin():
     modules = read_modules(REPO_ROOT)
     assert all(layer_of(name) is not None for name in modules)
-    for command in ('build_sft', 'build_orpo', 'sft', 'orpo', 'evaluate', 'replay',
-                    'synthetic', 'metrics_cli', 'tiny_model'):
-        assert f'offroad_vla_training.{command}' in modules, command
+    for command in COMMANDS:
+        assert command in modules, command
     assert 'offroad_vla_training.demo.__main__' in modules
+    for name in COMMANDS + ('offroad_vla_training.demo.__main__',):
+        for node in modules[name].body:  # a docstring, the import of main, __all__, __main__
+            assert isinstance(node, (ast.Expr, ast.ImportFrom, ast.Assign, ast.If)), name
+            assert not isinstance(node, ast.ImportFrom) or [a.name for a in node.names] == [
+                'main'], name
 
 
 def test_the_checker_reports_forbidden_imports(tmp_path):
