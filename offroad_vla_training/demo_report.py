@@ -484,8 +484,12 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
                  f'{model["text_layers"]} layers; vision depth {model["vision_depth"]}, patch '
                  f'{model["patch_size"]}, merge {model["spatial_merge_size"]}; byte-level '
                  f'vocabulary with {model["byte_merges"]} merges), pretrained from scratch '
-                 f'(all weights) for {scale.pretrain_steps} steps on captions plus the obstacle '
-                 'classes in view: a generic objective, not the plan.')
+                 f'(all weights) for {scale.pretrain_steps} steps on generic image tasks, '
+                 'never the plan.')
+    taught = (stages.get('base') or {}).get('taught') or (records.get('pretrain') or {}).get(
+        'taught') or {}
+    for task, what in taught.items():
+        lines.append(f'  - taught `{task}`: {what}')
     lines.append(f'- Adapters: LoRA rank {scale.lora_r} on the decoder linear layers only '
                  f'(vision tower frozen), lr {scale.learning_rate:g}, batch '
                  f'{scale.batch_size}, {scale.adapter_steps} steps for SFT and '
