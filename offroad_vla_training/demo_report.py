@@ -556,7 +556,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         if metrics['num_frames'] and metrics['num_parse_failures'] == metrics['num_frames']:
             lines.append(f'- {name}: no answer held a trajectory ({metrics["num_frames"]} of '
                          f'{metrics["num_frames"]} unparseable even with lenient parsing): the '
-                         'model answers with a caption, the only task it was pretrained on.')
+                         'model answers with its pretraining tasks (captions, track shape, '
+                         'image positions), never a trajectory.')
     lines.append('- The paper reports (ORAD-3D, Qwen3-VL-2B): refined SFT 0.97 m / 6.05 %, raw '
                  'SFT 1.01 m / 6.67 %; S_trav / S_z ORPO 0.644 / 0.322, refined SFT 0.621 / '
                  '0.428. This demo is a 1-million-parameter model trained for minutes on a '
