@@ -479,8 +479,12 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
                  f'{model["text_layers"]} layers; vision depth {model["vision_depth"]}, patch '
                  f'{model["patch_size"]}, merge {model["spatial_merge_size"]}; byte-level '
                  f'vocabulary with {model["byte_merges"]} merges), pretrained from scratch '
-                 f'(all weights) for {scale.pretrain_steps} steps on captions plus the obstacle '
-                 'classes in view: a generic objective, not the plan.')
+                 f'(all weights) for {scale.pretrain_steps} steps on generic image tasks, '
+                 'never the plan.')
+    taught = (stages.get('base') or {}).get('taught') or (records.get('pretrain') or {}).get(
+        'taught') or {}
+    for task, what in taught.items():
+        lines.append(f'  - taught `{task}`: {what}')
     lines.append(f'- Adapters: LoRA rank {scale.lora_r} on the decoder linear layers only '
                  f'(vision tower frozen), lr {scale.learning_rate:g}, batch '
                  f'{scale.batch_size}, {scale.adapter_steps} steps for SFT and '
@@ -547,7 +551,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         if metrics['num_frames'] and metrics['num_parse_failures'] == metrics['num_frames']:
             lines.append(f'- {name}: no answer held a trajectory ({metrics["num_frames"]} of '
                          f'{metrics["num_frames"]} unparseable even with lenient parsing): the '
-                         'model answers with a caption, the only task it was pretrained on.')
+                         'model answers with its pretraining tasks (captions, track shape, '
+                         'image positions), never a trajectory.')
     lines.append('- The paper reports (ORAD-3D, Qwen3-VL-2B): refined SFT 0.97 m / 6.05 %, raw '
                  'SFT 1.01 m / 6.67 %; S_trav / S_z ORPO 0.644 / 0.322, refined SFT 0.621 / '
                  '0.428. This demo is a 1-million-parameter model trained for minutes on a '
