@@ -50,11 +50,16 @@ class DemoScale:
                              f'adapter_steps ({self.adapter_steps})')
 
 
+# decimals=2 in 'full': at 1 decimal the first waypoints of a gentle turn round to 0.0 (57 %
+# of the first lateral values in the training records), so greedy decoding commits to "straight"
+# before the turn's side is written and the rest extrapolates it. Measured on the validation
+# split, same base and steps, SFT on refined language: trajectory turn-side balanced accuracy
+# 0.00 -> 0.84, slope sign 0.02 -> 0.66, L2 avg 1.31 -> 1.23 m (floors 1.29-1.30 m).
 SCALES = {
     'full': DemoScale(
         train_scenes=96, val_scenes=32, test_scenes=40, frames=16, eval_drive_frames=3,
         width=256, height=192,
-        image_max_pixels=128 * 96, decimals=1, pretrain_steps=800, adapter_steps=300,
+        image_max_pixels=128 * 96, decimals=2, pretrain_steps=800, adapter_steps=300,
         orpo_steps=300, batch_size=8, learning_rate=4e-3, pretrain_learning_rate=1e-3,
         lora_r=32, eval_frames=120, node_frames=40,
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
