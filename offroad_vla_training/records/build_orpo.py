@@ -42,9 +42,9 @@ import numpy as np
 from offroad_vla_training.common.progress import progress
 from offroad_vla_training.data.frames import Frame, SkipReport
 from offroad_vla_training.data.sources import chunks
-from offroad_vla_training.records.build_sft import Describer, make_describer
+from offroad_vla_training.records.build_sft import Describer, source_and_describer
 from offroad_vla_training.records.cli import (add_source_arguments, atomic_output, check_arguments,
-                                              source_from_args, write_report)
+                                              write_report)
 from offroad_vla_training.records.format import drop, dumps, preference_record
 from offroad_vla_training.records.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
                                                      DEFAULT_MIN_DZ, FLIP_PIVOTS, SCENE_WINDOW_S,
@@ -224,11 +224,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if problem:
             parser.error(problem)
     show = not args.no_progress
-    try:
-        source = source_from_args(args)
-        describer = make_describer(args, source, show)
-    except (ValueError, OSError) as exc:
-        parser.error(str(exc))
+    source, describer = source_and_describer(parser, args)
     report = SkipReport()
     summary = build_orpo(source, args.out, describer, lambda_geo=args.lambda_geo,
                          min_dz=args.min_dz, exclude_s=args.exclude_s, window_s=args.window_s,

@@ -84,6 +84,16 @@ def make_describer(args: argparse.Namespace, source, show_progress: bool) -> Des
     return describer
 
 
+def source_and_describer(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """``(frame source, describer)`` of a builder's arguments; a bad one ends the command
+    through ``parser.error`` with the reason."""
+    try:
+        source = source_from_args(args)
+        return source, make_describer(args, source, not args.no_progress)
+    except (ValueError, OSError) as exc:
+        parser.error(str(exc))
+
+
 def sft_lines(frames: Sequence[Frame], describer: Describer, decimals: int = 2,
               limit: Optional[int] = None) -> Tuple[str, List[Tuple[str, str]], int]:
     """The records of ``frames`` as JSON lines (one string), the ``(key, reason)`` of the
@@ -131,11 +141,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     check_arguments(parser, args)
     show = not args.no_progress
-    try:
-        source = source_from_args(args)
-        describer = make_describer(args, source, show)
-    except (ValueError, OSError) as exc:
-        parser.error(str(exc))
+    source, describer = source_and_describer(parser, args)
     report = SkipReport()
     summary = build_sft(source, args.out, describer, decimals=args.decimals, limit=args.limit,
                         report=report, show_progress=show)

@@ -126,6 +126,20 @@ def records_dataset(records: List[dict]):
     return Dataset.from_list([{k: v for k, v in r.items() if k != 'meta'} for r in records])
 
 
+def training_data(cfg: TrainConfig, kind: str):
+    """``(records, skip report, train dataset, eval dataset or None)`` of a run's files."""
+    from offroad_vla_training.training.collate import read_records
+
+    records, report = read_records(cfg.train_file, kind, cfg.max_train_samples)
+    LOG.info('%s', report.summary())
+    evaluation = None
+    if cfg.eval_file:
+        eval_records, eval_report = read_records(cfg.eval_file, kind)
+        LOG.info('%s', eval_report.summary())
+        evaluation = records_dataset(eval_records)
+    return records, report, records_dataset(records), evaluation
+
+
 def resolve_resume(cfg: TrainConfig) -> Optional[str]:
     """The checkpoint folder to resume from, or None for a fresh start."""
     from transformers.trainer_utils import get_last_checkpoint

@@ -32,7 +32,7 @@ from typing import Dict, Optional, Sequence, Tuple
 
 from offroad_vla_training.training.common import (LOG, check_lora_placement, describe_trainable,
                                                   device_flags, finish, load_base, lora_config,
-                                                  records_dataset, resolve_resume, run_cli,
+                                                  resolve_resume, run_cli, training_data,
                                                   save_answer_format, training_arguments)
 from offroad_vla_training.training.config import OrpoConfig
 
@@ -200,17 +200,10 @@ def run_orpo(cfg: OrpoConfig) -> dict:
     """Train as configured; returns the summary that is also written to training_log.json."""
     from transformers import TrainingArguments
 
-    from offroad_vla_training.training.collate import PreferenceCollator, read_records
+    from offroad_vla_training.training.collate import PreferenceCollator
 
     use_cpu, bf16 = device_flags(cfg)
-    records, report = read_records(cfg.train_file, 'orpo', cfg.max_train_samples)
-    LOG.info('%s', report.summary())
-    train = records_dataset(records)
-    evaluation = None
-    if cfg.eval_file:
-        eval_records, eval_report = read_records(cfg.eval_file, 'orpo')
-        LOG.info('%s', eval_report.summary())
-        evaluation = records_dataset(eval_records)
+    records, report, train, evaluation = training_data(cfg, 'orpo')
 
     model, processor, fused = build_model(cfg, bf16)
     LOG.info('%s', describe_trainable(model))

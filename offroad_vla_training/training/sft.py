@@ -26,7 +26,7 @@ from typing import Optional, Sequence
 
 from offroad_vla_training.training.common import (LOG, check_lora_placement, describe_trainable,
                                                   device_flags, finish, load_base, lora_config,
-                                                  records_dataset, resolve_resume, run_cli,
+                                                  resolve_resume, run_cli, training_data,
                                                   save_answer_format, training_arguments)
 from offroad_vla_training.training.config import SftConfig
 
@@ -36,17 +36,10 @@ def run_sft(cfg: SftConfig) -> dict:
     from trl import SFTConfig as TrlSFTConfig
     from trl import SFTTrainer
 
-    from offroad_vla_training.training.collate import VlmCollator, read_records
+    from offroad_vla_training.training.collate import VlmCollator
 
     use_cpu, bf16 = device_flags(cfg)
-    records, report = read_records(cfg.train_file, 'sft', cfg.max_train_samples)
-    LOG.info('%s', report.summary())
-    train = records_dataset(records)
-    evaluation = None
-    if cfg.eval_file:
-        eval_records, eval_report = read_records(cfg.eval_file, 'sft')
-        LOG.info('%s', eval_report.summary())
-        evaluation = records_dataset(eval_records)
+    records, report, train, evaluation = training_data(cfg, 'sft')
 
     model, processor = load_base(cfg, bf16)
     collator = VlmCollator(processor, image_max_pixels=cfg.image_max_pixels,
