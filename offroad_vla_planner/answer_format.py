@@ -8,10 +8,12 @@ and the node read it, and every such setting they are not given explicitly comes
 setting given explicitly that contradicts the contract is refused with a message naming both
 values (``allow_mismatch`` turns the refusal into a loud warning, for experiments).
 
-Schema: ``schema_version`` 2 holds every field below; version 1 files (mode, num_waypoints,
-decimals, dt only, written before the contract existed) still read, their missing fields
-unset. Unknown fields of a newer version are ignored, so fields added later never break an
-older reader, and fields missing from an older file never break a newer one.
+Schema: ``schema_version`` 3 holds every field below (version 3 added the trajectory format
+and, for the compact format, its bins and token ids); version 2 files read as the text format,
+and version 1 files (mode, num_waypoints, decimals, dt only, written before the contract
+existed) still read, their missing fields unset. Unknown fields of a newer version are
+ignored, so fields added later never break an older reader, and fields missing from an older
+file never break a newer one.
 """
 from __future__ import annotations
 
@@ -23,11 +25,12 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Dict, Iterable, Optional, Tuple, Union
 
+from offroad_vla_planner.compact import CompactBins, check_trajectory_format
 from offroad_vla_planner.prompting import check_mode
 from offroad_vla_planner.trajectory import DEFAULT_DECIMALS, DEFAULT_DT, DEFAULT_NUM_WAYPOINTS
 
 FORMAT_FILE = 'answer_format.json'
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 TARGETS = ('poses', 'local_path')
 
 # What a planner uses when neither the caller nor a contract says otherwise (the paper's
@@ -35,7 +38,7 @@ TARGETS = ('poses', 'local_path')
 DEFAULTS: Dict[str, object] = {
     'mode': 'reason', 'num_waypoints': DEFAULT_NUM_WAYPOINTS, 'dt': DEFAULT_DT,
     'decimals': DEFAULT_DECIMALS, 'target': 'poses', 'image_max_pixels': 65536,
-    'image_min_pixels': None,
+    'image_min_pixels': None, 'trajectory_format': 'text',
 }
 # The settings a caller may give and the contract fixes.
 SETTINGS = tuple(DEFAULTS)
@@ -61,6 +64,11 @@ class AnswerFormat:
     image_min_pixels: Optional[int] = None
     system_prompt: Optional[str] = None
     user_prompt: Optional[str] = None
+    trajectory_format: Optional[str] = None
+    # The compact format only: the bins (from the training records) and the ids of their
+    # tokens in the trained tokenizer (written by the trainer, checked by the planner).
+    compact_bins: Optional[CompactBins] = None
+    compact_token_ids: Optional[Tuple[int, ...]] = None
     schema_version: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
@@ -74,6 +82,15 @@ class AnswerFormat:
             raise ValueError(f'dt must be > 0, got {self.dt}')
         if self.target is not None and self.target not in TARGETS:
             raise ValueError(f'target must be one of {TARGETS}, got {self.target!r}')
+        if self.trajectory_format is not None:
+            check_trajectory_format(self.trajectory_format)
+        if self.trajectory_format == 'compact' and self.compact_bins is None:
+            raise ValueError('the compact trajectory format needs its bins (compact_bins)')
+        if (self.compact_token_ids is not None and self.compact_bins is not None
+                and len(self.compact_token_ids) != 3 * self.compact_bins.count):
+            raise ValueError(f'{len(self.compact_token_ids)} compact token ids for '
+                             f'{self.compact_bins.count} bins per axis (need '
+                             f'{3 * self.compact_bins.count})')
         for name in ('image_max_pixels', 'image_min_pixels'):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -89,7 +106,12 @@ class AnswerFormat:
         return self.mode is not None and self.num_waypoints is not None
 
     def to_dict(self) -> Dict[str, object]:
-        return asdict(self)
+        data = asdict(self)
+        data['compact_bins'] = (None if self.compact_bins is None
+                                else self.compact_bins.to_dict())
+        if self.compact_token_ids is not None:
+            data['compact_token_ids'] = list(self.compact_token_ids)
+        return data
 
     def merged(self, fallback: Optional['AnswerFormat']) -> 'AnswerFormat':
         """This contract with its unknown fields taken from ``fallback`` (e.g. the base
@@ -103,7 +125,8 @@ class AnswerFormat:
 
 _CASTS = {'mode': str, 'num_waypoints': int, 'decimals': int, 'dt': float, 'target': str,
           'image_max_pixels': int, 'image_min_pixels': int, 'system_prompt': str,
-          'user_prompt': str}
+          'user_prompt': str, 'trajectory_format': str, 'compact_bins': CompactBins.from_dict,
+          'compact_token_ids': lambda ids: tuple(int(i) for i in ids)}
 
 
 def contract_path(folder: Optional[PathLike]) -> Optional[Path]:
@@ -180,10 +203,13 @@ def format_from_records(records: Iterable[dict]) -> Optional[AnswerFormat]:
             continue
         target = meta.get('target') or 'poses'
         system, user = _prompt_texts(record)
+        bins = meta.get('compact_bins')
         fmt = AnswerFormat(mode=meta.get('mode', 'reason'), num_waypoints=len(waypoints),
                            decimals=int(meta['decimals']),
                            dt=float(meta.get('dt') or DEFAULT_DT), target=target,
-                           system_prompt=system, user_prompt=user)
+                           system_prompt=system, user_prompt=user,
+                           trajectory_format=meta.get('trajectory_format', 'text'),
+                           compact_bins=None if bins is None else CompactBins.from_dict(bins))
         if found is None:
             found = fmt
         elif fmt != found:

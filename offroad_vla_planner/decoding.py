@@ -74,8 +74,15 @@ class GrammarConfig:
     # At most this many integer digits: values stay below 10 ** int_digits in magnitude.
     int_digits: int = 2
     allow_negative: bool = True
+    # The compact format: the ids of its position tokens, x bins then y then z (equal counts);
+    # None for the text format.
+    compact_ids: Optional[Tuple[int, ...]] = None
 
     def __post_init__(self):
+        if self.compact_ids is not None and (not self.compact_ids
+                                             or len(self.compact_ids) % 3):
+            raise ValueError(f'compact_ids must hold 3 equal sets of token ids, got '
+                             f'{len(self.compact_ids)} ids')
         if self.num_waypoints < 1:
             raise ValueError(f'num_waypoints must be >= 1, got {self.num_waypoints}')
         if not 0 <= self.decimals <= 6:
@@ -92,7 +99,10 @@ class GrammarConfig:
             1 + self.decimals if self.decimals else 0)
 
     def max_trajectory_chars(self) -> int:
-        """Longest text the grammar admits after the marker (its newline included)."""
+        """Longest text the grammar admits after the marker (its newline included); for the
+        compact format, its most tokens (one per coordinate, plus the newline)."""
+        if self.compact_ids is not None:
+            return 1 + 3 * self.num_waypoints
         point = 3 * self.max_number_chars() + 4  # '[', two commas, ']'
         return 1 + self.num_waypoints * point + (self.num_waypoints - 1)
 
@@ -289,10 +299,10 @@ class TrajectoryGrammar:
         self.vocab_size = len(texts)
         self._encode_cache: Dict[str, List[int]] = {}
 
-        self.digit_ids = self._digit_tokens()
-        self.marker_ids, tails = self._marker_tokens()
         self.newline_id = self._single_token('\n')
         self._run_cache: Dict[Tuple[str, bool], Tuple[int, ...]] = {}
+        # Tokens a description may never contain (the compact format's position tokens).
+        self.reserved_ids = frozenset(config.compact_ids or ())
 
         # ----- states -----
         m = len(marker)
@@ -303,11 +313,7 @@ class TrajectoryGrammar:
         self._next: List[Dict[int, int]] = [{} for _ in range(self.num_desc)]
         self._body_keys: Dict[tuple, int] = {}
         self._pending: List[Tuple[int, tuple]] = []
-        entry: set = set()
-        for run, tail in tails.items():
-            entry.add((tuple(self.marker_ids) + tail, self.chars.run(self.chars.start, run)))
-        self.marker_start = self._body_state(('R', frozenset(entry)))
-        self._build_body()
+        self.marker_start = self._build_trajectory()
         self._build_description()
         self.done_state = next(s for s in range(self.num_desc, self.num_states)
                                if self._allowed[s] == [self.eos_token_id])
@@ -318,6 +324,17 @@ class TrajectoryGrammar:
         # The most tokens (and forced tokens) an answer can still take from the marker on.
         self.max_trajectory_tokens, self.max_trajectory_forced = self._longest_from(
             self.marker_start)
+
+    def _build_trajectory(self) -> int:
+        """The body states of the text format; returns the state where the marker starts."""
+        self.digit_ids = self._digit_tokens()
+        self.marker_ids, tails = self._marker_tokens()
+        entry: set = set()
+        for run, tail in tails.items():
+            entry.add((tuple(self.marker_ids) + tail, self.chars.run(self.chars.start, run)))
+        marker_start = self._body_state(('R', frozenset(entry)))
+        self._build_body()
+        return marker_start
 
     # ----- tokenizer probes -----
 
@@ -496,7 +513,8 @@ class TrajectoryGrammar:
             candidates = set(with_lt) | set(with_nl)
             if k:
                 candidates.update(by_first.get(marker[k], ()))
-            banned, ends, nxt = list(special), set(), {}
+            candidates -= self.reserved_ids
+            banned, ends, nxt = sorted(set(special) | self.reserved_ids), set(), {}
             for token_id in candidates:
                 text = texts[token_id]
                 line, newline, rest = text.partition('\n')
@@ -651,6 +669,52 @@ class TrajectoryGrammar:
         return table
 
 
+class CompactGrammar(TrajectoryGrammar):
+    """The token automaton of compact answers (``compact``): the description as in the text
+    format (position tokens banned in it), the marker with what the tokenizer writes between
+    it and the first position token, then one x, one y and one z token per waypoint, then end
+    of sequence. Only the coordinates are choices; everything else is forced."""
+
+    def _build_trajectory(self) -> int:
+        ids = self.config.compact_ids
+        count = len(ids) // 3
+        axes = [list(ids[k * count:(k + 1) * count]) for k in range(3)]
+        first = axes[0][0]
+        text = f'{self.marker}\n{self.texts[first]}'
+        encoded = self._encode(text)
+        if encoded[-1:] != [first]:
+            raise TokenizerNotSupported(f'{text!r} does not end with its position token '
+                                        f'{first}: {encoded}')
+        head = encoded[:-1]
+        spelled = ''
+        for end, token_id in enumerate(head):
+            spelled += self.texts[token_id] or ''
+            if self.marker in spelled:
+                break
+        else:
+            raise TokenizerNotSupported(f'the tokens of {text!r} never spell the marker')
+        self.marker_ids = head[:end + 1]
+        after = self._encode(f'Flat ground.\n{text}')
+        if after[-len(encoded) - 1:] != [after[-len(encoded) - 1]] + encoded or not (
+                self.texts[after[-len(encoded) - 1]] or '').endswith('\n'):
+            raise TokenizerNotSupported(f'after a description the marker is tokenized as '
+                                        f'{after}, not as after a newline token + {encoded}')
+
+        def state(allowed: List[int]) -> int:
+            self._allowed.append(sorted(allowed))
+            self._next.append({})
+            return len(self._allowed) - 1
+
+        chain = [state([t]) for t in head]
+        slots = [state(axes[k % 3]) for k in range(3 * self.config.num_waypoints)]
+        done = state([self.eos_token_id])
+        order = chain + slots + [done]
+        for here, there in zip(order, order[1:]):
+            self._next[here] = {t: there for t in self._allowed[here]}
+        self._next[done] = {self.eos_token_id: FINISHED}
+        return order[0]
+
+
 _GRAMMAR_CACHE: Dict[tuple, tuple] = {}
 
 
@@ -661,7 +725,8 @@ def grammar_for(tokenizer, config: GrammarConfig = GrammarConfig(),
     cached = _GRAMMAR_CACHE.get(key)
     # The tokenizer is kept with its grammar so its id cannot be reused by another object.
     if cached is None or cached[0] is not tokenizer:
-        cached = (tokenizer, TrajectoryGrammar(tokenizer, config, eos_token_id))
+        kind = TrajectoryGrammar if config.compact_ids is None else CompactGrammar
+        cached = (tokenizer, kind(tokenizer, config, eos_token_id))
         _GRAMMAR_CACHE[key] = cached
     return cached[1]
 

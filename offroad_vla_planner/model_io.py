@@ -226,7 +226,8 @@ def check_adapter(adapter: PathLike) -> str:
 
 
 def load_model(name_or_path: PathLike, dtype='auto', device: str = 'auto',
-               adapter: Optional[PathLike] = None, merge: bool = False):
+               adapter: Optional[PathLike] = None, merge: bool = False,
+               embedding_rows: Optional[int] = None):
     """Load an image-text-to-text model (safetensors only, no remote code), in eval mode.
 
     Args:
@@ -235,6 +236,8 @@ def load_model(name_or_path: PathLike, dtype='auto', device: str = 'auto',
         device: 'auto', 'cpu', 'cuda', 'cuda:1', ...
         adapter: optional peft LoRA adapter folder applied on top.
         merge: fold the adapter into the base weights (faster inference, no peft wrapper).
+        embedding_rows: grow the token embedding to at least this many rows before the
+            adapter is applied (an adapter trained with added compact tokens).
 
     Raises:
         ModelNotFoundError: the model or adapter cannot be found (the message says how to
@@ -251,6 +254,8 @@ def load_model(name_or_path: PathLike, dtype='auto', device: str = 'auto',
             name, dtype=torch_dtype, use_safetensors=True, trust_remote_code=False)
     except (OSError, ValueError) as exc:
         raise _hub_error('model', name, exc) from exc
+    if embedding_rows is not None:
+        fit_embedding_rows(model, embedding_rows)
     if adapter_path is not None:
         from peft import PeftModel
 
@@ -260,3 +265,35 @@ def load_model(name_or_path: PathLike, dtype='auto', device: str = 'auto',
     model.to(device)
     model.eval()
     return model
+
+
+def add_compact_tokens(tokenizer, bins) -> tuple:
+    """Give ``tokenizer`` the compact format's tokens (``compact.CompactBins.token_texts``) as
+    ordinary added tokens, adding those it lacks in order; returns their ids (x bins, then y,
+    then z). Added tokens are matched before the byte-level pre-tokenizer, so a token's text
+    always becomes that one token and never merges with a neighbour.
+
+    Raises:
+        ValueError: a token's text does not tokenize to exactly its own id.
+    """
+    from tokenizers import AddedToken
+
+    texts = bins.token_texts()
+    vocab = tokenizer.get_vocab()
+    missing = [t for t in texts if t not in vocab]
+    if missing:
+        tokenizer.add_tokens([AddedToken(t, single_word=False, lstrip=False, rstrip=False,
+                                         normalized=False, special=False) for t in missing])
+    ids = tuple(int(i) for i in tokenizer.convert_tokens_to_ids(texts))
+    probe = tokenizer(''.join(texts[:3]) + texts[-1], add_special_tokens=False)['input_ids']
+    if list(probe) != [ids[0], ids[1], ids[2], ids[-1]]:
+        raise ValueError(f'the compact tokens do not tokenize as single tokens: {probe}')
+    return ids
+
+
+def fit_embedding_rows(model, rows: int) -> None:
+    """Grow the (tied) token embedding of ``model`` to at least ``rows`` rows (for added
+    compact tokens; the new rows' values do not matter: the adapter's trainable tokens replace
+    them). A real Qwen3-VL has 267 unused rows, so up to 89 bins per axis need no growth."""
+    if model.get_input_embeddings().num_embeddings < rows:
+        model.resize_token_embeddings(rows, mean_resizing=False)

@@ -288,7 +288,8 @@ class PlannerNode(Node):
             self.get_logger().info(
                 f'contract {planner.contract_source}: mode {settings["mode"]}, '
                 f'{settings["num_waypoints"]} waypoints at {settings["dt"]:g} s, '
-                f'{settings["decimals"]} decimals, {settings["image_max_pixels"]} pixels')
+                f'{settings["decimals"]} decimals, {settings["image_max_pixels"]} pixels, '
+                f'{settings["trajectory_format"]} trajectory format')
             return planner
         except Exception as exc:  # noqa: BLE001 - any failure means "cannot load"
             reason = ' '.join(f'{type(exc).__name__}: {exc}'.split())

@@ -100,7 +100,8 @@ class VlaPlanner:
                  baseline_demos: Optional[Union[Sequence[Demo], str, os.PathLike]] = None,
                  merge_adapter: bool = False, int_digits: int = 2, processor=None,
                  min_pixels: Optional[int] = None, target: Optional[str] = None,
-                 allow_contract_mismatch: bool = False, decoding=None):
+                 allow_contract_mismatch: bool = False, decoding=None,
+                 trajectory_format: Optional[str] = None):
         from offroad_vla_planner import generation
 
         self.decode_options = generation.DecodeOptions.from_value(decoding)
@@ -112,7 +113,8 @@ class VlaPlanner:
         settings = answer_format.resolve(
             self.contract, {'mode': mode, 'num_waypoints': num_waypoints, 'dt': dt,
                             'decimals': decimals, 'target': target,
-                            'image_max_pixels': max_pixels, 'image_min_pixels': min_pixels},
+                            'image_max_pixels': max_pixels, 'image_min_pixels': min_pixels,
+                            'trajectory_format': trajectory_format},
             source=self.contract_source, allow_mismatch=allow_contract_mismatch)
         self.settings = settings
         self.mode = check_mode(settings['mode'])
@@ -126,6 +128,13 @@ class VlaPlanner:
         self.min_pixels = (None if settings['image_min_pixels'] is None
                            else int(settings['image_min_pixels']))
         self.constrained = bool(constrained)
+        self.trajectory_format = settings['trajectory_format']
+        self.compact_bins = None
+        if self.trajectory_format == 'compact':
+            if self.contract is None or self.contract.compact_bins is None:
+                raise ValueError('the compact trajectory format needs its bins from an '
+                                 f'adapter contract; {self.contract_source} has none')
+            self.compact_bins = self.contract.compact_bins
         if isinstance(model, (str, os.PathLike)):
             self.model_name = os.fspath(model)
             # Fail on a missing model or adapter before spending time on loading.
@@ -134,8 +143,10 @@ class VlaPlanner:
                 model_io.check_adapter(adapter)
             self.processor = processor or model_io.load_processor(
                 model, min_pixels=self.min_pixels, max_pixels=self.max_pixels)
-            self.model = model_io.load_model(model, dtype=dtype, device=device, adapter=adapter,
-                                             merge=merge_adapter)
+            compact_ids = self._compact_token_ids()
+            self.model = model_io.load_model(
+                model, dtype=dtype, device=device, adapter=adapter, merge=merge_adapter,
+                embedding_rows=None if compact_ids is None else max(compact_ids) + 1)
         else:
             if processor is None:
                 raise ValueError('pass processor= together with an already loaded model')
@@ -144,6 +155,9 @@ class VlaPlanner:
                                  'to a loaded model yourself (peft.PeftModel.from_pretrained)')
             self.model_name = getattr(getattr(model, 'config', None), '_name_or_path', '')
             self.processor = processor
+            compact_ids = self._compact_token_ids()
+            if compact_ids is not None:
+                model_io.fit_embedding_rows(model, max(compact_ids) + 1)
             self.model = model.eval()
         self.tokenizer = self.processor.tokenizer
         self.device = next(self.model.parameters()).device
@@ -153,6 +167,10 @@ class VlaPlanner:
         if baseline_demos is not None:
             from offroad_vla_planner.baseline import demos_for_prompt, load_demos
 
+            if self.compact_bins is not None:
+                raise ValueError('in-context demos are written in the text format; they '
+                                 'cannot be used with the compact trajectory format')
+
             if isinstance(baseline_demos, (str, os.PathLike)):
                 baseline_demos = load_demos(baseline_demos, num_waypoints=self.num_waypoints,
                                             decimals=self.decimals)
@@ -161,7 +179,8 @@ class VlaPlanner:
         self._demo_images = [_to_pil(img, self.max_pixels) for img, _ in self.demos]
 
         self.grammar_config = decoding.GrammarConfig(
-            num_waypoints=self.num_waypoints, decimals=self.decimals, int_digits=int_digits)
+            num_waypoints=self.num_waypoints, decimals=self.decimals, int_digits=int_digits,
+            compact_ids=compact_ids)
         if max_new_tokens is None:
             max_new_tokens = (decoding.reason_token_budget(self.grammar_config)
                               if self.mode == 'reason'
@@ -173,6 +192,20 @@ class VlaPlanner:
             # Fails early (ValueError) when the budget cannot fit a whole trajectory.
             decoding.check_budget(self.grammar, self.mode, self.max_new_tokens)
         self.prompt_text = model_io.render_prompt(self.processor, self.messages())
+
+    def _compact_token_ids(self) -> Optional[tuple]:
+        """The compact format's token ids in this planner's tokenizer (added if it lacks
+        them), checked against the ids the adapter was trained with; None for text."""
+        if self.compact_bins is None:
+            return None
+        ids = model_io.add_compact_tokens(self.processor.tokenizer, self.compact_bins)
+        trained = self.contract.compact_token_ids
+        if trained is not None and tuple(trained) != ids:
+            raise answer_format.ContractMismatch(
+                f'the compact tokens have ids {ids[0]}..{ids[-1]} in this tokenizer but '
+                f'{trained[0]}..{trained[-1]} in training ({self.contract_source}); use the '
+                'base model the adapter was trained on')
+        return ids
 
     def contract_info(self) -> dict:
         """Which contract this planner follows and the settings it resolved (for reports)."""
@@ -193,11 +226,13 @@ class VlaPlanner:
         if contract is not None and contract.plans and all(
                 self.settings[k] == getattr(contract, k)
                 for k in ('mode', 'num_waypoints', 'decimals')) and math.isclose(
-                    self.dt, contract.dt or self.dt):
+                    self.dt, contract.dt or self.dt) and (
+                        contract.trajectory_format or 'text') == self.trajectory_format:
             system, instruction = contract.system_prompt, contract.user_prompt
         return prompt_messages(self.mode, self.num_waypoints, self.dt, self.decimals,
                                demos=self.demos or None, system=system,
-                               instruction=instruction)
+                               instruction=instruction,
+                               trajectory_format=self.trajectory_format)
 
     def model_inputs(self, images: Sequence[np.ndarray],
                      descriptions: Optional[Sequence[str]] = None):
@@ -321,7 +356,12 @@ class VlaPlanner:
             return Plan(description=description, waypoints=points, raw_text=text,
                         num_generated_tokens=count, error=error)
         try:
-            points = parse_trajectory(text, num_waypoints=self.num_waypoints)
+            if self.compact_bins is not None:
+                if body is None:
+                    raise ValueError('no <trajectory> marker in the answer')
+                points = self.compact_bins.parse(body, self.num_waypoints)
+            else:
+                points = parse_trajectory(text, num_waypoints=self.num_waypoints)
         except ValueError as exc:
             return Plan(description=description, waypoints=None, raw_text=text,
                         num_generated_tokens=count, error=str(exc))

@@ -27,6 +27,16 @@ _TRAJECTORY_ONLY_TASK = (
     'Write {marker} and {n} waypoints [x,y,z] at {dt:g} s intervals with {decimals} '
     '{decimal_word}.'
 )
+# The compact format (``compact``): one position token per coordinate instead of digits.
+_REASON_TASK_COMPACT = (
+    'Say briefly how to drive here: turn direction and strength, obstacles to avoid, and '
+    'whether the ground goes uphill, downhill or stays flat. Then write {marker} and '
+    '{n} waypoints at {dt:g} s intervals, one position token per coordinate x, y, z.'
+)
+_TRAJECTORY_ONLY_TASK_COMPACT = (
+    'Write {marker} and {n} waypoints at {dt:g} s intervals, one position token per '
+    'coordinate x, y, z.'
+)
 
 
 def check_mode(mode: str) -> str:
@@ -38,12 +48,17 @@ def check_mode(mode: str) -> str:
 
 @functools.lru_cache(maxsize=64)
 def user_prompt(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.5,
-                decimals: int = 2) -> str:
+                decimals: int = 2, trajectory_format: str = 'text') -> str:
     """The instruction text that follows the image in the user turn (cached: the record
     builders ask for it once per frame)."""
+    from offroad_vla_planner.compact import check_trajectory_format
     from offroad_vla_planner.trajectory import TRAJECTORY_MARKER
 
-    template = _REASON_TASK if check_mode(mode) == 'reason' else _TRAJECTORY_ONLY_TASK
+    reason = check_mode(mode) == 'reason'
+    if check_trajectory_format(trajectory_format) == 'compact':
+        template = _REASON_TASK_COMPACT if reason else _TRAJECTORY_ONLY_TASK_COMPACT
+    else:
+        template = _REASON_TASK if reason else _TRAJECTORY_ONLY_TASK
     if num_waypoints < 1:
         raise ValueError(f'num_waypoints must be >= 1, got {num_waypoints}')
     return template.format(marker=TRAJECTORY_MARKER, n=num_waypoints, dt=dt, decimals=decimals,
@@ -58,7 +73,8 @@ def prompt_messages(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.
                     decimals: int = 2,
                     demos: Optional[Sequence[Tuple[object, str]]] = None,
                     system: Optional[str] = None,
-                    instruction: Optional[str] = None) -> List[dict]:
+                    instruction: Optional[str] = None,
+                    trajectory_format: str = 'text') -> List[dict]:
     """System + user messages with one image placeholder per image, in image order.
 
     ``demos`` are in-context examples ``(image, answer_text)`` for base models (the paper's
@@ -68,7 +84,7 @@ def prompt_messages(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.
     the texts built here (a planner passes the very texts its adapter's contract saved).
     """
     if instruction is None:
-        instruction = user_prompt(mode, num_waypoints, dt, decimals)
+        instruction = user_prompt(mode, num_waypoints, dt, decimals, trajectory_format)
     system = SYSTEM_PROMPT if system is None else system
     messages = [{'role': 'system', 'content': [_text(system)]}]
     for _, answer in demos or ():

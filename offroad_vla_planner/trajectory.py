@@ -63,10 +63,12 @@ def _trajectory_template(num_points: int, decimals: int) -> str:
     return ','.join([f'[{fmt},{fmt},{fmt}]'] * num_points)
 
 
-def format_completion(description: str, waypoints, decimals: int = 2) -> str:
-    """The full target text: description, the marker, then the trajectory."""
+def format_completion(description: str, waypoints, decimals: int = 2, bins=None) -> str:
+    """The full target text: description, the marker, then the trajectory (in the compact
+    format of ``bins``, a ``compact.CompactBins``, when given)."""
     description = ' '.join(description.split())
-    body = format_trajectory(waypoints, decimals)
+    body = format_trajectory(waypoints, decimals) if bins is None else bins.format(
+        as_waypoints(waypoints))
     if description:
         return f'{description}\n{TRAJECTORY_MARKER}\n{body}'
     return f'{TRAJECTORY_MARKER}\n{body}'

@@ -23,7 +23,8 @@ def test_format_from_records_reads_meta_and_prompt_and_ignores_caption_records()
     fmt = format_from_records([_record(task='caption'), _record(decimals=1, n=6)])
     assert fmt == AnswerFormat(mode='reason', num_waypoints=6, decimals=1, dt=0.5,
                                target='poses', system_prompt=SYSTEM_PROMPT,
-                               user_prompt=user_prompt('reason', 6, 0.5, 1))
+                               user_prompt=user_prompt('reason', 6, 0.5, 1),
+                               trajectory_format='text')
     assert format_from_records([_record(task='caption')]) is None
     # local_path targets have no interval; the prompt's default one is kept.
     assert format_from_records([_record(dt=None, target='local_path')]).target == 'local_path'

@@ -1095,18 +1095,21 @@ def test_tiny_model_plans_from_image_and_compressed_image(procs, tmp_path, tiny_
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize('trajectory_format', ['text', 'compact'])
 def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
-                                                              tiny_byte_model_dir):
-    """A trained adapter and nothing else: the node takes the waypoint count, decimals, mode
-    and image budget from the adapter's answer_format.json and plans exactly what VlaPlanner
-    plans from the same contract."""
+                                                              tiny_byte_model_dir,
+                                                              trajectory_format):
+    """A trained adapter and nothing else: the node takes the waypoint count, decimals, mode,
+    image budget and trajectory format (the compact one with its tokens) from the adapter's
+    answer_format.json and plans exactly what VlaPlanner plans from the same contract."""
     from helpers.camera import frame
     from offroad_vla_planner.policy import VlaPlanner
     from offroad_vla_training.training.config import SftConfig, parse_config
     from offroad_vla_training.training.sft import run_sft
-    from training_records import NUM_WAYPOINTS, write_records
+    from training_records import NUM_WAYPOINTS, compact_bins, write_records
 
-    records = write_records(tmp_path / 'records')
+    records = write_records(tmp_path / 'records', bins=compact_bins(16)
+                            if trajectory_format == 'compact' else None)
     adapter = tmp_path / 'adapter'
     cfg = parse_config(SftConfig, [
         '--model_name_or_path', str(tiny_byte_model_dir), '--train_file', str(records['sft']),
@@ -1123,6 +1126,7 @@ def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
     reference = VlaPlanner(str(tiny_byte_model_dir), adapter=str(adapter),
                            device='cpu').plan(frame(96, 64, 40))
     assert reference.valid and reference.waypoints.shape == (NUM_WAYPOINTS, 3)
+    assert ('<trajectory>\n<x' in reference.raw_text) == (trajectory_format == 'compact')
     procs.wait_until(lambda: _last_diag(rec).get('model'), 90, 'the node to load the model')
     _run_camera(procs, tmp_path, rec, '--width', '96', '--height', '64', '--rate', '2',
                 '--count', '3', timeout=120)
@@ -1132,4 +1136,5 @@ def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
     np.testing.assert_allclose(poses[:, :3], model_to_ros(reference.waypoints), atol=1e-9)
     log = procs.output('node')
     assert f'{NUM_WAYPOINTS} waypoints' in log and '2048 pixels' in log, log
+    assert f'{trajectory_format} trajectory format' in log, log
     _assert_stops(procs, signal.SIGTERM, limit=10.0)

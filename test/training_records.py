@@ -43,12 +43,24 @@ def _waypoints(curve: float, climb: float) -> np.ndarray:
     return np.stack([0.3 * curve * t ** 1.5, 2.0 * t, climb * 0.3 * t], axis=1)
 
 
-def write_records(folder: Path) -> dict:
-    """Write images, ``sft.jsonl`` and ``orpo.jsonl`` into ``folder``; return their paths."""
+def compact_bins(count: int = 16):
+    """Compact bins fitted on the fixture's trajectories (and its negatives)."""
+    from offroad_vla_planner.compact import fit_bins
+
+    points = [_waypoints(curve, climb) for _, curve, climb in _SCENES]
+    return fit_bins(points + [p * np.array([-1.0, 1.0, -1.0]) + np.array([0.5, 0.0, 0.4])
+                              for p in points], count)
+
+
+def write_records(folder: Path, bins=None) -> dict:
+    """Write images, ``sft.jsonl`` and ``orpo.jsonl`` into ``folder``; return their paths.
+    ``bins`` (``compact.CompactBins``): the compact trajectory format."""
     from PIL import Image
 
     folder.mkdir(parents=True, exist_ok=True)
-    prompt = prompt_messages('reason', num_waypoints=NUM_WAYPOINTS, dt=0.5, decimals=DECIMALS)
+    fmt = 'text' if bins is None else 'compact'
+    prompt = prompt_messages('reason', num_waypoints=NUM_WAYPOINTS, dt=0.5, decimals=DECIMALS,
+                             trajectory_format=fmt)
     sft: List[dict] = []
     orpo: List[dict] = []
     for i, (text, curve, climb) in enumerate(_SCENES):
@@ -62,12 +74,14 @@ def write_records(folder: Path) -> dict:
         meta = {'dataset': 'fixture', 'split': 'training', 'sequence': 'fixture_seq',
                 'timestamp': 1700000000000 + 100 * i, 'waypoints': points.tolist(), 'dt': 0.5,
                 'target': 'poses', 'mode': 'reason', 'decimals': DECIMALS}
-        chosen = completion_messages(format_completion(text, points, DECIMALS))
+        if bins is not None:
+            meta.update(trajectory_format='compact', compact_bins=bins.to_dict())
+        chosen = completion_messages(format_completion(text, points, DECIMALS, bins=bins))
         sft.append({'prompt': prompt, 'completion': chosen, 'images': [str(path)],
                     'meta': meta})
         orpo.append({'prompt': prompt, 'chosen': chosen,
                      'rejected': completion_messages(format_completion(text, negative,
-                                                                       DECIMALS)),
+                                                                       DECIMALS, bins=bins)),
                      'images': [str(path)], 'meta': {**meta, 'negative_score': 1.0}})
     files = {'sft': folder / 'sft.jsonl', 'orpo': folder / 'orpo.jsonl', 'folder': folder}
     for key, rows in (('sft', sft), ('orpo', orpo)):

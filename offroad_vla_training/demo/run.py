@@ -20,8 +20,9 @@ changed or it is forced:
    says what it was taught). The planning skill must come from the adapters.
 4. ``adapters``: LoRA on the decoder only, equal budgets (every arm the same steps and the
    same number of supervised examples; an ORPO pair counts once): SFT on raw language, SFT
-   on refined language, terrain-aware ORPO from the base model (as the paper's authors did)
-   and ORPO from the SFT-refined adapter; ``--seeds N`` trains each N times.
+   on refined language (in the paper's text format and in the compact one-token-per-coordinate
+   format), terrain-aware ORPO from the base model (as the paper's authors did) and ORPO from
+   the SFT-refined adapter; ``--seeds N`` trains each N times.
 5. ``evaluate``: every model on the held-out testing split, in-process: the untrained
    (random) model, the base model with the paper's in-context protocol and plain, and every
    arm (every seed).
@@ -193,6 +194,13 @@ def _records_jobs(layout: Layout, scale: DemoScale) -> List[Job]:
             language, '--out', rec / f'sft_{language}_train.jsonl',
             '--report', rec / f'sft_{language}_train.report.json'),
             layout.logs / f'build_sft_{language}.log'))
+    # The compact trajectory format (one token per coordinate) on the same refined language.
+    jobs.append(Job('build_sft refined compact', module(
+        'offroad_vla_training.build_sft', *common, '--split', 'training', '--language',
+        'refined', '--trajectory-format', 'compact', '--compact-bins', scale.compact_bins,
+        '--out', rec / 'sft_refined_compact_train.jsonl',
+        '--report', rec / 'sft_refined_compact_train.report.json'),
+        layout.logs / 'build_sft_refined_compact.log'))
     jobs.append(Job('build_orpo', module(
         'offroad_vla_training.build_orpo', *common, '--split', 'training', '--out',
         rec / 'orpo_train.jsonl', '--report', rec / 'orpo_train.report.json'),
@@ -270,6 +278,7 @@ def stage_base(layout: Layout, scale: DemoScale) -> dict:
 ADAPTERS = {
     'sft_raw': ('sft', 'sft_raw_train.jsonl', None),
     'sft_refined': ('sft', 'sft_refined_train.jsonl', None),
+    'sft_refined_compact': ('sft', 'sft_refined_compact_train.jsonl', None),
     'orpo': ('orpo', 'orpo_train.jsonl', None),
     'orpo_from_sft': ('orpo', 'orpo_train.jsonl', 'sft_refined'),
 }
@@ -316,6 +325,7 @@ EVAL_RUNS = {
     'Base model (no adapter)': (None, False),
     'SFT, raw language': ('sft_raw', False),
     'SFT, refined language': ('sft_refined', False),
+    'SFT, refined language, compact format': ('sft_refined_compact', False),
     'Terrain-aware ORPO': ('orpo', False),
     'ORPO from SFT-refined adapter': ('orpo_from_sft', False),
 }

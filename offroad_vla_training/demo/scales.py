@@ -43,6 +43,11 @@ class DemoScale:
     pretrain_per_frame: int = 2
     pretrain_batch_size: int = 16
     seeds: int = 1
+    # Bins per axis of the compact-format arm. Chosen on the validation split (full scale, same
+    # base and 300 steps, SFT on refined language): 256 bins L2 avg 1.30 m, turn-side balanced
+    # accuracy 0.84; 64 bins 1.39 m, 0.80 (text format 1.33 m, 0.84). Mean quantisation error
+    # at 256: 2 cm in x and y.
+    compact_bins: int = 256
 
     def __post_init__(self) -> None:
         if self.orpo_steps != self.adapter_steps:

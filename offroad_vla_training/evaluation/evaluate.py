@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument('--decimals', type=int, default=None,
                        help="decimals of the trajectory text (default: the adapter's "
                             'contract, else 2)')
+    model.add_argument('--trajectory-format', default=None, choices=('text', 'compact'),
+                       help="how the trajectory is written (default: the adapter's "
+                            'contract, else text; compact needs the bins of a contract)')
     model.add_argument('--image-max-pixels', type=int, default=None,
                        help="image budget (default: the contract's, else 65536)")
     model.add_argument('--image-min-pixels', type=int, default=None,
@@ -218,7 +221,8 @@ def make_planner(args: argparse.Namespace):
                       max_pixels=args.image_max_pixels, min_pixels=args.image_min_pixels,
                       max_new_tokens=args.max_new_tokens, baseline_demos=args.baseline,
                       constrained=constrained_decoding(args),
-                      allow_contract_mismatch=args.allow_contract_mismatch)
+                      allow_contract_mismatch=args.allow_contract_mismatch,
+                      trajectory_format=args.trajectory_format)
 
 
 def constrained_decoding(args: argparse.Namespace) -> bool:

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
+import numpy as np
+
 from offroad_vla_training.common.file_output import write_text_atomic
 from offroad_vla_training.common.numbers import fixed, percent
 from offroad_vla_training.evaluation.metrics import from_jsonable
@@ -97,6 +99,25 @@ def _compare(label_a: str, a: dict, label_b: str, b: dict) -> str:
             f'failure rate {100 * fa:.1f} vs {100 * fb:.1f} % ({word(fa, fb, True)}), '
             f'S_trav {ta:.3f} vs {tb:.3f} ({word(ta, tb, False)}), '
             f'S_z {za:.3f} vs {zb:.3f} ({word(za, zb, True)}).')
+
+
+def _decode_costs(folders: Dict[str, Path]) -> str:
+    """Mean generated tokens and decode milliseconds per plan of each run (batched
+    in-process evaluation on this CPU, so compare them with each other only)."""
+    parts = []
+    for name, folder in folders.items():
+        try:
+            rows = [json.loads(line) for line in (folder / 'predictions.jsonl').open()]
+        except (OSError, json.JSONDecodeError):
+            continue
+        tokens = [r['num_generated_tokens'] for r in rows if r.get('num_generated_tokens')]
+        decode = [r['timings']['decode_s'] for r in rows if (r.get('timings') or {}).get(
+            'decode_s') is not None]
+        if tokens and decode:
+            parts.append(f'{name}: {np.mean(tokens):.0f} tokens and '
+                         f'{1000 * np.mean(decode):.0f} ms of decoding per plan')
+    return ('Answer length and decode time (description included): ' + '; '.join(parts)
+            + '.') if parts else ''
 
 
 # --------------------------------------------------------------------------------------------
@@ -457,7 +478,9 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
 
     figures = layout.out / 'figures'
     curves = training_curves(layout, {'base': 'base (full, captions)', 'sft_raw': 'SFT raw',
-                                      'sft_refined': 'SFT refined', 'orpo': 'ORPO'},
+                                      'sft_refined': 'SFT refined',
+                                      'sft_refined_compact': 'SFT refined, compact',
+                                      'orpo': 'ORPO'},
                              figures / 'training_curves.png')
     lines = ['# offroad_vla_planner demo report', '',
              'The whole method on the embedded synthetic off-road world, on this machine, '
@@ -493,7 +516,9 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
                  f'{scale.learning_rate / 1e-4:g}x the paper\'s 1e-4 because this base model '
                  'is tiny and trained from scratch; it is the same for all adapters.')
     lines.append(f'- Trajectories: 8 waypoints at 0.5 s, {scale.decimals} decimal(s), images '
-                 f'resized to {scale.image_max_pixels} pixels.')
+                 f'resized to {scale.image_max_pixels} pixels; the compact-format arm writes '
+                 f'one token per coordinate from {scale.compact_bins} bins per axis (ranges '
+                 'fitted on the training trajectories) instead of digits.')
     lines += ['', '## Timings', '', '| Stage | Seconds |', '|---|---:|']
     total = 0.0
     for stage, info in stages.items():
@@ -547,6 +572,11 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     if 'Terrain-aware ORPO' in by_name and 'SFT, refined language' in by_name:
         lines.append('- ' + _compare('ORPO', by_name['Terrain-aware ORPO'], 'refined SFT',
                                      by_name['SFT, refined language']))
+    text, compact = 'SFT, refined language', 'SFT, refined language, compact format'
+    if text in by_name and compact in by_name:
+        lines.append('- ' + _compare('Compact format', by_name[compact], 'text format',
+                                     by_name[text]) + ' ' + _decode_costs(
+            {name: eval_dir(layout, name) for name in (compact, text)}))
     for name, metrics in runs:
         if metrics['num_frames'] and metrics['num_parse_failures'] == metrics['num_frames']:
             lines.append(f'- {name}: no answer held a trajectory ({metrics["num_frames"]} of '

@@ -43,8 +43,8 @@ from offroad_vla_training.common.progress import progress
 from offroad_vla_training.data.frames import Frame, SkipReport
 from offroad_vla_training.data.sources import chunks
 from offroad_vla_training.records.build_sft import Describer, source_and_describer
-from offroad_vla_training.records.cli import (add_source_arguments, atomic_output, check_arguments,
-                                              write_report)
+from offroad_vla_training.records.cli import (add_source_arguments, atomic_output,
+                                              bins_from_args, check_arguments, write_report)
 from offroad_vla_training.records.format import drop, dumps, preference_record
 from offroad_vla_training.records.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
                                                      DEFAULT_MIN_DZ, FLIP_PIVOTS, SCENE_WINDOW_S,
@@ -105,8 +105,9 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
                window_s: float = SCENE_WINDOW_S, with_z_flip: bool = False,
                flip_pivot: str = 'start', decimals: int = 2, limit: Optional[int] = None,
                report: Optional[SkipReport] = None,
-               show_progress: bool = True) -> Dict[str, object]:
-    """Stream the source sequence by sequence into preference pairs at ``out`` (atomic)."""
+               show_progress: bool = True, bins=None) -> Dict[str, object]:
+    """Stream the source sequence by sequence into preference pairs at ``out`` (atomic);
+    ``bins`` (``compact.CompactBins``) writes the compact format."""
     report = report if report is not None else SkipReport()
     written = flat_flips = 0
     kinds = {'hard': 0, 'z_flip': 0}
@@ -133,6 +134,7 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
                                                          'min_dz': float(min_dz)}
                 record = preference_record(
                     frame, text, found.waypoints[i], mode=describer.mode, decimals=decimals,
+                    bins=bins,
                     negative=_negative_meta(frame.sequence, stamps[found.index[i]], kind,
                                             kind == 'z_flip', found.score[i], found.dz[i],
                                             found.dxy[i], found.waypoints[i], **extra),
@@ -148,6 +150,7 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
                     if dz >= min_dz:
                         record = preference_record(
                             frame, text, flipped, mode=describer.mode, decimals=decimals,
+                            bins=bins,
                             negative=_negative_meta(frame.sequence, frame.timestamp, 'z_flip',
                                                     False, dz, dz, 0.0, flipped,
                                                     pivot=flip_pivot, min_dz=float(min_dz)),
@@ -164,6 +167,7 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
             'source': source.describe(), 'skips': report.as_dict(), **settings,
             'window_s': float(window_s), 'z_flip': with_z_flip, 'flip_pivot': flip_pivot,
             'z_flip_omitted_flat': flat_flips,
+            'compact_bins': None if bins is None else bins.to_dict(),
             'negatives': {'pairs': kinds['hard'] + kinds['z_flip'], 'hard': kinds['hard'],
                           'fallback_z_flip': kinds['z_flip'], 'dz': distribution(dz_seen),
                           'dxy': distribution(dxy_seen)}}
@@ -225,12 +229,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             parser.error(problem)
     show = not args.no_progress
     source, describer = source_and_describer(parser, args)
+    try:
+        bins = bins_from_args(args, source)
+    except (ValueError, OSError) as exc:
+        parser.error(str(exc))
     report = SkipReport()
     summary = build_orpo(source, args.out, describer, lambda_geo=args.lambda_geo,
                          min_dz=args.min_dz, exclude_s=args.exclude_s, window_s=args.window_s,
                          with_z_flip=args.z_flip, flip_pivot=args.flip_pivot,
                          decimals=args.decimals, limit=args.limit, report=report,
-                         show_progress=show)
+                         show_progress=show, bins=bins)
     print(report.summary(), file=sys.stderr)
     print(negatives_summary(summary), file=sys.stderr)
     if args.z_flip:

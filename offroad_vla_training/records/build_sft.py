@@ -24,7 +24,8 @@ from offroad_vla_training.common.progress import progress
 from offroad_vla_training.data.frames import Frame, SkipReport
 from offroad_vla_training.data.sources import chunks, targets_of_frames
 from offroad_vla_training.language.motion import MotionPool
-from offroad_vla_training.records.cli import (add_source_arguments, atomic_output, check_arguments,
+from offroad_vla_training.records.cli import (add_source_arguments, atomic_output,
+                                              bins_from_args, check_arguments,
                                               source_from_args, write_report)
 from offroad_vla_training.records.format import drop, dumps, sft_record
 
@@ -95,7 +96,8 @@ def source_and_describer(parser: argparse.ArgumentParser, args: argparse.Namespa
 
 
 def sft_lines(frames: Sequence[Frame], describer: Describer, decimals: int = 2,
-              limit: Optional[int] = None) -> Tuple[str, List[Tuple[str, str]], int]:
+              limit: Optional[int] = None, bins=None
+              ) -> Tuple[str, List[Tuple[str, str]], int]:
     """The records of ``frames`` as JSON lines (one string), the ``(key, reason)`` of the
     frames without a usable text, and how many records; at most ``limit`` records."""
     lines: List[str] = []
@@ -104,7 +106,8 @@ def sft_lines(frames: Sequence[Frame], describer: Describer, decimals: int = 2,
         if text is None:
             dropped.append((frame.key, meta['reason']))
             continue
-        record = sft_record(frame, text, mode=describer.mode, decimals=decimals, **meta)
+        record = sft_record(frame, text, mode=describer.mode, decimals=decimals, bins=bins,
+                            **meta)
         lines.append(dumps(record) + '\n')
         if limit is not None and len(lines) >= limit:
             break
@@ -113,9 +116,9 @@ def sft_lines(frames: Sequence[Frame], describer: Describer, decimals: int = 2,
 
 def build_sft(source, out, describer: Describer, decimals: int = 2,
               limit: Optional[int] = None, report: Optional[SkipReport] = None,
-              show_progress: bool = True) -> Dict[str, object]:
+              show_progress: bool = True, bins=None) -> Dict[str, object]:
     """The source's frames as SFT records at ``out`` (written atomically), streamed a chunk
-    of frames at a time."""
+    of frames at a time; ``bins`` (``compact.CompactBins``) writes the compact format."""
     report = report if report is not None else SkipReport()
     written = 0
     start = time.perf_counter()
@@ -123,7 +126,7 @@ def build_sft(source, out, describer: Describer, decimals: int = 2,
     with atomic_output(out) as handle:
         for chunk in chunks(frames):
             text, dropped, count = sft_lines(chunk, describer, decimals,
-                                             None if limit is None else limit - written)
+                                             None if limit is None else limit - written, bins)
             handle.write(text)
             for key, reason in dropped:
                 drop(report, key, reason)
@@ -131,7 +134,8 @@ def build_sft(source, out, describer: Describer, decimals: int = 2,
             if limit is not None and written >= limit:
                 break
     return {'records': written, 'seconds': time.perf_counter() - start, 'out': str(out),
-            'source': source.describe(), 'skips': report.as_dict()}
+            'source': source.describe(), 'skips': report.as_dict(),
+            'compact_bins': None if bins is None else bins.to_dict()}
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -142,9 +146,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     check_arguments(parser, args)
     show = not args.no_progress
     source, describer = source_and_describer(parser, args)
+    try:
+        bins = bins_from_args(args, source)
+    except (ValueError, OSError) as exc:
+        parser.error(str(exc))
     report = SkipReport()
     summary = build_sft(source, args.out, describer, decimals=args.decimals, limit=args.limit,
-                        report=report, show_progress=show)
+                        report=report, show_progress=show, bins=bins)
     refiner = describer.refiner
     if refiner is not None and getattr(refiner, 'fallbacks', 0):
         summary['llm_fallbacks'] = refiner.fallbacks

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
-from typing import Dict
+from typing import Dict, Optional
 
+from offroad_vla_planner.compact import (DEFAULT_BINS, TRAJECTORY_FORMATS, CompactBins,
+                                         fit_bins, quantization_error)
 from offroad_vla_planner.prompting import MODES
 from offroad_vla_planner.trajectory import DEFAULT_DECIMALS, DEFAULT_DT, DEFAULT_NUM_WAYPOINTS
 from offroad_vla_training.data.sources import BagSource, OradSource
@@ -47,6 +50,16 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--target', choices=TARGETS, default='poses',
                         help='poses: time-sampled from poses.txt; local_path: the paper\'s '
                         'index-spaced trajectory_ins')
+    parser.add_argument('--trajectory-format', choices=TRAJECTORY_FORMATS, default='text',
+                        help='text: the paper\'s [x,y,z] digits; compact: one position token '
+                        'per coordinate (fewer decoder passes per plan)')
+    parser.add_argument('--compact-bins', type=int, default=DEFAULT_BINS, metavar='N',
+                        help='compact format: bins per axis (default %(default)s), over ranges '
+                        'fitted from this source\'s trajectories')
+    parser.add_argument('--compact-bins-from', metavar='FILE',
+                        help='compact format: reuse the bins of these records (.jsonl), of an '
+                        'answer_format.json or of an adapter folder (e.g. ORPO pairs in the '
+                        'bins of the SFT records)')
     parser.add_argument('--limit', type=int, help='stop after this many records')
     parser.add_argument('--refiner', choices=('offline', 'llm'),
                         help='refinement backend (default: from --refine-config, else offline)')
@@ -72,6 +85,8 @@ def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -
         parser.error(f'--dt must be > 0, got {args.dt}')
     if args.limit is not None and args.limit < 1:
         parser.error(f'--limit must be >= 1, got {args.limit}')
+    if args.trajectory_format != 'compact' and args.compact_bins_from:
+        parser.error('--compact-bins-from needs --trajectory-format compact')
     if args.workers is not None and args.workers < 0:
         parser.error(f'--workers must be >= 0, got {args.workers}')
     if args.bag:  # the PNG settings only matter for a bag (no bag reader import otherwise)
@@ -92,6 +107,59 @@ def source_from_args(args: argparse.Namespace):
     return BagSource(args.bag, image_dir, image_topic=args.image_topic,
                      pose_topic=args.pose_topic, num_waypoints=args.num_waypoints, dt=args.dt,
                      split=args.split or 'bag', png_level=args.png_level, workers=args.workers)
+
+
+def read_bins(path) -> CompactBins:
+    """The compact bins of a records file (its first record's meta), an answer_format.json or
+    an adapter folder holding one.
+
+    Raises:
+        ValueError: the file holds no compact bins (names it).
+    """
+    from offroad_vla_planner.answer_format import FORMAT_FILE, read_format
+
+    path = Path(path)
+    if path.is_dir() or path.name == FORMAT_FILE:
+        fmt = read_format(path if path.is_dir() else path.parent)
+        if fmt is None or fmt.compact_bins is None:
+            raise ValueError(f'{path} has no compact bins (no compact answer_format.json)')
+        return fmt.compact_bins
+    with open(path) as handle:
+        for line in handle:
+            if line.strip():
+                bins = (json.loads(line).get('meta') or {}).get('compact_bins')
+                if bins is None:
+                    raise ValueError(f'{path}: its records are not in the compact format')
+                return CompactBins.from_dict(bins)
+    raise ValueError(f'{path} holds no records')
+
+
+def bins_from_args(args: argparse.Namespace, source) -> Optional[CompactBins]:
+    """The compact bins of a builder run (None for the text format): reused from
+    ``--compact-bins-from``, else fitted on the source's trajectories (a geometry-only pass).
+    Prints the quantisation error on stderr."""
+    from offroad_vla_training.data.frames import SkipReport
+    from offroad_vla_training.data.sources import targets_of_frames
+
+    if args.trajectory_format != 'compact':
+        return None
+    iter_targets = getattr(source, 'iter_targets', None)
+    batches = (iter_targets() if iter_targets is not None
+               else targets_of_frames(source.iter_frames(report=SkipReport(), light=True)))
+    trajectories = [w for _, _, waypoints in batches for w in waypoints]
+    if args.compact_bins_from:
+        bins = read_bins(args.compact_bins_from)
+    else:
+        bins = fit_bins(trajectories, args.compact_bins)
+    if trajectories:
+        err = quantization_error(bins, trajectories)
+        ranges = ', '.join(f'{a} [{lo:g}, {hi:g}]' for a, (lo, hi) in zip('xyz', bins.ranges))
+        print(f'compact format: {bins.count} bins per axis over {ranges}; quantisation error '
+              f'mean |dx| {err["mean_abs_x_m"]:.3f} m, |dy| {err["mean_abs_y_m"]:.3f} m, '
+              f'|dz| {err["mean_abs_z_m"]:.3f} m (max {err["max_abs_x_m"]:.3f} / '
+              f'{err["max_abs_y_m"]:.3f} / {err["max_abs_z_m"]:.3f} m), '
+              f'{100 * err["clamped_share"]:.2f} % of coordinates clamped', file=sys.stderr)
+    return bins
 
 
 def atomic_output(path):

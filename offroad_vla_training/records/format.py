@@ -22,6 +22,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from offroad_vla_planner.compact import CompactBins
 from offroad_vla_planner.prompting import check_mode, completion_messages, prompt_messages
 from offroad_vla_planner.trajectory import DEFAULT_DECIMALS, DEFAULT_DT, format_completion
 from offroad_vla_training.data.frames import Frame, SkipReport
@@ -42,39 +43,51 @@ def frame_meta(frame: Frame, **extra) -> Dict[str, object]:
     return meta
 
 
-def _prompt(frame: Frame, mode: str, decimals: int) -> List[dict]:
+def _prompt(frame: Frame, mode: str, decimals: int, bins: Optional[CompactBins]) -> List[dict]:
     return prompt_messages(mode, num_waypoints=len(frame.waypoints),
-                           dt=frame.dt if frame.dt else DEFAULT_DT, decimals=decimals)
+                           dt=frame.dt if frame.dt else DEFAULT_DT, decimals=decimals,
+                           trajectory_format='text' if bins is None else 'compact')
+
+
+def _format_meta(bins: Optional[CompactBins]) -> Dict[str, object]:
+    """The trajectory format in ``meta`` (text records keep their earlier meta unchanged)."""
+    return {} if bins is None else {'trajectory_format': 'compact',
+                                    'compact_bins': bins.to_dict()}
 
 
 def completion_text(description: str, waypoints, mode: str = 'reason',
-                    decimals: int = DEFAULT_DECIMALS) -> str:
-    """The assistant text; trajectory-only answers carry no description."""
+                    decimals: int = DEFAULT_DECIMALS,
+                    bins: Optional[CompactBins] = None) -> str:
+    """The assistant text; trajectory-only answers carry no description. ``bins``: write the
+    compact format (one token per coordinate) instead of the text format."""
     return format_completion(description if check_mode(mode) == 'reason' else '', waypoints,
-                             decimals)
+                             decimals, bins=bins)
 
 
 def sft_record(frame: Frame, description: str, mode: str = 'reason',
-               decimals: int = DEFAULT_DECIMALS, **meta) -> Dict[str, object]:
+               decimals: int = DEFAULT_DECIMALS, bins: Optional[CompactBins] = None,
+               **meta) -> Dict[str, object]:
     """One SFT record for ``frame``; ``meta`` entries are added to the record's meta."""
-    return {'prompt': _prompt(frame, mode, decimals),
+    return {'prompt': _prompt(frame, mode, decimals, bins),
             'completion': completion_messages(completion_text(description, frame.waypoints,
-                                                              mode, decimals)),
+                                                              mode, decimals, bins)),
             'images': [os.path.abspath(frame.image_path)],
-            'meta': frame_meta(frame, mode=mode, decimals=decimals, **meta)}
+            'meta': frame_meta(frame, mode=mode, decimals=decimals, **_format_meta(bins),
+                               **meta)}
 
 
 def preference_record(frame: Frame, description: str, rejected_waypoints,
                       mode: str = 'reason', decimals: int = DEFAULT_DECIMALS,
-                      **meta) -> Dict[str, object]:
+                      bins: Optional[CompactBins] = None, **meta) -> Dict[str, object]:
     """One ORPO pair: chosen = text + ground truth, rejected = the same text + the negative."""
-    return {'prompt': _prompt(frame, mode, decimals),
+    return {'prompt': _prompt(frame, mode, decimals, bins),
             'chosen': completion_messages(completion_text(description, frame.waypoints, mode,
-                                                          decimals)),
+                                                          decimals, bins)),
             'rejected': completion_messages(completion_text(description, rejected_waypoints,
-                                                            mode, decimals)),
+                                                            mode, decimals, bins)),
             'images': [os.path.abspath(frame.image_path)],
-            'meta': frame_meta(frame, mode=mode, decimals=decimals, **meta)}
+            'meta': frame_meta(frame, mode=mode, decimals=decimals, **_format_meta(bins),
+                               **meta)}
 
 
 def drop(report: SkipReport, key: str, reason: str, category: Optional[str] = None) -> None:

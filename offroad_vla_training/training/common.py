@@ -64,12 +64,32 @@ def lora_target_regex(names: Sequence[str]) -> str:
     return rf'(?:.*\.)?language_model\..*\.(?:{alternatives})'
 
 
-def lora_config(cfg: TrainConfig):
+def lora_config(cfg: TrainConfig, trainable_tokens: Optional[Sequence[int]] = None):
+    """The LoRA settings; ``trainable_tokens``: token ids whose embedding rows (and, tied, the
+    output head's) are trained too (the compact format's tokens, new to the base model)."""
     from peft import LoraConfig
 
     return LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
                       target_modules=lora_target_regex(cfg.lora_target_modules),
-                      bias='none', task_type='CAUSAL_LM')
+                      bias='none', task_type='CAUSAL_LM',
+                      trainable_token_indices=list(trainable_tokens) if trainable_tokens
+                      else None)
+
+
+def compact_tokens(records: Sequence[dict], processor, model) -> Optional[Tuple[int, ...]]:
+    """For compact-format records: add their tokens to the processor's tokenizer, grow the
+    model's embedding to hold them, and return their ids; None for text-format records."""
+    from offroad_vla_planner.answer_format import format_from_records
+    from offroad_vla_planner.model_io import add_compact_tokens, fit_embedding_rows
+
+    fmt = format_from_records(records)
+    if fmt is None or fmt.trajectory_format != 'compact':
+        return None
+    ids = add_compact_tokens(processor.tokenizer, fmt.compact_bins)
+    fit_embedding_rows(model, max(ids) + 1)
+    LOG.info('compact format: %d tokens (%d bins per axis), ids %d..%d, trainable',
+             len(ids), fmt.compact_bins.count, min(ids), max(ids))
+    return ids
 
 
 def device_flags(cfg: TrainConfig) -> Tuple[bool, bool]:
@@ -235,6 +255,10 @@ def save_answer_format(trainer, cfg: TrainConfig, records: Sequence[dict], proce
     fmt = replace(fmt, image_max_pixels=int(cfg.image_max_pixels),
                   image_min_pixels=int(size['shortest_edge']) if size.get('shortest_edge')
                   else None)
+    if fmt.compact_bins is not None:
+        texts = fmt.compact_bins.token_texts()
+        fmt = replace(fmt, compact_token_ids=tuple(
+            int(i) for i in processor.tokenizer.convert_tokens_to_ids(texts)))
     if trainer.is_world_process_zero():
         path = write_format(cfg.output_dir, fmt)
         LOG.info('train/serve contract: %s (mode %s, %s waypoints, %s decimals, %s pixels)',

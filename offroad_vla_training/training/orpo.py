@@ -30,10 +30,11 @@ from __future__ import annotations
 from collections import defaultdict
 from typing import Dict, Optional, Sequence, Tuple
 
-from offroad_vla_training.training.common import (LOG, check_lora_placement, describe_trainable,
-                                                  device_flags, finish, load_base, lora_config,
-                                                  resolve_resume, run_cli, training_data,
-                                                  save_answer_format, training_arguments)
+from offroad_vla_training.training.common import (LOG, check_lora_placement, compact_tokens,
+                                                  describe_trainable, device_flags, finish,
+                                                  load_base, lora_config, resolve_resume, run_cli,
+                                                  save_answer_format, training_arguments,
+                                                  training_data)
 from offroad_vla_training.training.config import OrpoConfig
 
 METRICS = ('nll', 'or_loss', 'log_odds_chosen', 'log_odds_rejected', 'log_odds_margin',
@@ -171,15 +172,18 @@ def _trainer_class():
     return OrpoTrainer
 
 
-def build_model(cfg: OrpoConfig, bf16: bool):
-    """(model ready for training, processor, fused) per the config."""
+def build_model(cfg: OrpoConfig, bf16: bool, records: Sequence[dict] = ()):
+    """(model ready for training, processor, fused) per the config; compact-format
+    ``records`` add their tokens (trainable under LoRA)."""
     from transformers import set_seed
 
     # The LoRA weights are drawn here, before the Trainer seeds anything: seed first, so that
     # a run is reproducible (trl's SFTTrainer wraps the model after seeding, as this does).
     set_seed(cfg.seed)
     model, processor = load_base(cfg, bf16)
-    fused = add_fused_head(model)
+    token_ids = compact_tokens(records, processor, model)
+    # trl's fused head reads the output weights directly, past the trainable token rows.
+    fused = add_fused_head(model) if token_ids is None else False
     if cfg.train_modules == 'lora':
         from peft import PeftModel, get_peft_model
 
@@ -187,7 +191,7 @@ def build_model(cfg: OrpoConfig, bf16: bool):
             LOG.info('starting from adapter %s (its LoRA settings apply)', cfg.init_adapter)
             model = PeftModel.from_pretrained(model, cfg.init_adapter, is_trainable=True)
         else:
-            model = get_peft_model(model, lora_config(cfg))
+            model = get_peft_model(model, lora_config(cfg, token_ids))
         check_lora_placement(model)
     if cfg.gradient_checkpointing and cfg.train_modules == 'lora':
         # Frozen embeddings give checkpointed blocks inputs without grad; this keeps the
@@ -205,7 +209,7 @@ def run_orpo(cfg: OrpoConfig) -> dict:
     use_cpu, bf16 = device_flags(cfg)
     records, report, train, evaluation = training_data(cfg, 'orpo')
 
-    model, processor, fused = build_model(cfg, bf16)
+    model, processor, fused = build_model(cfg, bf16, records)
     LOG.info('%s', describe_trainable(model))
     collator = PreferenceCollator(processor, image_max_pixels=cfg.image_max_pixels,
                                   max_length=cfg.max_length)

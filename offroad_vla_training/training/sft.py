@@ -24,10 +24,11 @@ from __future__ import annotations
 
 from typing import Optional, Sequence
 
-from offroad_vla_training.training.common import (LOG, check_lora_placement, describe_trainable,
-                                                  device_flags, finish, load_base, lora_config,
-                                                  resolve_resume, run_cli, training_data,
-                                                  save_answer_format, training_arguments)
+from offroad_vla_training.training.common import (LOG, check_lora_placement, compact_tokens,
+                                                  describe_trainable, device_flags, finish,
+                                                  load_base, lora_config, resolve_resume, run_cli,
+                                                  save_answer_format, training_arguments,
+                                                  training_data)
 from offroad_vla_training.training.config import SftConfig
 
 
@@ -42,6 +43,7 @@ def run_sft(cfg: SftConfig) -> dict:
     records, report, train, evaluation = training_data(cfg, 'sft')
 
     model, processor = load_base(cfg, bf16)
+    token_ids = compact_tokens(records, processor, model)
     collator = VlmCollator(processor, image_max_pixels=cfg.image_max_pixels,
                            max_length=cfg.max_length)
     args = TrlSFTConfig(
@@ -51,14 +53,14 @@ def run_sft(cfg: SftConfig) -> dict:
         packing=False,
         dataset_kwargs={'skip_prepare_dataset': True},
     )
-    trainer = SFTTrainer(
+    trainer = (SFTTrainer if token_ids is None else _plain_loss_trainer())(
         model=model,
         args=args,
         data_collator=collator,
         train_dataset=train,
         eval_dataset=evaluation,
         processing_class=processor,
-        peft_config=lora_config(cfg) if cfg.train_modules == 'lora' else None,
+        peft_config=(lora_config(cfg, token_ids) if cfg.train_modules == 'lora' else None),
     )
     if cfg.train_modules == 'lora':
         check_lora_placement(trainer.model)
@@ -69,6 +71,34 @@ def run_sft(cfg: SftConfig) -> dict:
     trainer.train(resume_from_checkpoint=resume)
     save_answer_format(trainer, cfg, records, processor)
     return finish(trainer, cfg, 'sft', report, resume)
+
+
+def _plain_loss_trainer():
+    """SFTTrainer scoring with the model's own logits.
+
+    trl's SFTTrainer scores tokens with a fused LM head that multiplies by ``lm_head.weight``
+    directly, past peft's trainable token rows, so the compact tokens' output rows would never
+    be used or trained. This subclass computes the same loss (the mean negative
+    log-likelihood of the completion tokens) from the model's ordinary forward pass.
+    """
+    import torch
+    from trl import SFTTrainer
+
+    class PlainLossSFTTrainer(SFTTrainer):
+        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+            labels = inputs['labels']
+            outputs = model(**{k: v for k, v in inputs.items() if k != 'labels'})
+            logits = outputs.logits[:, :-1].float()
+            target = labels[:, 1:].to(logits.device)
+            total = torch.nn.functional.cross_entropy(
+                logits.reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=-100,
+                reduction='sum')
+            count = num_items_in_batch if num_items_in_batch is not None else (
+                target != -100).sum()
+            loss = total / torch.as_tensor(count, device=total.device).clamp(min=1)
+            return (loss, outputs) if return_outputs else loss
+
+    return PlainLossSFTTrainer
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
