@@ -25,6 +25,9 @@ best of ``--repeats``):
 4. Constrained-decoding overhead per token: the loop step by step with the grammar (the
    row of section 2) vs without any constraint on the very same tokens, and the time inside
    the constraint.
+5. The compact trajectory format (one token per coordinate) on the same model, images and
+   samples: tokens, decoder passes and decode milliseconds per plan, step by step and with
+   jump-forward, against the text format's rows of section 2.
 """
 from __future__ import annotations
 
@@ -80,11 +83,14 @@ def real_samples(limit: int, num_waypoints: int = 8):
     return out[:limit]
 
 
-def answer_ids(tokenizer, mode: str, description: str, points, decimals: int = 2) -> List[int]:
-    """The answer as training tokenizes it (one string), end of sequence excluded."""
+def answer_ids(tokenizer, mode: str, description: str, points, decimals: int = 2,
+               bins=None) -> List[int]:
+    """The answer as training tokenizes it (one string), end of sequence excluded; ``bins``:
+    in the compact format."""
     from offroad_vla_planner.trajectory import format_completion
 
-    text = format_completion(description if mode == 'reason' else '', points, decimals)
+    text = format_completion(description if mode == 'reason' else '', points, decimals,
+                             bins=bins)
     return tokenizer(text, add_special_tokens=False)['input_ids']
 
 
@@ -257,24 +263,26 @@ class Bench:
         self.decoders: Dict[object, object] = {}
         self.planners: Dict[str, object] = {}
 
-    def planner(self, mode: str):
+    def planner(self, mode: str, bins=None):
         from offroad_vla_planner.policy import VlaPlanner
 
-        if mode not in self.planners:
-            self.planners[mode] = VlaPlanner(self.model, processor=self.processor, mode=mode,
-                                             num_waypoints=8, decimals=2)
-        return self.planners[mode]
+        key = (mode, bins)
+        if key not in self.planners:
+            self.planners[key] = VlaPlanner(
+                self.model, processor=self.processor, mode=mode, num_waypoints=8, decimals=2,
+                trajectory_format='text' if bins is None else 'compact', compact_bins=bins)
+        return self.planners[key]
 
-    def inputs(self, mode, images):
-        planner = self.planner(mode)
+    def inputs(self, mode, images, bins=None):
+        planner = self.planner(mode, bins)
         inputs = planner.model_inputs(images).to(self.device)
         inputs['pixel_values'] = inputs['pixel_values'].to(self.model.dtype)
         return inputs
 
-    def loop(self, mode, images, targets, options, constrained=True) -> dict:
+    def loop(self, mode, images, targets, options, constrained=True, bins=None) -> dict:
         from offroad_vla_planner.generation import Decoder, FreeConstraint
 
-        planner = self.planner(mode)
+        planner = self.planner(mode, bins)
         decoder = self.decoders.get(options)
         if decoder is None:
             decoder = self.decoders[options] = Decoder(self.model, options, clock=CLOCK)
@@ -282,7 +290,7 @@ class Bench:
                  else FreeConstraint(len(images)))
         constraint = TimedConstraint(inner, self.device)
         eos = planner.tokenizer.eos_token_id
-        result = decoder.generate(self.inputs(mode, images), constraint,
+        result = decoder.generate(self.inputs(mode, images, bins), constraint,
                                   planner.max_new_tokens, planner.eos_token_ids(),
                                   planner.tokenizer.pad_token_id,
                                   hooks=[ForceHook(targets, eos)])
@@ -441,6 +449,52 @@ def section_overhead(bench, tokenizer, samples, images, repeats, stepped: dict) 
     return dict(free_ms=1e3 * per_free, grammar_ms=1e3 * per_cons, inside_ms=1e3 * inside)
 
 
+# The compact format of section 5: the demo's 256 bins per axis over ranges that hold the
+# ORAD-3D futures of the real samples (one token per coordinate).
+def compact_bins():
+    from offroad_vla_planner.compact import CompactBins
+
+    return CompactBins(count=256, ranges=((-12.0, 12.0), (-1.0, 31.0), (-4.0, 4.0)))
+
+
+def section_compact(bench, tokenizer, samples, images, repeats, text_rows) -> dict:
+    """The compact format against the text format: same model, images and samples; run last,
+    since its tokens are added to the tokenizer (and rows to the output layer)."""
+    from offroad_vla_planner.generation import DecodeOptions
+
+    bins = compact_bins()
+    variants = [('compact, step by step', DecodeOptions(jump_forward=False)),
+                ('compact, jump-forward', DecodeOptions(jump_forward=True))]
+    bench.planner('trajectory_only', bins)  # adds the tokens before they are tokenized
+    print('\n== 5. Compact trajectory format (one token per coordinate, 256 bins per axis) vs '
+          'text (2 decimals) ==')
+    print(f'  {"":40s} {"tokens":>6s} {"passes":>6s} {"prefill":>7s} {"ms/pass":>7s} '
+          f'{"decode":>8s} {"vs text today":>13s} {"vs text jump":>12s}')
+    out = {}
+    for mode in MODES:
+        targets = [answer_ids(tokenizer, mode, d, p, bins=bins) for d, p in samples]
+        rows = {}
+        for name, options in variants:
+            got = [best([bench.loop(mode, [image], [target], options, bins=bins)
+                         for _ in range(repeats)], 'decode')
+                   for image, target in zip(images, targets)]
+            rows[name] = {key: sum(r[key] for r in got) / len(got)
+                          for key in ('tokens', 'passes', 'prefill', 'step', 'decode')}
+        today = text_rows[mode]['today']['decode']
+        jump = text_rows[mode]['loop, jump-forward']['decode']
+        for name, row in rows.items():
+            print(f'  {mode + ", " + name:40s} {row["tokens"]:6.1f} {row["passes"]:6.1f} '
+                  f'{1e3 * row["prefill"]:7.0f} {1e3 * row["step"]:7.1f} '
+                  f'{1e3 * row["decode"]:8.0f} {today / row["decode"]:12.2f}x '
+                  f'{jump / row["decode"]:11.2f}x')
+            row['vs_text_today'] = today / row['decode']
+            row['vs_text_jump_forward'] = jump / row['decode']
+        out[mode] = rows
+    print('  (ms per plan, timed as in section 2; "vs text": the text format\'s decode ms per '
+          'plan of section 2 (today\'s generate, and the jump-forward loop) / this row\'s)')
+    return out
+
+
 def options_label(options) -> str:
     parts = ['jump-forward' if options.jump_forward else 'step by step']
     if options.compile:
@@ -542,6 +596,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                                          args.repeats)
     figures['overhead'] = section_overhead(bench, tokenizer, samples, images, args.repeats,
                                            figures['modes'].pop('stepped'))
+    figures['compact'] = section_compact(bench, tokenizer, samples, images, args.repeats,
+                                         figures['modes'])
     print(f'\nbench_decode: {time.perf_counter() - t_start:.0f} s in all')
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=1, default=str) + '\n')

@@ -694,9 +694,8 @@ class CompactGrammar(TrajectoryGrammar):
         else:
             raise TokenizerNotSupported(f'the tokens of {text!r} never spell the marker')
         self.marker_ids = head[:end + 1]
-        after = self._encode(f'Flat ground.\n{text}')
-        if after[-len(encoded) - 1:] != [after[-len(encoded) - 1]] + encoded or not (
-                self.texts[after[-len(encoded) - 1]] or '').endswith('\n'):
+        after, n = self._encode(f'Flat ground.\n{text}'), len(encoded)
+        if after[-n:] != encoded or not (self.texts[after[-n - 1]] or '').endswith('\n'):
             raise TokenizerNotSupported(f'after a description the marker is tokenized as '
                                         f'{after}, not as after a newline token + {encoded}')
 

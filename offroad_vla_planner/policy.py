@@ -82,6 +82,8 @@ class VlaPlanner:
         merge_adapter: fold the adapter into the weights after loading.
         int_digits: magnitude bound of the constrained grammar (|value| < 10 ** int_digits).
         processor: a processor to use instead of loading one.
+        trajectory_format: 'text' (digits) or 'compact' (one token per coordinate; its bins
+            come from the contract, or ``compact_bins`` for a model without one).
         allow_contract_mismatch: accept explicit settings that contradict the contract.
         decoding: ``generation.DecodeOptions`` (or a dict of its fields): jump_forward,
             static_cache, compile. The plans are the same whatever is chosen.
@@ -101,7 +103,7 @@ class VlaPlanner:
                  merge_adapter: bool = False, int_digits: int = 2, processor=None,
                  min_pixels: Optional[int] = None, target: Optional[str] = None,
                  allow_contract_mismatch: bool = False, decoding=None,
-                 trajectory_format: Optional[str] = None):
+                 trajectory_format: Optional[str] = None, compact_bins=None):
         from offroad_vla_planner import generation
 
         self.decode_options = generation.DecodeOptions.from_value(decoding)
@@ -131,10 +133,15 @@ class VlaPlanner:
         self.trajectory_format = settings['trajectory_format']
         self.compact_bins = None
         if self.trajectory_format == 'compact':
-            if self.contract is None or self.contract.compact_bins is None:
+            trained = None if self.contract is None else self.contract.compact_bins
+            if trained is not None and compact_bins is not None and trained != compact_bins:
+                raise answer_format.ContractMismatch(
+                    f'compact_bins={compact_bins} were given, but the model was trained with '
+                    f'{trained} ({self.contract_source})')
+            self.compact_bins = trained or compact_bins
+            if self.compact_bins is None:
                 raise ValueError('the compact trajectory format needs its bins from an '
                                  f'adapter contract; {self.contract_source} has none')
-            self.compact_bins = self.contract.compact_bins
         if isinstance(model, (str, os.PathLike)):
             self.model_name = os.fspath(model)
             # Fail on a missing model or adapter before spending time on loading.
@@ -199,7 +206,7 @@ class VlaPlanner:
         if self.compact_bins is None:
             return None
         ids = model_io.add_compact_tokens(self.processor.tokenizer, self.compact_bins)
-        trained = self.contract.compact_token_ids
+        trained = None if self.contract is None else self.contract.compact_token_ids
         if trained is not None and tuple(trained) != ids:
             raise answer_format.ContractMismatch(
                 f'the compact tokens have ids {ids[0]}..{ids[-1]} in this tokenizer but '

@@ -195,6 +195,22 @@ def test_compact_loop_equals_step_by_step_generate(compact_planners, mode):
         assert stepped.forward_passes == len(reference[0])
 
 
+@pytest.mark.slow
+def test_a_loaded_model_plans_compact_with_explicit_bins(compact_planners):
+    """No contract (an in-memory model, as the benchmark uses): bins given explicitly."""
+    from offroad_vla_planner.policy import VlaPlanner
+
+    text = compact_planners['reason']
+    planner = VlaPlanner(text.model, processor=text.processor, mode='trajectory_only',
+                         num_waypoints=2, decimals=1, trajectory_format='compact',
+                         compact_bins=BINS)
+    assert planner.grammar_config.compact_ids == text.grammar_config.compact_ids
+    plan = planner.plan(np.zeros((64, 96, 3), dtype=np.uint8))
+    assert plan.valid and plan.waypoints.shape == (2, 3)
+    with pytest.raises(ValueError, match='needs its bins'):
+        VlaPlanner(text.model, processor=text.processor, trajectory_format='compact')
+
+
 # ----- training and serving -----
 
 @pytest.fixture(scope='module')
