@@ -187,7 +187,8 @@ def _spec(value) -> Tuple[Optional[str], bool]:
 
 
 def _arm_kind(adapter: str, adapters: Dict[str, tuple]) -> Tuple[Optional[str], Optional[str]]:
-    """(sft|orpo, raw|refined) of an adapter from the demo's ``ADAPTERS`` table."""
+    """(sft|orpo, raw|refined[, compact]) of an adapter from the demo's ``ADAPTERS``
+    table."""
     spec = adapters.get(adapter)
     if isinstance(spec, dict):
         kind, records = spec.get('kind'), str(spec.get('records', ''))
@@ -197,7 +198,9 @@ def _arm_kind(adapter: str, adapters: Dict[str, tuple]) -> Tuple[Optional[str], 
         kind, records = ('orpo' if 'orpo' in adapter else 'sft'), adapter
     text = f'{adapter} {records}'
     language = 'raw' if 'raw' in text else 'refined'
-    return kind, language
+    # The compact format is this project's addition, not one of the paper's arms: the paper's
+    # directions compare the text-format runs.
+    return kind, language + (', compact' if 'compact' in text else '')
 
 
 def _load_run(run: MeasuredRun) -> MeasuredRun:
