@@ -90,7 +90,8 @@ class NodeStats:
         # (the depth-1 reader history was overwritten first, or the transport lost them).
         self.transport_dropped = 0
         self.last_sequence: Optional[int] = None
-        # (done monotonic, decode, preprocess, generate, planner total, node latency) seconds
+        # (done monotonic, image decode, preprocess, generate, planner total, node latency,
+        # vision, prefill, token decode) seconds
         self.recent: deque = deque(maxlen=256)
         # (monotonic, received, failures) at each diagnostics report, for the error ratio
         self.history: deque = deque(maxlen=4096)

@@ -576,7 +576,10 @@ class PlannerNode(Node):
             self._stats.recent.append((
                 done, decode_s, float(timings.get('preprocess_s', math.nan)),
                 float(timings.get('generate_s', math.nan)),
-                float(timings.get('total_s', planner_s)), done - frame.received))
+                float(timings.get('total_s', planner_s)), done - frame.received,
+                float(timings.get('vision_s', math.nan)),
+                float(timings.get('prefill_s', math.nan)),
+                float(timings.get('decode_s', math.nan))))
         if self._params['debug_image']:
             self._publish_debug(frame, rgb, plan if problem is None else None)
 
@@ -684,7 +687,9 @@ class PlannerNode(Node):
         since = self._active_since if self._active_since is not None else now
         span = min(STATS_WINDOW_S, max(now - since, 1e-3))
         values['plan_rate_hz'] = len(recent) / span
-        for i, key in enumerate(('decode', 'preprocess', 'generate', 'total', 'node'), 1):
+        # decode: the image message; vision / prefill / token_decode: the model's phases.
+        for i, key in enumerate(('decode', 'preprocess', 'generate', 'total', 'node', 'vision',
+                                 'prefill', 'token_decode'), 1):
             column = [r[i] for r in recent if not math.isnan(r[i])]
             values[f'latency_{key}_ms'] = 1e3 * float(np.mean(column)) if column else math.nan
         values['last_rejection'], values['last_error'], values['last_invalid'] = last

@@ -1090,6 +1090,12 @@ def test_tiny_model_plans_from_image_and_compressed_image(procs, tmp_path, tiny_
         np.testing.assert_allclose(poses[:, :3], expected, atol=1e-9)  # z included
         texts = _records(recs[name], 'reasoning')
         assert texts and texts[0]['data'] == ' '.join(reference.description.split())
+    # The model's phases reach the diagnostics once a plan is in the statistics window.
+    phases = ('latency_vision_ms', 'latency_prefill_ms', 'latency_token_decode_ms')
+    procs.wait_until(lambda: all(float(_last_diag(recs['raw']).get(k, 'nan')) > 0
+                                 for k in phases), 60, 'model phase timings in diagnostics')
+    diag = _last_diag(recs['raw'])
+    assert float(diag['latency_token_decode_ms']) < float(diag['latency_total_ms'])
     for name in recs:
         _assert_stops(procs, signal.SIGTERM, name=f'node_{name}')
 
