@@ -553,10 +553,10 @@ def test_speed_is_set_by_what_the_driver_sees():
     kappa = np.zeros(n)
     kappa[1080:1300] = 0.08
     v = speed_profile(kappa, np.zeros(n), 'dirt', 0.0)
-    assert v[1000] < flat[0] - 0.5 and v[500] == pytest.approx(flat[0])
+    assert v[1000] < flat[0] - 1.0 and v[500] == pytest.approx(flat[0])
     grade = np.zeros(n)
     grade[1050:1400] = 0.1
-    assert speed_profile(np.zeros(n), grade, 'dirt', 0.0)[1000] < flat[0] - 0.5
+    assert speed_profile(np.zeros(n), grade, 'dirt', 0.0)[1000] < flat[0] - 1.0
     worst = speed_profile(np.full(n, 0.1), np.full(n, 0.12), 'mud', 0.18)
     assert worst.min() >= SPEED_RANGE[0]
 

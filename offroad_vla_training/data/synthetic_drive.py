@@ -46,16 +46,9 @@ VEGETATIONS = ('grassland', 'crops', 'trees and bushes', 'dry grass')
 
 _DS = 0.1   # centreline sample spacing (m)
 
-# The driver's speed (m/s) on each surface before slowing for bends, grades and bumps. The
-# surface (its colour and texture fill the lower image) sets most of the speed: with the
-# earlier rule (4.5-5.4 m/s by surface, up to -32 % in bends, -30 % on grades) bends and grades
-# made 83 % of the speed's variance and the surface 11 %, and no trained arm of the demo read
-# the speed from the image (forward error of the final waypoint uncorrelated with the truth,
-# L2 at the image-blind floors). Now the surface makes about 80 %.
-SURFACE_SPEED = {'concrete': 5.6, 'dirt': 4.6, 'gravel': 3.8, 'mud': 3.0}
-SPEED_RANGE = (2.0, 5.6)
-BEND_SLOWDOWN = 0.2    # at curvature 0.08 /m within 1-13 m ahead
-GRADE_SLOWDOWN = 0.15  # at a 10 % grade within 10 m ahead
+# The driver's speed (m/s) on each surface before slowing for bends, grades and bumps.
+SURFACE_SPEED = {'dirt': 5.4, 'gravel': 5.0, 'concrete': 5.4, 'mud': 4.5}
+SPEED_RANGE = (2.4, 5.4)
 WANDER_M = 0.05
 
 
@@ -118,17 +111,15 @@ def speed_profile(kappa: np.ndarray, grade: np.ndarray, surface: str,
     """Speed (m/s) at every centreline sample from what lies ahead of it.
 
     The surface sets the top speed (``SURFACE_SPEED``); the sharpest bend within 1-13 m ahead
-    takes up to ``BEND_SLOWDOWN`` off it (full at curvature 0.08 /m), the steepest grade within
-    10 m ahead up to ``GRADE_SLOWDOWN`` (full at 10 %), bumpy ground (undulation amplitude up
-    to 0.18 m) up to 11 %;
+    takes up to 32 % off it (full at curvature 0.08 /m), the steepest grade within 10 m ahead
+    up to 30 % (full at 10 %), bumpy ground (undulation amplitude up to 0.18 m) up to 11 %;
     smoothed over 2 m and kept within ``SPEED_RANGE``. Everything it uses is visible ahead of
     the vehicle, so a single image determines the speed.
     """
     bend = _ahead_max(np.abs(kappa), 1.0, 13.0)
     steep = _ahead_max(np.abs(grade), 0.0, 10.0)
-    v = (SURFACE_SPEED[surface] * (1.0 - BEND_SLOWDOWN * np.clip(bend / 0.08, 0.0, 1.0))
-         * (1.0 - GRADE_SLOWDOWN * np.clip(steep / 0.1, 0.0, 1.0))
-         * (1.0 - 0.6 * float(bumps)))
+    v = (SURFACE_SPEED[surface] * (1.0 - 0.32 * np.clip(bend / 0.08, 0.0, 1.0))
+         * (1.0 - 0.3 * np.clip(steep / 0.1, 0.0, 1.0)) * (1.0 - 0.6 * float(bumps)))
     return np.clip(gaussian_filter1d(v, 2.0 / _DS), *SPEED_RANGE)
 
 
@@ -232,7 +223,7 @@ def make_drive(split: str, sequence: str, start: _dt.datetime, frames: int, seed
     duration = (stamps[-1] - stamps[0]) / 1000.0
 
     s_back, ahead = 15.0, 115.0
-    length = s_back + SPEED_RANGE[1] * duration + ahead
+    length = s_back + 5.4 * duration + ahead
     n = int(length / _DS) + 1
     s = np.arange(n) * _DS - s_back
 
