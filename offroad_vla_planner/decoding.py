@@ -398,20 +398,14 @@ class TrajectoryGrammar:
         for run, _ in self._runs_from(chars.start):
             text = f'{self.marker}\n{run}'
             ids = list(self._strip_digits(text, '', '0'))
-            spelled = ''
-            for end, token_id in enumerate(ids):
-                spelled += self.texts[token_id] or ''
-                if self.marker in spelled:
-                    break
-            else:
-                raise TokenizerNotSupported(f'the tokens of {text!r} never spell the marker')
-            head = ids[:end + 1]
+            end = self._marker_end(ids, text)
+            head = ids[:end]
             if marker_ids is None:
                 marker_ids = head
             elif head != marker_ids:
                 raise TokenizerNotSupported(f'the marker is tokenized differently before '
                                             f'{run!r}: {head} vs {marker_ids}')
-            tails[run] = tuple(ids[end + 1:])
+            tails[run] = tuple(ids[end:])
             # After a description the marker must be written the same way, following a token
             # that ends with the description's newline.
             after = self._encode(f'Flat ground.\n{text}0')
@@ -420,6 +414,15 @@ class TrajectoryGrammar:
                 raise TokenizerNotSupported(f'after a description the marker is tokenized as '
                                             f'{after}, not as after a newline token + {ids}')
         return marker_ids, tails
+
+    def _marker_end(self, ids: List[int], text: str) -> int:
+        """How many of ``ids`` (the tokens of ``text``) it takes to spell the marker."""
+        spelled = ''
+        for end, token_id in enumerate(ids, 1):
+            spelled += self.texts[token_id] or ''
+            if self.marker in spelled:
+                return end
+        raise TokenizerNotSupported(f'the tokens of {text!r} never spell the marker')
 
     def _runs_from(self, state: int) -> List[Tuple[str, int]]:
         """Maximal punctuation runs from character ``state``: (text, state after it), each
@@ -686,14 +689,7 @@ class CompactGrammar(TrajectoryGrammar):
             raise TokenizerNotSupported(f'{text!r} does not end with its position token '
                                         f'{first}: {encoded}')
         head = encoded[:-1]
-        spelled = ''
-        for end, token_id in enumerate(head):
-            spelled += self.texts[token_id] or ''
-            if self.marker in spelled:
-                break
-        else:
-            raise TokenizerNotSupported(f'the tokens of {text!r} never spell the marker')
-        self.marker_ids = head[:end + 1]
+        self.marker_ids = head[:self._marker_end(head, text)]
         after, n = self._encode(f'Flat ground.\n{text}'), len(encoded)
         if after[-n:] != encoded or not (self.texts[after[-n - 1]] or '').endswith('\n'):
             raise TokenizerNotSupported(f'after a description the marker is tokenized as '
