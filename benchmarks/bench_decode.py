@@ -106,7 +106,8 @@ def forced_count(grammar, mode: str, ids: Sequence[int]) -> int:
 
 
 def section_tokens(tokenizer, samples) -> dict:
-    from offroad_vla_planner.decoding import GrammarConfig, TrajectoryGrammar
+    from offroad_vla_planner.char_grammar import GrammarConfig
+    from offroad_vla_planner.decoding import TrajectoryGrammar
 
     print('\n== 1. Answer tokens with the real Qwen3 tokenizer (8 waypoints, real samples) ==')
     print(f'  {"":28s} {"tokens":>8s} {"forced":>8s} {"share":>7s} {"passes":>8s}')

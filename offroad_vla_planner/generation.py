@@ -2,7 +2,7 @@
 
 :class:`Decoder` runs a Qwen3-VL in four timed phases: the vision tower (``vision_s``), one
 prefill pass over the prompt (``prefill_s``), then the decode loop (``decode_s``). Every step
-constrains the logits of each row (a ``decoding.TrajectoryConstraint``, or
+constrains the logits of each row (a ``constraint.TrajectoryConstraint``, or
 :class:`FreeConstraint` for unconstrained decoding), picks the greedy token, and appends after
 it every token the grammar forces (jump-forward), so a row's forced tokens and the token before
 them go through the model in ONE forward pass. Tokens forced before the first choice (the

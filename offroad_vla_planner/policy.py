@@ -109,7 +109,7 @@ class VlaPlanner:
         self.decode_options = generation.DecodeOptions.from_value(decoding)
         self._decoder = None
         self.last_decode: Optional['generation.DecodeResult'] = None
-        from offroad_vla_planner import decoding
+        from offroad_vla_planner import char_grammar, constraint, decoding
 
         self.contract, self.contract_source = answer_format.find_contract(adapter, model)
         settings = answer_format.resolve(
@@ -185,19 +185,20 @@ class VlaPlanner:
         self.baseline = bool(self.demos)
         self._demo_images = [_to_pil(img, self.max_pixels) for img, _ in self.demos]
 
-        self.grammar_config = decoding.GrammarConfig(
+        self.grammar_config = char_grammar.GrammarConfig(
             num_waypoints=self.num_waypoints, decimals=self.decimals, int_digits=int_digits,
             compact_ids=compact_ids)
         if max_new_tokens is None:
-            max_new_tokens = (decoding.reason_token_budget(self.grammar_config)
+            max_new_tokens = (char_grammar.reason_token_budget(self.grammar_config)
                               if self.mode == 'reason'
-                              else decoding.trajectory_only_token_budget(self.grammar_config))
+                              else char_grammar.trajectory_only_token_budget(
+                                  self.grammar_config))
         self.max_new_tokens = int(max_new_tokens)
         self.grammar = (decoding.grammar_for(self.tokenizer, self.grammar_config)
                         if self.constrained else None)
         if self.grammar is not None:
             # Fails early (ValueError) when the budget cannot fit a whole trajectory.
-            decoding.check_budget(self.grammar, self.mode, self.max_new_tokens)
+            constraint.check_budget(self.grammar, self.mode, self.max_new_tokens)
         self.prompt_text = model_io.render_prompt(self.processor, self.messages())
 
     def _compact_token_ids(self) -> Optional[tuple]:
@@ -263,7 +264,7 @@ class VlaPlanner:
     def _logits_processor(self, after_description: bool = False):
         """The step-by-step HF ``generate`` equivalent of this planner's constraint (the
         reference the decode loop is tested against)."""
-        from offroad_vla_planner.decoding import TrajectoryLogitsProcessor
+        from offroad_vla_planner.constraint import TrajectoryLogitsProcessor
 
         return TrajectoryLogitsProcessor(self.grammar, mode=self.mode,
                                          max_new_tokens=self.max_new_tokens,
@@ -271,7 +272,7 @@ class VlaPlanner:
 
     def constraint(self, batch: int, after_description: bool = False):
         """The per-row constraint of one batch: the grammar's, or none when unconstrained."""
-        from offroad_vla_planner.decoding import TrajectoryConstraint
+        from offroad_vla_planner.constraint import TrajectoryConstraint
         from offroad_vla_planner.generation import FreeConstraint
 
         if self.grammar is None:

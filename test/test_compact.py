@@ -122,7 +122,7 @@ def compact_planners(compact_model):
 
 @pytest.mark.slow
 def test_the_grammar_admits_exactly_the_training_tokens(compact_planners):
-    from offroad_vla_planner.decoding import FINISHED, REJECT
+    from offroad_vla_planner.char_grammar import FINISHED, REJECT
     from offroad_vla_planner.trajectory import format_completion
 
     planner = compact_planners['reason']

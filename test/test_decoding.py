@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from offroad_vla_planner.decoding import (FINISHED, REJECT, CharGrammar, GrammarConfig,
-                                          TrajectoryConstraint, TrajectoryGrammar,
-                                          TrajectoryLogitsProcessor, grammar_for,
-                                          reason_token_budget, trajectory_only_token_budget,
-                                          vocabulary_texts)
+from offroad_vla_planner.char_grammar import (FINISHED, REJECT, CharGrammar, GrammarConfig,
+                                              reason_token_budget, trajectory_only_token_budget)
+from offroad_vla_planner.constraint import TrajectoryConstraint, TrajectoryLogitsProcessor
+from offroad_vla_planner.decoding import TrajectoryGrammar, grammar_for
+from offroad_vla_planner.vocabulary import vocabulary_texts
 from offroad_vla_planner.trajectory import (TRAJECTORY_MARKER, format_completion,
                                             format_trajectory, parse_trajectory)
 

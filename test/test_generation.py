@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from offroad_vla_planner.decoding import GrammarConfig, reason_token_budget
+from offroad_vla_planner.char_grammar import GrammarConfig, reason_token_budget
 from offroad_vla_planner.generation import DecodeOptions, Decoder, FreeConstraint
 from offroad_vla_planner.policy import VlaPlanner
 

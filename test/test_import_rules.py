@@ -47,6 +47,7 @@ ROS_MODULES = frozenset({
 # poses, messages, metrics, occupancy, the records and data modules, ...) is pure at import.
 TORCH_MODULES = frozenset({
     'offroad_vla_planner.decoding',
+    'offroad_vla_planner.constraint',
     'offroad_vla_planner.generation',
 })
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from offroad_vla_planner.decoding import GrammarConfig, reason_token_budget
+from offroad_vla_planner.char_grammar import GrammarConfig, reason_token_budget
 from offroad_vla_planner.model_io import ModelNotFoundError, render_prompt
 from offroad_vla_planner.pixels import fit_pixel_budget
 from offroad_vla_planner.plan import Plan
