@@ -445,8 +445,8 @@ def contract_section(contents: Dict[str, dict]) -> List[str]:
              'Settings not given to `evaluate` come from the adapter\'s `answer_format.json` '
              '(gaps from the base model\'s); a given one that contradicted it would have been '
              'refused.', '',
-             '| Run | Contract | Mode | Waypoints | Decimals | Image pixels | Given |',
-             '|---|---|---|---:|---:|---:|---|']
+             '| Run | Contract | Mode | Format | Waypoints | Decimals | Image pixels | Given |',
+             '|---|---|---|---|---:|---:|---:|---|']
     for name, content in contents.items():
         info = (content.get('run') or {}).get('contract') or {}
         settings = info.get('settings') or {}
@@ -456,6 +456,7 @@ def contract_section(contents: Dict[str, dict]) -> List[str]:
                                 for part in source.split('(+'))
         given = ', '.join(f'{k}={v}' for k, v in (info.get('given') or {}).items()) or '-'
         lines.append(f'| {name} | {source} | {settings.get("mode", "?")} | '
+                     f'{settings.get("trajectory_format", "text")} | '
                      f'{settings.get("num_waypoints", "?")} | {settings.get("decimals", "?")} | '
                      f'{settings.get("image_max_pixels", "?")} | {given} |')
     return lines
