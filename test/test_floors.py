@@ -185,7 +185,7 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
     assert 'Terrain-aware ORPO: not measured (no predictions.jsonl' in text
     assert 'ORPO vs SFT: not measured (no ORPO run)' in text
     # The contract each run followed (evaluate records it in metrics.json).
-    assert '| SFT, raw language | `sft_refined` | reason | 8 | 1 | 12288 | - |' in text
+    assert '| SFT, raw language | `sft_refined` | reason | text | 8 | 1 | 12288 | - |' in text
 
     # Paired differences: the refined arm is far below both floors on L2.
     pairs = [line for line in text.splitlines()
