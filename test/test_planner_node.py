@@ -622,13 +622,24 @@ def test_fuzzed_hostile_messages_are_counted_by_kind_and_good_frames_planned(pro
         expect = _fuzz_expectations(sent, stream)
         assert set(expect) == {'planned'} | set(kinds.values()), expect
 
+        # Settled: what arrived is all accounted for and nothing more has come for a second.
+        # Trailing frames lost in transport leave no sequence gap, so up to 5 may be missing
+        # (the bound asserted below); a stricter wait would only time out on such a loss.
+        last_seen = {'received': None, 'since': time.monotonic()}
+
         def settled(d, n=len(stream_sent)):
             received = int(d.get('frames_received', -1))
-            return received + int(d.get('frames_dropped_transport', 0)) >= n - 1 and int(
-                d.get('frames_planned', 0)) + int(d.get('inputs_rejected', 0)) + int(
-                d.get('frames_dropped_waiting', 0)) == received
-        procs.wait_until(lambda: settled(_last_diag(recs[stream])), 20,
-                         f'the {stream} node to account for every message')
+            if received != last_seen['received']:
+                last_seen.update(received=received, since=time.monotonic())
+            return (received + int(d.get('frames_dropped_transport', 0)) >= n - 5
+                    and time.monotonic() - last_seen['since'] >= 1.0
+                    and int(d.get('frames_planned', 0)) + int(d.get('inputs_rejected', 0))
+                    + int(d.get('frames_dropped_waiting', 0)) == received)
+        try:
+            procs.wait_until(lambda: settled(_last_diag(recs[stream])), 20,
+                             f'the {stream} node to account for every message')
+        except AssertionError as exc:
+            raise AssertionError(f'{exc}\nlast diagnostics: {_last_diag(recs[stream])}') from None
         diag = _last_diag(recs[stream])
         assert procs.procs[f'node_{stream}'].poll() is None, procs.output(f'node_{stream}')
         lost = len(stream_sent) - int(diag['frames_received'])
