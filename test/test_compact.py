@@ -55,6 +55,24 @@ def test_fitted_bins_hold_the_data_and_report_their_error():
         CompactBins(count=8, ranges=((0.0, 0.0), (0.0, 1.0), (0.0, 1.0)))
 
 
+def test_ordinal_start_rows_order_the_bins_of_each_axis():
+    from offroad_vla_training.training.common import ordinal_rows
+
+    rows = ordinal_rows(256, 128)
+    assert rows.shape == (768, 128)
+    assert np.allclose(np.linalg.norm(rows, axis=1), 1.0, atol=1e-5)
+    assert np.array_equal(rows, ordinal_rows(256, 128))
+    for axis in range(3):
+        block = rows[axis * 256:(axis + 1) * 256]
+        sim = block @ block.T
+        # Neighbours alike, and the likeness falls with the distance between bins.
+        assert np.diag(sim, 1).min() > 0.9
+        assert sim[0, 8] > sim[0, 64] and sim[0, 64] > 0.0 and sim[0, 255] < 0.4
+    # A token of one axis is never closer to a token of another than to its own neighbours.
+    cross = rows[:256] @ rows[256:512].T
+    assert cross.max() < np.diag(rows[:256] @ rows[:256].T, 1).min()
+
+
 # ----- records -----
 
 def test_builders_write_compact_records_and_orpo_reuses_the_sft_bins(synthetic_root, tmp_path,
@@ -238,6 +256,32 @@ def _train(kind, model_dir, records, out, steps=20):
     cfg = parse_config(OrpoConfig, args)
     cfg.check_ready()
     return run_orpo(cfg)
+
+
+def test_compact_tokens_start_training_from_the_ordinal_rows(tiny_byte_model_dir,
+                                                             compact_records):
+    from peft import get_peft_model
+
+    from offroad_vla_planner.model_io import load_model, load_processor
+    from offroad_vla_training.common.jsonl import iter_jsonl
+    from offroad_vla_training.training.common import compact_tokens, lora_config, ordinal_rows
+    from offroad_vla_training.training.config import SftConfig, parse_config
+
+    processor = load_processor(tiny_byte_model_dir)
+    model = load_model(tiny_byte_model_dir, device='cpu')
+    records = list(iter_jsonl(compact_records['sft']))
+    ids = compact_tokens(records, processor, model)
+    assert len(ids) == 48 and len(processor.tokenizer) > max(ids)
+    weight = model.get_input_embeddings().weight.detach()
+    start = weight[list(ids)].numpy()
+    expected = ordinal_rows(16, weight.shape[1])
+    scale = float(weight[:min(ids)].norm(dim=1).mean())
+    assert np.allclose(start, expected * scale, atol=1e-5)
+    cfg = parse_config(SftConfig, ['--model_name_or_path', str(tiny_byte_model_dir),
+                                   '--train_file', str(compact_records['sft'])])
+    peft_model = get_peft_model(model, lora_config(cfg, ids))
+    trainable = [p for n, p in peft_model.named_parameters() if 'trainable_tokens_delta' in n]
+    assert trainable and np.allclose(trainable[0].detach().numpy(), start)
 
 
 @pytest.mark.slow
