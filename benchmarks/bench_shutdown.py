@@ -9,7 +9,7 @@ signal and times it until the process has exited (exit code 0 expected):
 - ``mid-plan``: scripted planner that takes 5 s per plan, signalled inside ``plan()``;
 - ``loading``: a 60 s "model load" in the background (plain mode);
 - ``configuring``: the lifecycle node inside a 60 s ``configure``;
-- ``tiny-loaded``: the real entry point (``python -m offroad_vla_planner.planner_node``) with
+- ``tiny-loaded``: the real entry point (``python -m offroad_vla_planner.node_entry``) with
   the real VlaPlanner on the tiny Qwen3-VL, loaded, torch imported;
 - ``tiny-loading``: the same, signalled 1.5 s after start (imports / model load running);
 - ``tiny-planning``: the same, while it plans a camera stream (SIGTERM at a random point).
@@ -136,7 +136,7 @@ def main() -> int:
                                 stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
 
     def real(topic):
-        return [sys.executable, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
+        return [sys.executable, '-m', 'offroad_vla_planner.node_entry', '--ros-args',
                 '-r', '__node:=bench_sd', '-p', f'model:={tiny}', '-p', 'device:=cpu',
                 '-p', f'diagnostics_topic:={topic}', '-p', 'diagnostics_period_s:=0.1',
                 '-p', 'image_topic:=/bench_sd/image']

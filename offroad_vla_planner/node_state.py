@@ -13,6 +13,8 @@ from builtin_interfaces.msg import Time
 from offroad_vla_planner import pixels
 
 STATS_WINDOW_S = 5.0
+# The node logs a recurring problem at most once per this many seconds.
+LOG_THROTTLE_S = 5.0
 # Why inputs were refused (pixels.REJECT_KINDS plus the node's own).
 REJECT_KINDS = pixels.REJECT_KINDS + ('zero_stamp', 'exception')
 

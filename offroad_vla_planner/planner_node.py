@@ -5,7 +5,9 @@ Run it as ``ros2 run offroad_vla_planner planner_node --ros-args -p adapter:=...
 ``planner_node --lifecycle``. The node takes its planner (or a factory for one) as a
 constructor argument, so tests and benchmarks run it with a test double; only when none is
 given does it load the VLM (``offroad_vla_planner.policy.VlaPlanner``, imported lazily so a
-double needs no torch).
+double needs no torch). The node is assembled from parts: this module (parameters, loading,
+scheduling), ``node_output`` (what it publishes), ``node_diagnostics`` (its health),
+``node_lifecycle`` (the managed node) and ``node_run`` (the process).
 
 Start-up: the node comes up at once (parameters, diagnostics, signal handling); the model loads
 in the background (plain mode; diagnostics say "loading", a failed load exits 1 with one
@@ -38,51 +40,36 @@ from __future__ import annotations
 
 import gc
 import math
-import os
-import signal
 import sys
 import threading
 import time
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import (InvalidHandle, InvalidTopicNameException,
-                              NameValidationException)
-from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
-                             SingleThreadedExecutor)
-from rclpy.lifecycle import LifecycleNodeMixin, LifecycleState, TransitionCallbackReturn
+from rclpy.exceptions import InvalidTopicNameException, NameValidationException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from std_msgs.msg import Header, String
+from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
 from offroad_vla_planner import messages, pixels
 from offroad_vla_planner.node_parameters import (FLOAT_PARAMETERS, PARAMETERS, RUNTIME_PARAMETERS,
                                                  TOPIC_PARAMETERS, as_float_parameter, descriptor,
                                                  type_problem, validate_parameter)
-from offroad_vla_planner.node_state import STATS_WINDOW_S, CameraFrame, LatestSlot, NodeStats
+from offroad_vla_planner.node_diagnostics import NodeDiagnostics
+from offroad_vla_planner.node_output import NodeIo, NodeOutputs
+from offroad_vla_planner.node_run import NODE_NAME, STOP_TIMEOUT_S, PlannerLoadError
+from offroad_vla_planner.node_state import LOG_THROTTLE_S, CameraFrame, LatestSlot, NodeStats
 from offroad_vla_planner.plan import Plan, Planner
 from offroad_vla_planner.poses import OdometryBuffer, PoseUnavailable
-from offroad_vla_planner.trajectory import DEFAULT_DT, DEFAULT_NUM_WAYPOINTS, model_to_ros
-
-NODE_NAME = 'planner_node'
-LOG_THROTTLE_S = 5.0
-# How long shutdown waits for the worker to leave plan(); SIGINT/SIGTERM must end the process
-# well within 2 s, so the rest of the exit path skips anything that can wait (os._exit).
-STOP_TIMEOUT_S = 0.25
-
-
-class PlannerLoadError(RuntimeError):
-    """The planner (model or adapter) could not be loaded; the message names the model."""
+from offroad_vla_planner.trajectory import DEFAULT_DT, DEFAULT_NUM_WAYPOINTS
 
 
 def input_topic(image_topic: str, compressed: bool) -> str:
@@ -99,15 +86,7 @@ def sensor_qos(depth: int = 1) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-class _Io:
-    """The planning publishers and subscriptions (made once a planner is loaded)."""
-
-    def __init__(self) -> None:
-        self.path = self.local_path = self.text = self.markers = self.debug = None
-        self.image = self.odom = self.camera_info = None
-
-
-class PlannerNode(Node):
+class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
     """Plans on the newest camera frame and publishes Path, reasoning, markers, diagnostics.
 
     Args:
@@ -144,7 +123,7 @@ class PlannerNode(Node):
         self._slot = LatestSlot()
         self._stop = threading.Event()
         self._io_lock = threading.Lock()
-        self._io: Optional[_Io] = None
+        self._io: Optional[NodeIo] = None
         self._camera_info: Optional[CameraInfo] = None
         self._pose_source: Optional[OdometryBuffer] = None
         self._num_waypoints = DEFAULT_NUM_WAYPOINTS
@@ -342,7 +321,7 @@ class PlannerNode(Node):
 
     def _configure_io(self, params: Dict[str, object]) -> None:
         topics = self._resolve_all_topics(params)
-        io = _Io()
+        io = NodeIo()
         self._output_frame = str(params['output_frame'])
         self._compressed = bool(params['compressed'])
         self._topic = topics['input']
@@ -583,362 +562,8 @@ class PlannerNode(Node):
         if self._params['debug_image']:
             self._publish_debug(frame, rgb, plan if problem is None else None)
 
-    def _out_frame(self) -> str:
-        return self._output_frame or str(self._params['frame_id'])
-
-    def _publish_plan(self, frame: CameraFrame, plan: Plan, transform) -> None:
-        frame_id = str(self._params['frame_id'])
-        local = messages.waypoints_to_path(plan.waypoints, frame.stamp, frame_id, self._dt)
-        path = local
-        origin = np.zeros(3)
-        if transform is not None:
-            path = messages.waypoints_to_path(plan.waypoints, frame.stamp, self._output_frame,
-                                              self._dt, transform)
-            origin = transform.translation
-        text = messages.plan_text(plan)
-        markers = messages.plan_markers(path, origin, text.data)
-        with self._io_lock:
-            io = self._io
-            if io is None or self._phase != 'active':
-                return
-            io.path.publish(path)
-            if io.local_path is not None:
-                io.local_path.publish(local)
-            io.text.publish(text)
-            io.markers.publish(markers)
-        with self._stats.lock:
-            self._stats.published += 1
-            self._stats.last_valid_plan = time.monotonic()
-
-    def _publish_no_plan(self, frame: CameraFrame, plan: Optional[Plan], reason: str) -> None:
-        text = messages.plan_text(plan or Plan('', None), reason)
-        empty = messages.empty_path(frame.stamp, self._out_frame())
-        markers = messages.plan_markers(empty, np.zeros(3), text.data, ok=False)
-        with self._io_lock:
-            io = self._io
-            if io is None or self._phase != 'active':
-                return
-            io.path.publish(empty)
-            if io.local_path is not None:
-                io.local_path.publish(messages.empty_path(frame.stamp,
-                                                          str(self._params['frame_id'])))
-            io.text.publish(text)
-            io.markers.publish(markers)
-
-    def _publish_debug(self, frame: CameraFrame, rgb: np.ndarray, plan: Optional[Plan]) -> None:
-        info = self._camera_info
-        if plan is not None and info is not None:
-            try:
-                k = messages.camera_matrix(info, (rgb.shape[1], rgb.shape[0]))
-                points = model_to_ros(plan.waypoints)
-                uv, visible = messages.project_points(points, k, self._params['camera_xyz'],
-                                                      self._params['camera_rpy'])
-                rgb = messages.draw_path(rgb, uv, visible)
-            except ValueError as exc:
-                self.get_logger().warning(f'debug view not drawn: {exc}',
-                                          throttle_duration_sec=LOG_THROTTLE_S)
-        elif info is None:
-            self.get_logger().warning('debug view: no CameraInfo received yet, path not drawn',
-                                      throttle_duration_sec=LOG_THROTTLE_S)
-        camera_frame = info.header.frame_id if info is not None else ''
-        header = Header(stamp=frame.stamp, frame_id=camera_frame)
-        msg = messages.rgb_to_image(rgb, header)
-        with self._io_lock:
-            if self._io is not None and self._io.debug is not None:
-                self._io.debug.publish(msg)
-
     def _count_error(self, text: str) -> None:
         with self._stats.lock:
             self._stats.errors += 1
             self._stats.last_error = text
         self.get_logger().error(text, throttle_duration_sec=LOG_THROTTLE_S)
-
-    # ------------------------------------------------------------------ diagnostics
-
-    def diagnostic_values(self) -> Dict[str, object]:
-        """The numbers the diagnostics report (also handy in tests and benchmarks)."""
-        now = time.monotonic()
-        s = self._stats
-        with s.lock:
-            recent = s.window(now)
-            values = {
-                'state': self._phase,
-                'frames_received': s.received,
-                'frames_planned': s.planned,
-                'frames_dropped': self._slot.dropped + s.transport_dropped,
-                # replaced by a newer frame while the planner was busy
-                'frames_dropped_waiting': self._slot.dropped,
-                # never reached the node (reader history overwritten or lost in transport)
-                'frames_dropped_transport': s.transport_dropped,
-                'frames_inactive': s.inactive,
-                'inputs_rejected': sum(s.rejected.values()),
-                **{f'rejected_{kind}': n for kind, n in s.rejected.items()},
-                'planner_errors': s.errors,
-                'invalid_trajectories': s.invalid,
-                'plans_too_old': s.too_old,
-                'plans_without_pose': s.no_pose,
-                'paths_published': s.published,
-                'odometry_rejected': s.odom_rejected,
-                'input_age_ms': 1e3 * s.last_frame_age_s,
-                'since_valid_plan_s': (math.nan if s.last_valid_plan is None
-                                       else now - s.last_valid_plan),
-            }
-            last = (s.last_rejection, s.last_error, s.last_invalid)
-        since = self._active_since if self._active_since is not None else now
-        span = min(STATS_WINDOW_S, max(now - since, 1e-3))
-        values['plan_rate_hz'] = len(recent) / span
-        # decode: the image message; vision / prefill / token_decode: the model's phases.
-        for i, key in enumerate(('decode', 'preprocess', 'generate', 'total', 'node', 'vision',
-                                 'prefill', 'token_decode'), 1):
-            column = [r[i] for r in recent if not math.isnan(r[i])]
-            values[f'latency_{key}_ms'] = 1e3 * float(np.mean(column)) if column else math.nan
-        values['last_rejection'], values['last_error'], values['last_invalid'] = last
-        io = self._io
-        values['input_topic'] = self._topic
-        values['input_publishers'] = io.image.get_publisher_count() if io is not None else 0
-        values['output_frame'] = self._out_frame()
-        values['planner'] = type(self._planner).__name__ if self._planner is not None else ''
-        values['model'] = (self._params['model'] if self._planner is not None
-                           and self._planner is not self._given_planner else '')
-        return values
-
-    def health(self, values: Dict[str, object]) -> tuple:
-        """(level, message) for the diagnostics values (see the module docstring)."""
-        now = time.monotonic()
-        p = self._params
-        s = self._stats
-        with s.lock:
-            last_received = s.last_received
-            last_valid = s.last_valid_plan
-            received, failures = s.received, s.failures()
-            s.history.append((now, received, failures))
-            while len(s.history) > 2 and now - s.history[1][0] >= STATS_WINDOW_S:
-                s.history.popleft()
-            t_old, received_old, failures_old = s.history[0]
-        phase = self._phase
-        if phase == 'failed':
-            return DiagnosticStatus.ERROR, f'model load failed: {self.fatal}'
-        if phase == 'loading':
-            return (DiagnosticStatus.WARN, f'loading the planner ({now - self._phase_since:.0f} s)'
-                    f'; not planning yet')
-        if phase != 'active':
-            return DiagnosticStatus.OK, f'{phase} (lifecycle): not planning'
-        arriving = last_received is not None and now - last_received <= STATS_WINDOW_S
-        since_valid = now - (last_valid if last_valid is not None else self._active_since)
-        limit = float(p['no_plan_error_s'])
-        if arriving and limit > 0 and since_valid > limit:
-            reason = values['last_invalid'] or values['last_error'] or values['last_rejection']
-            return (DiagnosticStatus.ERROR,
-                    f'no valid plan for {since_valid:.1f} s while images arrive'
-                    + (f' (last problem: {reason})' if reason else ''))
-        if not arriving:
-            return DiagnosticStatus.WARN, f'no images on {self._topic}'
-        warnings = []
-        min_rate = float(p['min_plan_rate_hz'])
-        if min_rate > 0 and now - self._active_since >= STATS_WINDOW_S \
-                and values['plan_rate_hz'] < min_rate:
-            warnings.append(f'plan rate {values["plan_rate_hz"]:.2f} Hz < {min_rate:g} Hz')
-        max_age = float(p['max_frame_age_s'])
-        age_s = values['input_age_ms'] / 1e3
-        if max_age > 0 and math.isfinite(age_s) and age_s > max_age:
-            warnings.append(f'input images are {age_s:.2f} s old on arrival '
-                            f'(max_frame_age_s {max_age:g})')
-        inputs = received - received_old
-        ratio = (failures - failures_old) / inputs if inputs > 0 else 0.0
-        values['error_ratio'] = ratio
-        if inputs > 0 and ratio > float(p['max_error_ratio']):
-            last = values['last_invalid'] or values['last_rejection'] or values['last_error']
-            warnings.append(f'{ratio:.0%} of the last {inputs} inputs failed (last: {last})')
-        if warnings:
-            return DiagnosticStatus.WARN, '; '.join(warnings)
-        return DiagnosticStatus.OK, 'planning'
-
-    def _publish_diagnostics(self) -> None:
-        try:
-            values = self.diagnostic_values()
-            level, message = self.health(values)
-            name = f'{self.get_fully_qualified_name().lstrip("/")}: planner'
-            self._diag_pub.publish(messages.diagnostics(
-                self.get_clock().now().to_msg(), name, level, message, values,
-                hardware_id=self._topic or self.get_fully_qualified_name()))
-        except Exception as exc:  # noqa: BLE001 - diagnostics must never stop the node
-            self.get_logger().error(f'diagnostics failed: {type(exc).__name__}: {exc}',
-                                    throttle_duration_sec=LOG_THROTTLE_S)
-
-
-class LifecyclePlannerNode(LifecycleNodeMixin, PlannerNode):
-    """The planner as a managed node (REP-2002 lifecycle, the standard lifecycle services).
-
-    ``configure`` loads the model and makes the publishers and subscriptions (run it from a
-    multi-threaded executor, as ``run`` does, so parameter services and diagnostics keep
-    answering during a long load), ``activate`` starts planning, ``deactivate`` stops it,
-    ``cleanup`` frees the model. Load and wiring parameters can change while unconfigured.
-    """
-
-    def __init__(self, planner: Optional[Planner] = None, node_name: str = NODE_NAME, *,
-                 planner_factory=None, **node_kwargs) -> None:
-        PlannerNode.__init__(self, planner, node_name, planner_factory=planner_factory,
-                             managed=True, **node_kwargs)
-        # Own callback group: a long configure must not block the node's other callbacks.
-        LifecycleNodeMixin.__init__(self, enable_communication_interface=True,
-                                    callback_group=MutuallyExclusiveCallbackGroup())
-
-    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._set_phase('loading')
-        try:
-            params = self._read_parameters()
-            self._check_combination(params)
-            self._resolve_all_topics(params)
-            self._params = params
-            planner = self._given_planner or self._load_planner(params)
-            if self._stop.is_set():
-                return TransitionCallbackReturn.FAILURE
-            self._planner_ready(planner)
-        except (PlannerLoadError, ValueError) as exc:
-            self.get_logger().error(f'configure failed: {exc}')
-            self._release_planner()
-            self._set_phase('unconfigured')
-            return TransitionCallbackReturn.FAILURE
-        self._set_phase('inactive')
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._set_phase('active')
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._set_phase('inactive')
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._set_phase('unconfigured')
-        self._teardown_io()
-        self._release_planner()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        return self.on_cleanup(state)
-
-    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
-        return self.on_cleanup(state)
-
-
-def run(make_node: Callable[[], PlannerNode], args: Optional[Sequence[str]] = None) -> int:
-    """Init rclpy, build the node with ``make_node``, spin until SIGINT/SIGTERM; exit code.
-
-    ``main`` and the test/benchmark runners share this, so shutdown behaves the same: rclpy's
-    signal handlers end the spin at any moment (loading included), the worker gets
-    ``STOP_TIMEOUT_S`` to leave ``plan()``, the node is destroyed and rclpy shut down. Returns
-    0 after a signal, 1 when the node could not start (a bad parameter, an unloadable model:
-    one message, no traceback). Call ``exit_now`` with the code: threads still inside native
-    code (a model load, ``generate``) must not hold up the exit.
-    """
-    _install_exit_handlers()
-    try:
-        rclpy.init(args=args)
-    except Exception as exc:  # noqa: BLE001 - bad --ros-args / params file: one message
-        print(f'[{NODE_NAME}] cannot start: {exc}', file=sys.stderr)
-        return 1
-    _RCLPY_UP.set()
-    node: Optional[PlannerNode] = None
-    try:
-        try:
-            node = make_node()
-        except (PlannerLoadError, ValueError, NameValidationException) as exc:
-            rclpy.logging.get_logger(NODE_NAME).fatal(str(exc))
-            return 1
-        executor = (MultiThreadedExecutor(num_threads=2) if node.managed
-                    else SingleThreadedExecutor())
-        executor.add_node(node)
-        try:
-            while executor.context.ok() and node.fatal is None:
-                try:
-                    executor.spin_once(timeout_sec=0.5)
-                except InvalidHandle:
-                    # rclpy race (ros2/rclpy#1206): cleanup destroyed a subscription (or its
-                    # QoS event) while another executor thread was adding it to a wait set.
-                    # Nothing was taken; the next spin builds the wait set afresh.
-                    continue
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        except RuntimeError:  # RCLError: the signal shut the context down mid-call
-            if executor.context.ok():
-                raise
-        return 1 if node.fatal is not None else 0
-    finally:
-        # Shutting down after a signal: nothing here may keep the process from ending.
-        if node is not None:
-            node.stop(STOP_TIMEOUT_S)
-            try:
-                node.destroy_node()
-            except Exception:  # noqa: BLE001
-                pass
-        try:
-            rclpy.try_shutdown()
-        except Exception:  # noqa: BLE001
-            pass
-        _RCLPY_UP.clear()
-
-
-# Set while rclpy's own signal handlers are in charge.
-_RCLPY_UP = threading.Event()
-
-
-def _leave_on_signal(signum, frame) -> None:
-    if not _RCLPY_UP.is_set():
-        exit_now(0)  # before rclpy took over, or after it let go: nothing to clean up
-    # Otherwise rclpy (which chains to this handler) is already shutting the context down.
-
-
-def _install_exit_handlers() -> None:
-    """SIGINT/SIGTERM end the process with 0 at any moment: before ``rclpy.init`` and after
-    shutdown this handler exits; in between rclpy's handlers (installed over it, chaining to
-    it) shut the context down and the spin loop ends. Without it a signal arriving while
-    rclpy restores the previous handlers (SIG_DFL for SIGTERM) could kill the process."""
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, _leave_on_signal)
-
-
-def exit_now(code: int) -> None:
-    """End the process with ``code`` at once: flush, then ``os._exit`` (no interpreter
-    teardown, which can take a second with torch loaded, nor joins of busy threads)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-
-
-def run_and_exit(make_node: Callable[[], PlannerNode],
-                 args: Optional[Sequence[str]] = None) -> None:
-    """``run``, then ``exit_now`` with its code, whatever happens (an unexpected exception
-    is printed and exits 1 rather than waiting for threads still loading or planning)."""
-    try:
-        code = run(make_node, args=args)
-    except BaseException:  # noqa: BLE001 - the process must end now, with a trace
-        import traceback
-
-        traceback.print_exc()
-        code = 1
-    exit_now(code)
-
-
-def main(args: Optional[Sequence[str]] = None) -> int:
-    """Console script ``planner_node`` (what ``ros2 run offroad_vla_planner planner_node`` runs);
-    ``--lifecycle`` (before ``--ros-args``) runs the managed node."""
-    argv = list(sys.argv if args is None else args)
-    lifecycle = '--lifecycle' in argv[:argv.index('--ros-args')] if '--ros-args' in argv \
-        else '--lifecycle' in argv
-    if lifecycle:
-        argv.remove('--lifecycle')
-    run_and_exit(LifecyclePlannerNode if lifecycle else PlannerNode, args=argv)
-    return 0  # not reached
-
-
-def lifecycle_main(args: Optional[Sequence[str]] = None) -> int:
-    """Console script ``planner_lifecycle_node``: the managed node."""
-    run_and_exit(LifecyclePlannerNode, args=list(sys.argv if args is None else args))
-    return 0  # not reached
-
-
-if __name__ == '__main__':
-    main()

@@ -38,6 +38,10 @@ PACKAGES = ('offroad_vla_planner', 'offroad_vla_training')
 # The only modules that may import rclpy (at any depth).
 ROS_MODULES = frozenset({
     'offroad_vla_planner.planner_node',
+    'offroad_vla_planner.node_diagnostics',
+    'offroad_vla_planner.node_output',
+    'offroad_vla_planner.node_lifecycle',
+    'offroad_vla_planner.node_run',
     'offroad_vla_planner.node_parameters',
     'offroad_vla_planner.node_entry',
     'offroad_vla_training.evaluation.replay',

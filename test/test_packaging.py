@@ -84,8 +84,10 @@ def test_every_package_xml_key_resolves_in_rosdep(repo_root):
 
 def test_node_imports_are_declared(repo_root):
     imported = set()
+    paths = sorted(str(p.relative_to(repo_root))
+                   for p in (repo_root / 'offroad_vla_planner').glob('node_*.py'))
     for path in ('offroad_vla_planner/planner_node.py', 'offroad_vla_planner/messages.py',
-                 'offroad_vla_training/evaluation/replay.py'):
+                 'offroad_vla_training/evaluation/replay.py', *paths):
         for node in ast.walk(ast.parse((repo_root / path).read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 imported.add(node.module.split('.')[0])

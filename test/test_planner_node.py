@@ -129,7 +129,8 @@ def test_parameters_have_ranges_read_only_flags_and_take_ints_for_floats():
     from rclpy.parameter import Parameter
 
     from helpers.scripted_planner import ScriptedPlanner
-    from offroad_vla_planner.planner_node import LifecyclePlannerNode, PlannerNode
+    from offroad_vla_planner.node_lifecycle import LifecyclePlannerNode
+    from offroad_vla_planner.planner_node import PlannerNode
 
     context = _context()
     try:
@@ -551,7 +552,7 @@ def test_fast_camera_slow_planner_plans_freshest_frame_with_flat_memory(procs, t
 @pytest.mark.slow
 def test_start_up_failures_exit_non_zero_with_one_message(procs, tmp_path):
     missing = str(tmp_path / 'no_such_model')
-    procs.start('model', [PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
+    procs.start('model', [PY, '-m', 'offroad_vla_planner.node_entry', '--ros-args',
                           '-p', f'model:={missing}'])
     procs.start('range', _node_cmd('num_waypoints:=100'))
     procs.start('type', _node_cmd('compressed:=3'))
@@ -1067,7 +1068,7 @@ def test_tiny_model_plans_from_image_and_compressed_image(procs, tmp_path, tiny_
     recs = {}
     for name, compressed in (('raw', False), ('png', True)):
         procs.start(f'node_{name}', [
-            PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
+            PY, '-m', 'offroad_vla_planner.node_entry', '--ros-args',
             '-r', f'__node:=planner_{name}', '-p', f'model:={tiny_model_dir}',
             '-p', 'device:=cpu', '-p', f'compressed:={str(compressed).lower()}',
             '-p', f'image_topic:=/{name}/image', '-p', f'path_topic:=/{name}/path',
@@ -1137,7 +1138,7 @@ def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
     cfg.check_ready()
     run_sft(cfg)
     rec = _start_pipeline(procs, tmp_path, [
-        PY, '-m', 'offroad_vla_planner.planner_node', '--ros-args',
+        PY, '-m', 'offroad_vla_planner.node_entry', '--ros-args',
         '-p', f'model:={tiny_byte_model_dir}', '-p', f'adapter:={adapter}',
         '-p', 'device:=cpu'])
     reference = VlaPlanner(str(tiny_byte_model_dir), adapter=str(adapter),

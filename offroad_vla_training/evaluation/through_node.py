@@ -83,7 +83,7 @@ def predict_through_node(args: argparse.Namespace, frames: Sequence[Frame], sour
         params['adapter'] = str(args.adapter)
     if args.max_new_tokens:
         params['max_new_tokens'] = str(args.max_new_tokens)
-    node_cmd = [sys.executable, '-m', 'offroad_vla_planner.planner_node', '--ros-args']
+    node_cmd = [sys.executable, '-m', 'offroad_vla_planner.node_entry', '--ros-args']
     for key, value in params.items():
         node_cmd += ['-p', f'{key}:={value}']
     stamps = work / 'stamps.txt'

@@ -16,8 +16,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)  # scripted_planner, beside this file
 sys.path.insert(1, os.path.dirname(os.path.dirname(HERE)))  # the repo, when not installed
 
-from offroad_vla_planner.planner_node import (LifecyclePlannerNode, PlannerNode,  # noqa: E402
-                                              run_and_exit)
+from offroad_vla_planner.node_lifecycle import LifecyclePlannerNode  # noqa: E402
+from offroad_vla_planner.node_run import run_and_exit  # noqa: E402
+from offroad_vla_planner.planner_node import PlannerNode  # noqa: E402
 from rclpy.utilities import remove_ros_args  # noqa: E402
 from scripted_planner import ScriptedPlanner  # noqa: E402
 
