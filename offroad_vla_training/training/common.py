@@ -114,8 +114,8 @@ def ordinal_rows(count: int, dim: int, seed: int = 0) -> np.ndarray:
     an axis as a smooth function of their position with a peak it can move, instead of 256
     unrelated tokens each learnt from its own few examples. On the demo's validation split
     (300 steps, SFT on refined language) the correlation of the final waypoint with the truth
-    went from 0.51 to 0.75 in x and from -0.04 to 0.53 in z over random start rows, L2 avg
-    1.32 -> 1.27 m.
+    went from 0.51 to 0.64-0.75 in x and from -0.04 to 0.42-0.53 in z over random start rows,
+    L2 avg 1.32 -> 1.24-1.27 m (two draws of the rotation).
     """
     rng = np.random.default_rng(seed)
     pairs = max(1, dim // 2)
