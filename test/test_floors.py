@@ -219,6 +219,53 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
     assert '| SFT, refined language |' in text
 
 
+def test_report_counts_the_paper_directions_over_training_seeds(world, tmp_path):
+    import dataclasses
+    import shutil
+
+    from offroad_vla_training.demo import run as demo
+    from offroad_vla_training.evaluation.report import write_report
+
+    layout = demo.Layout(tmp_path / 'demo')
+    layout.records.mkdir(parents=True)
+    shutil.copy(world['records'], layout.records / 'sft_refined_train.jsonl')
+    frames = world['frames']
+    run_info = json.loads((world['like'] / 'metrics.json').read_text())['run']
+    rng = np.random.default_rng(0)
+    l2 = {}
+    for k in range(3):
+        # refined: near the truth in every seed; raw: farther off in seeds 0 and 1 only.
+        offsets = {'SFT, refined language': 0.1 * (k + 1),
+                   'SFT, raw language': (0.6, 0.5, 0.05)[k]}
+        for name, offset in offsets.items():
+            if name == 'SFT, raw language' and k == 1:
+                continue  # a seed whose evaluation is missing
+            predictions = {f.key: evaluate.Prediction(
+                f.waypoints + [offset, 0.0, 0.0] + rng.normal(0, 0.01, (8, 3)))
+                for f in frames}
+            content = evaluate.evaluate_frames(frames, predictions,
+                                               demo.eval_dir(layout, name, k), name=name,
+                                               run_info=run_info, num_plots=0,
+                                               progress=False)
+            l2[name, k] = content['metrics']['l2']['window']['avg']
+    scale = dataclasses.replace(demo.SCALES['tiny'], seeds=3)
+    text = write_report(layout, scale, EVAL_RUNS, ADAPTERS).read_text()
+    assert '## Over training seeds (3 per arm)' in text
+    refined = [l2['SFT, refined language', k] for k in range(3)]
+    assert (f'| SFT, refined language | 3 | {np.mean(refined):.2f} ({min(refined):.2f}-'
+            f'{max(refined):.2f}) |') in text
+    assert '| SFT, raw language | 2 | ' in text
+    for kind in floors.KINDS:
+        assert f'| {floors.NAMES[kind]} | 1 | ' in text
+    # Seed k against seed k: raw seed 1 is missing, so seeds 0 and 2 are compared (the
+    # refined arm wins seed 0 and loses seed 2).
+    line = next(s for s in text.splitlines()
+                if s.startswith('- Refined vs raw language (SFT) on L2 avg') and 'seeds' in s)
+    assert "the paper's side in 1 of 2 seeds" in line, line
+    d0 = l2['SFT, refined language', 0] - l2['SFT, raw language', 0]
+    assert f'{d0:+.2f}' in line
+
+
 def test_report_renders_without_any_run(tmp_path):
     from offroad_vla_training.demo import run as demo
     from offroad_vla_training.evaluation.report import write_report

@@ -462,6 +462,16 @@ def contract_section(contents: Dict[str, dict]) -> List[str]:
     return lines
 
 
+def _seed_lines(layout, eval_runs: Dict[str, tuple], seeds: int) -> List[str]:
+    from offroad_vla_training.evaluation import floors
+    from offroad_vla_training.evaluation.seeds import seed_section
+
+    arms = {name: [eval_dir(layout, name, k) for k in range(seeds)]
+            for name, value in eval_runs.items() if _spec(value)[0]}
+    blind = {floors.NAMES[kind]: floors.floor_dir(layout.evals, kind) for kind in floors.KINDS}
+    return seed_section(arms, blind)
+
+
 def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple]) -> Path:
     from offroad_vla_training.evaluation.tables import results_markdown
 
@@ -545,6 +555,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         lines.append('No evaluation results were found.')
     lines += measured_sections(gather_runs(layout, eval_runs, adapters,
                                            ensure_floors(layout, eval_runs)))
+    if getattr(scale, 'seeds', 1) > 1:
+        lines += _seed_lines(layout, eval_runs, scale.seeds)
     lines += contract_section(contents)
     lines += ['', '## Through planner_node (bags replayed over DDS)', '']
     if node_runs:
