@@ -81,9 +81,9 @@ def lora_config(cfg: TrainConfig, trainable_tokens: Optional[Sequence[int]] = No
 def compact_tokens(records: Sequence[dict], processor, model) -> Optional[Tuple[int, ...]]:
     """For compact-format records: add their tokens to the processor's tokenizer, grow the
     model's embedding to hold them, and return their ids; None for text-format records."""
-    from offroad_vla_planner.answer_format import format_from_records
     import torch
 
+    from offroad_vla_planner.answer_format import format_from_records
     from offroad_vla_planner.model_io import add_compact_tokens, fit_embedding_rows
 
     fmt = format_from_records(records)
@@ -92,8 +92,11 @@ def compact_tokens(records: Sequence[dict], processor, model) -> Optional[Tuple[
     ids = add_compact_tokens(processor.tokenizer, fmt.compact_bins)
     fit_embedding_rows(model, max(ids) + 1)
     embedding = model.get_input_embeddings().weight
-    # The scale of the tokens the model already has.
-    scale = float(embedding.detach()[:min(ids)].float().norm(dim=1).mean()) if min(ids) else 1.0
+    # The scale of the tokens the model already has (a sample of rows: a real vocabulary has
+    # 151k of them).
+    first = min(ids)
+    sample = torch.linspace(0, first - 1, steps=min(first, 4096)).long() if first else None
+    scale = float(embedding.detach()[sample].float().norm(dim=1).mean()) if first else 1.0
     rows = ordinal_rows(fmt.compact_bins.count, embedding.shape[1]) * scale
     with torch.no_grad():
         embedding[list(ids)] = torch.from_numpy(rows).to(embedding.dtype)
