@@ -137,15 +137,23 @@ def _side(frame):
     return 'left' if frame.waypoints[-1, 0] < 0 else 'right'
 
 
-def test_report_has_floors_intervals_paired_differences_and_directions(world, tmp_path):
+def _report_layout(world, tmp_path):
+    """A demo layout holding the world's training SFT records (what the floors read)."""
     import shutil
 
     from offroad_vla_training.demo import run as demo
-    from offroad_vla_training.evaluation.report import write_report
 
     layout = demo.Layout(tmp_path / 'demo')
     layout.records.mkdir(parents=True)
     shutil.copy(world['records'], layout.records / 'sft_refined_train.jsonl')
+    return layout
+
+
+def test_report_has_floors_intervals_paired_differences_and_directions(world, tmp_path):
+    from offroad_vla_training.demo import run as demo
+    from offroad_vla_training.evaluation.report import write_report
+
+    layout = _report_layout(world, tmp_path)
     frames = world['frames']
     run_info = json.loads((world['like'] / 'metrics.json').read_text())['run']
     rng = np.random.default_rng(0)
@@ -221,14 +229,11 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
 
 def test_report_counts_the_paper_directions_over_training_seeds(world, tmp_path):
     import dataclasses
-    import shutil
 
     from offroad_vla_training.demo import run as demo
     from offroad_vla_training.evaluation.report import write_report
 
-    layout = demo.Layout(tmp_path / 'demo')
-    layout.records.mkdir(parents=True)
-    shutil.copy(world['records'], layout.records / 'sft_refined_train.jsonl')
+    layout = _report_layout(world, tmp_path)
     frames = world['frames']
     run_info = json.loads((world['like'] / 'metrics.json').read_text())['run']
     rng = np.random.default_rng(0)

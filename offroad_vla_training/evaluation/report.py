@@ -23,6 +23,7 @@ import numpy as np
 from offroad_vla_training.common.file_output import write_text_atomic
 from offroad_vla_training.common.numbers import fixed, percent
 from offroad_vla_training.evaluation.metrics import from_jsonable
+from offroad_vla_training.evaluation.seeds import point, seed_section
 
 
 def _load(path: Path) -> Optional[dict]:
@@ -30,10 +31,6 @@ def _load(path: Path) -> Optional[dict]:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-
-
-def _nan(value) -> float:
-    return math.nan if value is None else float(value)
 
 
 def training_curves(layout, names: Dict[str, str], out: Path) -> Optional[Path]:
@@ -79,8 +76,7 @@ def training_curves(layout, names: Dict[str, str], out: Path) -> Optional[Path]:
 
 
 def _row(metrics: dict) -> Tuple[float, float, float, float]:
-    return (_nan(metrics['l2']['window']['avg']), _nan(metrics['failure_rate']),
-            _nan(metrics['s_trav']['mean']), _nan(metrics['s_z']['mean']))
+    return tuple(point(metrics, key) for key in ('l2_avg', 'failure_rate', 's_trav', 's_z'))
 
 
 def _compare(label_a: str, a: dict, label_b: str, b: dict) -> str:
@@ -464,7 +460,6 @@ def contract_section(contents: Dict[str, dict]) -> List[str]:
 
 def _seed_lines(layout, eval_runs: Dict[str, tuple], seeds: int) -> List[str]:
     from offroad_vla_training.evaluation import floors
-    from offroad_vla_training.evaluation.seeds import seed_section
 
     arms = {name: [eval_dir(layout, name, k) for k in range(seeds)]
             for name, value in eval_runs.items() if _spec(value)[0]}

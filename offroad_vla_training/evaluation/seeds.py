@@ -11,13 +11,14 @@ import math
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
+from offroad_vla_training.evaluation.intervals import LOWER_IS_BETTER
 from offroad_vla_training.evaluation.metrics import from_jsonable
 
-# key, column header, digits, scale, lower is better
-METRICS = (('l2_avg', 'L2 avg (m)', 2, 1.0, True),
-           ('failure_rate', 'Failure rate (%)', 1, 100.0, True),
-           ('s_trav', 'S_trav', 3, 1.0, False),
-           ('s_z', 'S_z', 3, 1.0, True))
+# key, column header, digits, scale
+METRICS = (('l2_avg', 'L2 avg (m)', 2, 1.0),
+           ('failure_rate', 'Failure rate (%)', 1, 100.0),
+           ('s_trav', 'S_trav', 3, 1.0),
+           ('s_z', 'S_z', 3, 1.0))
 # The paper's directions counted over seeds: (label, metric, better arm, other arm, paper).
 DIRECTIONS = (
     ('Refined vs raw language (SFT) on L2 avg', 'l2_avg', 'SFT, refined language',
@@ -31,7 +32,7 @@ DIRECTIONS = (
     ('ORPO from SFT-refined vs SFT refined on S_trav', 's_trav',
      'ORPO from SFT-refined adapter', 'SFT, refined language', 'paper: 0.644 vs 0.621'),
 )
-_SPEC = {key: (header, digits, scale, lower) for key, header, digits, scale, lower in METRICS}
+_SPEC = {key: (header, digits, scale) for key, header, digits, scale in METRICS}
 
 
 def point(metrics: dict, key: str) -> float:
@@ -59,11 +60,11 @@ def _cell(values: Sequence[float], digits: int, scale: float) -> str:
 def spread_table(per_seed: Dict[str, List[dict]]) -> List[str]:
     """Markdown rows: each arm's mean over its seeds and, in brackets, the lowest and highest
     seed."""
-    lines = ['| Arm | Seeds | ' + ' | '.join(h for _, h, _, _, _ in METRICS) + ' |',
+    lines = ['| Arm | Seeds | ' + ' | '.join(h for _, h, _, _ in METRICS) + ' |',
              '|---|---:|' + '---:|' * len(METRICS)]
     for name, runs in per_seed.items():
         cells = [_cell([point(m, key) for m in runs], digits, scale)
-                 for key, _, digits, scale, _ in METRICS]
+                 for key, _, digits, scale in METRICS]
         lines.append(f'| {name} | {len(runs)} | ' + ' | '.join(cells) + ' |')
     return lines
 
@@ -73,7 +74,8 @@ def direction_count(label: str, metric: str, winner: Sequence[Optional[dict]],
     """One sentence: in how many seeds ``winner`` (the paper's better method) beats ``loser``
     on ``metric``, with the difference of every seed (seed k of one arm against seed k of the
     other: both start from the same base and see the same records; None: a seed not found)."""
-    header, digits, scale, lower = _SPEC[metric]
+    header, digits, scale = _SPEC[metric]
+    lower = LOWER_IS_BETTER[metric]
     diffs = []
     for a, b in zip(winner, loser):
         if a is None or b is None:
