@@ -35,6 +35,9 @@
     # Fixed frame the Path is transformed into at the image stamp (e.g. odom), from the
     # nav_msgs/Odometry on odom_topic (header.frame_id = output_frame, child = frame_id).
     output_frame: ''        # '' = publish in frame_id
+    # Odometry is subscribed with output_frame set, and for an adapter trained with the
+    # vehicle's speed in its prompt (ego_speed in its answer_format.json): the speed then comes
+    # from these positions (never the twist), 0.1 s before and after the image stamp.
     odom_topic: odom
     # Debug view (off by default): the camera frame with the planned path drawn, projected
     # with the intrinsics from camera_info_topic and the camera pose below (in frame_id).
@@ -49,6 +52,6 @@
     no_plan_error_s: 10.0   # diagnostics ERROR without a valid plan this long (0 = off)
     min_plan_rate_hz: 0.0   # diagnostics WARN below this plan rate (0 = off)
     max_error_ratio: 0.5    # diagnostics WARN above this share of failed inputs
-    odom_timeout_s: 0.2     # wait for odometry at/after the image stamp
+    odom_timeout_s: 0.2     # wait for odometry at/after the image stamp (+0.1 s: speed)
     camera_xyz: [0.0, 0.0, 1.5]   # metres
     camera_rpy: [0.0, 0.0, 0.0]   # radians

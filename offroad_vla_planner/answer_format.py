@@ -8,8 +8,10 @@ and the node read it, and every such setting they are not given explicitly comes
 setting given explicitly that contradicts the contract is refused with a message naming both
 values (``allow_mismatch`` turns the refusal into a loud warning, for experiments).
 
-Schema: ``schema_version`` 3 holds every field below (version 3 added the trajectory format
-and, for the compact format, its bins and token ids); version 2 files read as the text format,
+Schema: ``schema_version`` 4 holds every field below (version 4 added the vehicle's speed in
+the prompt, ``ego_speed`` and its wording ``speed_prompt``; version 3 the trajectory format
+and, for the compact format, its bins and token ids); version 3 files read without the speed,
+version 2 files as the text format,
 and version 1 files (mode, num_waypoints, decimals, dt only, written before the contract
 existed) still read, their missing fields unset. Unknown fields of a newer version are
 ignored, so fields added later never break an older reader, and fields missing from an older
@@ -26,11 +28,11 @@ from pathlib import Path
 from typing import Dict, Iterable, Optional, Tuple, Union
 
 from offroad_vla_planner.compact import CompactBins, check_trajectory_format
-from offroad_vla_planner.prompting import check_mode
+from offroad_vla_planner.prompting import SPEED_PROMPT, check_mode, speed_sentence
 from offroad_vla_planner.trajectory import DEFAULT_DECIMALS, DEFAULT_DT, DEFAULT_NUM_WAYPOINTS
 
 FORMAT_FILE = 'answer_format.json'
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 TARGETS = ('poses', 'local_path')
 
 # What a planner uses when neither the caller nor a contract says otherwise (the paper's
@@ -38,7 +40,7 @@ TARGETS = ('poses', 'local_path')
 DEFAULTS: Dict[str, object] = {
     'mode': 'reason', 'num_waypoints': DEFAULT_NUM_WAYPOINTS, 'dt': DEFAULT_DT,
     'decimals': DEFAULT_DECIMALS, 'target': 'poses', 'image_max_pixels': 65536,
-    'image_min_pixels': None, 'trajectory_format': 'text',
+    'image_min_pixels': None, 'trajectory_format': 'text', 'ego_speed': False,
 }
 # The settings a caller may give and the contract fixes.
 SETTINGS = tuple(DEFAULTS)
@@ -69,6 +71,10 @@ class AnswerFormat:
     # tokens in the trained tokenizer (written by the trainer, checked by the planner).
     compact_bins: Optional[CompactBins] = None
     compact_token_ids: Optional[Tuple[int, ...]] = None
+    # Whether the prompt holds the vehicle's speed at the image time, and its wording (the
+    # template of ``prompting.speed_sentence``).
+    ego_speed: Optional[bool] = None
+    speed_prompt: Optional[str] = None
     schema_version: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
@@ -91,6 +97,12 @@ class AnswerFormat:
             raise ValueError(f'{len(self.compact_token_ids)} compact token ids for '
                              f'{self.compact_bins.count} bins per axis (need '
                              f'{3 * self.compact_bins.count})')
+        if self.speed_prompt is not None:
+            try:
+                speed_sentence(1.0, self.speed_prompt)
+            except (KeyError, IndexError, ValueError) as exc:
+                raise ValueError(f'speed_prompt {self.speed_prompt!r} is not a template with '
+                                 f'one {{speed}} field ({exc})') from None
         for name in ('image_max_pixels', 'image_min_pixels'):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -126,7 +138,8 @@ class AnswerFormat:
 _CASTS = {'mode': str, 'num_waypoints': int, 'decimals': int, 'dt': float, 'target': str,
           'image_max_pixels': int, 'image_min_pixels': int, 'system_prompt': str,
           'user_prompt': str, 'trajectory_format': str, 'compact_bins': CompactBins.from_dict,
-          'compact_token_ids': lambda ids: tuple(int(i) for i in ids)}
+          'compact_token_ids': lambda ids: tuple(int(i) for i in ids), 'ego_speed': bool,
+          'speed_prompt': str}
 
 
 def contract_path(folder: Optional[PathLike]) -> Optional[Path]:
@@ -203,13 +216,22 @@ def format_from_records(records: Iterable[dict]) -> Optional[AnswerFormat]:
             continue
         target = meta.get('target') or 'poses'
         system, user = _prompt_texts(record)
+        speed_prompt = None
+        if meta.get('speed') is not None:
+            speed_prompt = meta.get('speed_prompt') or SPEED_PROMPT
+            said = '\n' + speed_sentence(meta['speed'], speed_prompt)
+            if user is None or not user.endswith(said):
+                raise ValueError(f'record {i}: meta speed {meta["speed"]} but its prompt does '
+                                 f'not end with {said.strip()!r}')
+            user = user[:-len(said)]
         bins = meta.get('compact_bins')
         fmt = AnswerFormat(mode=meta.get('mode', 'reason'), num_waypoints=len(waypoints),
                            decimals=int(meta['decimals']),
                            dt=float(meta.get('dt') or DEFAULT_DT), target=target,
                            system_prompt=system, user_prompt=user,
                            trajectory_format=meta.get('trajectory_format', 'text'),
-                           compact_bins=None if bins is None else CompactBins.from_dict(bins))
+                           compact_bins=None if bins is None else CompactBins.from_dict(bins),
+                           ego_speed=speed_prompt is not None, speed_prompt=speed_prompt)
         if found is None:
             found = fmt
         elif fmt != found:

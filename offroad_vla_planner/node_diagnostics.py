@@ -42,6 +42,8 @@ class NodeDiagnostics:
                 'invalid_trajectories': s.invalid,
                 'plans_too_old': s.too_old,
                 'plans_without_pose': s.no_pose,
+                # not planned: an ego_speed planner and no speed from odometry
+                'frames_without_speed': s.no_speed,
                 'paths_published': s.published,
                 'odometry_rejected': s.odom_rejected,
                 'input_age_ms': 1e3 * s.last_frame_age_s,
@@ -61,6 +63,8 @@ class NodeDiagnostics:
         io = self._io
         values['input_topic'] = self._topic
         values['input_publishers'] = io.image.get_publisher_count() if io is not None else 0
+        values['odometry_publishers'] = (io.odom.get_publisher_count()
+                                         if io is not None and io.odom is not None else 0)
         values['output_frame'] = self._out_frame()
         values['planner'] = type(self._planner).__name__ if self._planner is not None else ''
         values['model'] = (self._params['model'] if self._planner is not None

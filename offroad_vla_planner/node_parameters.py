@@ -14,6 +14,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.parameter import Parameter
 
 from offroad_vla_planner import pixels
+from offroad_vla_planner.poses import SPEED_HALF_WINDOW_S
 from offroad_vla_planner.prompting import MODES
 
 MAX_WAYPOINTS = 64
@@ -71,8 +72,11 @@ PARAMETERS: Dict[str, Spec] = {
                                  0.05, 60.0),
     'output_frame': Spec('', "fixed frame (e.g. odom) the Path is transformed into at the "
                              "image stamp; '' = publish in frame_id", 'wiring'),
-    'odom_topic': Spec('odom', 'nav_msgs/Odometry of frame_id in output_frame (used with '
-                               'output_frame)', 'wiring'),
+    'odom_topic': Spec('odom', 'nav_msgs/Odometry of frame_id (in output_frame when set): '
+                               'the vehicle pose that places the Path in output_frame and, for '
+                               'a planner trained with the speed in its prompt (ego_speed), '
+                               'the speed, from its positions (never its twist); subscribed '
+                               'only for these', 'wiring'),
     'debug_image': Spec(False, 'publish the camera frame with the planned path drawn on it',
                         'wiring'),
     'debug_image_topic': Spec('planner/debug_image', 'sensor_msgs/Image output of the debug '
@@ -92,8 +96,11 @@ PARAMETERS: Dict[str, Spec] = {
                                   '0 = off', 'runtime', 0.0, 1000.0),
     'max_error_ratio': Spec(0.5, 'diagnostics WARN when more of the recent inputs failed '
                                  '(rejected, undecodable, planner error, invalid, no pose, '
-                                 'too old)', 'runtime', 0.0, 1.0),
-    'odom_timeout_s': Spec(0.2, 'how long to wait for odometry at or after the image stamp',
+                                 'no speed, too old)', 'runtime', 0.0, 1.0),
+    'odom_timeout_s': Spec(0.2, 'how long to wait for odometry at or after the image stamp '
+                                '(the pose for output_frame) and, for an ego_speed planner, '
+                                f'{SPEED_HALF_WINDOW_S:g} s after it (the speed, before '
+                                'planning; none in time: the frame is not planned)',
                            'runtime', 0.0, 10.0),
     'camera_xyz': Spec([0.0, 0.0, 1.5], 'camera position in frame_id, metres (debug view)',
                        'runtime'),

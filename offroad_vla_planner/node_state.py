@@ -81,6 +81,8 @@ class NodeStats:
         self.errors = 0
         self.too_old = 0
         self.no_pose = 0
+        # Frames not planned: the planner needs the vehicle's speed and odometry gave none.
+        self.no_speed = 0
         self.odom_rejected = 0
         self.last_rejection = ''
         self.last_error = ''
@@ -100,7 +102,7 @@ class NodeStats:
 
     def failures(self) -> int:
         return (sum(self.rejected.values()) + self.errors + self.invalid + self.too_old
-                + self.no_pose)
+                + self.no_pose + self.no_speed)
 
     def window(self, now: float) -> List[tuple]:
         return [r for r in self.recent if now - r[0] <= STATS_WINDOW_S]

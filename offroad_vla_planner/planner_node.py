@@ -28,9 +28,20 @@ Output: the Path in ``frame_id`` (REP-103 ``base_link`` at the image time) or, w
 ``output_frame`` (e.g. ``odom``), transformed there with the vehicle's pose at the image stamp
 from the ``odom_topic`` odometry (``poses.OdometryBuffer``), the base_link Path then going to
 ``local_path_topic``. Pose i is stamped with the image stamp + (i + 1) * dt. When no valid plan
-can be made (planner error, invalid trajectory, no pose, plan older than ``max_plan_age_s``,
-undecodable frame) an empty Path stamped with the image goes out on the path topic (the
-documented "no plan") and the reason on the reasoning and marker topics.
+can be made (planner error, invalid trajectory, no pose, no speed, plan older than
+``max_plan_age_s``, undecodable frame) an empty Path stamped with the image goes out on the
+path topic (the documented "no plan") and the reason on the reasoning and marker topics.
+
+Vehicle speed: a planner trained with the speed in its prompt (``ego_speed`` True, from its
+adapter's contract) is called ``plan(rgb, speed=v)``, any other ``plan(rgb)``. The node then
+subscribes to ``odom_topic`` whatever ``output_frame`` is and measures ``v`` from the odometry
+positions exactly as the training records do (``poses.window_speeds``: the distance between
+the positions ``poses.SPEED_HALF_WINDOW_S`` before and after the image stamp over the time
+between them, rounded to the records' ``SPEED_DECIMALS``; never the Odometry twist, which
+many publishers leave zero). It waits up to ``odom_timeout_s`` for odometry that far after
+the image stamp, so planning starts at least that long after the image was taken. Without a
+speed (no odometry, too old, a gap) the frame is not planned: it is counted
+(``frames_without_speed``), logged (throttled) and answered with the "no plan" outputs.
 
 Health: ``/diagnostics`` in the diagnostic_updater layout, ERROR when no valid plan was published
 for ``no_plan_error_s`` while images arrive, WARN on a plan rate below ``min_plan_rate_hz``,
@@ -71,6 +82,10 @@ from offroad_vla_planner.plan import Plan, Planner
 from offroad_vla_planner.poses import OdometryBuffer, PoseUnavailable
 from offroad_vla_planner.trajectory import DEFAULT_DT, DEFAULT_NUM_WAYPOINTS
 
+# Decimals the training records keep of a frame's speed (``round(speed, 3)`` in the ORAD-3D
+# and bag readers): the prompt is formatted from that value, so the node rounds alike.
+SPEED_DECIMALS = 3
+
 
 def input_topic(image_topic: str, compressed: bool) -> str:
     """The subscribed topic: image_transport's ``<base>/compressed`` for compressed input."""
@@ -90,7 +105,8 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
     """Plans on the newest camera frame and publishes Path, reasoning, markers, diagnostics.
 
     Args:
-        planner: anything with ``plan(rgb) -> Plan``, used as it is.
+        planner: anything with ``plan(rgb) -> Plan``, used as it is; one with ``ego_speed``
+            True is called ``plan(rgb, speed=v)`` with the speed from odometry (m/s).
         node_name: the ROS node name.
         planner_factory: called with the parameter values to build the planner when
             ``planner`` is None (default: ``VlaPlanner`` from ``model``/``adapter``/...).
@@ -126,6 +142,8 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
         self._io: Optional[NodeIo] = None
         self._camera_info: Optional[CameraInfo] = None
         self._pose_source: Optional[OdometryBuffer] = None
+        self._ego_speed = False  # the planner needs the vehicle's speed (from odometry)
+        self._odom_topic = ''
         self._num_waypoints = DEFAULT_NUM_WAYPOINTS
         self._dt: Optional[float] = DEFAULT_DT
         self._topic = ''
@@ -311,13 +329,18 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
         target = getattr(planner, 'target', 'poses') or 'poses'
         self._dt = float(getattr(planner, 'dt', None) or DEFAULT_DT) if target == 'poses' \
             else None
+        # A planner trained with the speed in its prompt says so (VlaPlanner: its contract);
+        # test doubles and other planners without the attribute are called plan(rgb).
+        self._ego_speed = bool(getattr(planner, 'ego_speed', False))
         self._configure_io(self._params)
         self.get_logger().info(
             f'planning on {self._topic} ({"CompressedImage" if self._compressed else "Image"})'
             f' -> {self._io.path.topic_name}, {self._io.text.topic_name}, '
             f'{self._io.markers.topic_name}; planner {type(planner).__name__}'
-            + (f'; Path in {self._output_frame} from odometry on {self._io.odom.topic_name}'
-               if self._output_frame else ''))
+            + (f'; Path in {self._output_frame} from odometry on {self._odom_topic}'
+               if self._output_frame else '')
+            + (f'; vehicle speed (in the prompt) from odometry positions on {self._odom_topic}'
+               if self._ego_speed else ''))
 
     def _configure_io(self, params: Dict[str, object]) -> None:
         topics = self._resolve_all_topics(params)
@@ -330,8 +353,11 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
         io.markers = self.create_publisher(MarkerArray, topics['marker_topic'], 10)
         if self._output_frame:
             io.local_path = self.create_publisher(Path, topics['local_path_topic'], 10)
+        if self._output_frame or self._ego_speed:
+            # The pose for output_frame and/or the speed of an ego_speed planner.
             self._pose_source = OdometryBuffer()
-            io.odom = self.create_subscription(Odometry, topics['odom_topic'], self._on_odometry,
+            self._odom_topic = topics['odom_topic']
+            io.odom = self.create_subscription(Odometry, self._odom_topic, self._on_odometry,
                                                sensor_qos(depth=50))
         if params['debug_image']:
             io.debug = self.create_publisher(Image, topics['debug_image_topic'], 1)
@@ -355,6 +381,7 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
             if pub is not None:
                 self.destroy_publisher(pub)
         self._pose_source = None
+        self._odom_topic = ''
         self._camera_info = None
 
     def _release_planner(self) -> None:
@@ -450,7 +477,9 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
             if source is None:
                 return
             problem = None
-            if msg.header.frame_id.lstrip('/') != self._output_frame.lstrip('/'):
+            # Without output_frame (odometry only for the speed) any fixed frame will do.
+            if self._output_frame and \
+                    msg.header.frame_id.lstrip('/') != self._output_frame.lstrip('/'):
                 problem = (f'odometry is in {msg.header.frame_id!r}, output_frame is '
                            f'{self._output_frame!r}')
             elif msg.child_frame_id and msg.child_frame_id.lstrip('/') != str(
@@ -510,11 +539,24 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
             return
         decode_s = frame.check_s + time.monotonic() - t0
         planner = self._planner
+        speed = {}  # plan()'s keyword: only for a planner that takes it
+        if self._ego_speed:
+            try:
+                speed['speed'] = self._speed_at(frame)
+            except PoseUnavailable as exc:
+                problem = f'no vehicle speed from odometry on {self._odom_topic}: {exc}'
+                with self._stats.lock:
+                    self._stats.no_speed += 1
+                    self._stats.last_invalid = problem
+                self.get_logger().warning(f'frame not planned, empty Path published: {problem}',
+                                          throttle_duration_sec=LOG_THROTTLE_S)
+                self._publish_no_plan(frame, None, problem)
+                return
         with self._stats.lock:
             self._stats.planned += 1  # handed to the planner, whatever comes back
         t_plan = time.monotonic()
         try:
-            plan = planner.plan(rgb)
+            plan = planner.plan(rgb, **speed)
         except Exception as exc:  # noqa: BLE001 - a planner failure must not stop the node
             self._count_error(f'planner raised {type(exc).__name__}: {exc}')
             self._publish_no_plan(frame, None, f'planner error: {type(exc).__name__}: {exc}')
@@ -561,6 +603,20 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
                 float(timings.get('decode_s', math.nan))))
         if self._params['debug_image']:
             self._publish_debug(frame, rgb, plan if problem is None else None)
+
+    def _speed_at(self, frame: CameraFrame) -> float:
+        """The vehicle's speed (m/s) at the frame's stamp from the odometry positions, as the
+        training records have it (``OdometryBuffer.speed_at``, rounded alike).
+
+        Raises:
+            PoseUnavailable: no speed can be measured (the message says why).
+        """
+        source = self._pose_source
+        if source is None:
+            raise PoseUnavailable('no odometry subscription')
+        speed = source.speed_at(messages.stamp_ns(frame.stamp),
+                                float(self._params['odom_timeout_s']))
+        return round(speed, SPEED_DECIMALS)
 
     def _count_error(self, text: str) -> None:
         with self._stats.lock:

@@ -23,7 +23,7 @@ import numpy as np
 
 from offroad_vla_planner import answer_format, model_io, pixels
 from offroad_vla_planner.plan import Plan
-from offroad_vla_planner.prompting import check_mode, prompt_messages
+from offroad_vla_planner.prompting import SPEED_PROMPT, check_mode, prompt_messages
 from offroad_vla_planner.trajectory import (parse_trajectory, parse_trajectory_lenient,
                                             split_completion)
 
@@ -84,6 +84,8 @@ class VlaPlanner:
         processor: a processor to use instead of loading one.
         trajectory_format: 'text' (digits) or 'compact' (one token per coordinate; its bins
             come from the contract, or ``compact_bins`` for a model without one).
+        ego_speed: the prompt holds the vehicle's speed at the image time (an adapter trained
+            with it says so in its contract); then every plan needs ``speed=`` (m/s).
         allow_contract_mismatch: accept explicit settings that contradict the contract.
         decoding: ``generation.DecodeOptions`` (or a dict of its fields): jump_forward,
             static_cache, compile. The plans are the same whatever is chosen.
@@ -103,7 +105,8 @@ class VlaPlanner:
                  merge_adapter: bool = False, int_digits: int = 2, processor=None,
                  min_pixels: Optional[int] = None, target: Optional[str] = None,
                  allow_contract_mismatch: bool = False, decoding=None,
-                 trajectory_format: Optional[str] = None, compact_bins=None):
+                 trajectory_format: Optional[str] = None, compact_bins=None,
+                 ego_speed: Optional[bool] = None):
         from offroad_vla_planner import generation
 
         self.decode_options = generation.DecodeOptions.from_value(decoding)
@@ -116,7 +119,7 @@ class VlaPlanner:
             self.contract, {'mode': mode, 'num_waypoints': num_waypoints, 'dt': dt,
                             'decimals': decimals, 'target': target,
                             'image_max_pixels': max_pixels, 'image_min_pixels': min_pixels,
-                            'trajectory_format': trajectory_format},
+                            'trajectory_format': trajectory_format, 'ego_speed': ego_speed},
             source=self.contract_source, allow_mismatch=allow_contract_mismatch)
         self.settings = settings
         self.mode = check_mode(settings['mode'])
@@ -130,6 +133,9 @@ class VlaPlanner:
         self.min_pixels = (None if settings['image_min_pixels'] is None
                            else int(settings['image_min_pixels']))
         self.constrained = bool(constrained)
+        self.ego_speed = bool(settings['ego_speed'])
+        self.speed_prompt = (self.contract.speed_prompt if self.contract is not None
+                             and self.contract.speed_prompt else SPEED_PROMPT)
         self.trajectory_format = settings['trajectory_format']
         self.compact_bins = None
         if self.trajectory_format == 'compact':
@@ -223,8 +229,9 @@ class VlaPlanner:
 
     # ----- prompt -----
 
-    def messages(self) -> List[dict]:
-        """The chat messages of one query (demos first in baseline mode).
+    def messages(self, speed: Optional[float] = None) -> List[dict]:
+        """The chat messages of one query (demos first in baseline mode); ``speed`` (m/s)
+        for a planner with ``ego_speed``.
 
         With the contract's own settings, its saved prompt texts are used verbatim: the text
         the adapter was trained on, even if this version would word the prompt differently.
@@ -240,23 +247,44 @@ class VlaPlanner:
         return prompt_messages(self.mode, self.num_waypoints, self.dt, self.decimals,
                                demos=self.demos or None, system=system,
                                instruction=instruction,
-                               trajectory_format=self.trajectory_format)
+                               trajectory_format=self.trajectory_format, speed=speed,
+                               speed_prompt=self.speed_prompt)
+
+    def check_speeds(self, speeds: Optional[Sequence[float]], count: int
+                     ) -> Optional[List[float]]:
+        """``speeds`` as floats, one per image, if and only if this planner takes them."""
+        if not self.ego_speed:
+            if speeds is not None:
+                raise ValueError('speeds were given, but this planner has no speed in its '
+                                 f'prompt (ego_speed is off; {self.contract_source})')
+            return None
+        if speeds is None:
+            raise ValueError('this planner was trained with the vehicle speed in its prompt '
+                             f'(ego_speed, {self.contract_source}): pass speed= in m/s')
+        if len(speeds) != count:
+            raise ValueError(f'{len(speeds)} speeds for {count} images')
+        return [float(v) for v in speeds]
 
     def model_inputs(self, images: Sequence[np.ndarray],
-                     descriptions: Optional[Sequence[str]] = None):
+                     descriptions: Optional[Sequence[str]] = None,
+                     speeds: Optional[Sequence[float]] = None):
         """The processor's batch for these images (left-padded), as ``plan_batch`` feeds it
         to the model: the images at the contract's budget, the prompt of ``messages``, and
         each row's forced description after it when ``descriptions`` are given, with the
         newline that ends a description (so the tokenizer writes its end as in training,
-        e.g. ``.\n``; the marker follows)."""
+        e.g. ``.\n``; the marker follows). ``speeds``: each row's speed (``ego_speed``)."""
         images = [check_image(img, i) for i, img in enumerate(images)]
+        speeds = self.check_speeds(speeds, len(images))
         pil = [_to_pil(img, self.max_pixels) for img in images]
         per_row = [self._demo_images + [img] for img in pil]
         texts = [self.prompt_text] * len(images)
+        if speeds is not None:
+            texts = [model_io.render_prompt(self.processor, self.messages(speed=v))
+                     for v in speeds]
         if descriptions is not None:
             if len(descriptions) != len(images):
                 raise ValueError(f'{len(descriptions)} descriptions for {len(images)} images')
-            texts = [self.prompt_text + ' '.join(d.split()) + '\n' for d in descriptions]
+            texts = [text + ' '.join(d.split()) + '\n' for text, d in zip(texts, descriptions)]
         self.tokenizer.padding_side = 'left'
         return self.processor(text=texts, images=per_row if self.demos else pil, padding=True,
                               return_tensors='pt')
@@ -298,17 +326,20 @@ class VlaPlanner:
 
     # ----- planning -----
 
-    def plan(self, image_rgb: np.ndarray) -> Plan:
-        """Plan from one RGB image (H, W, 3) uint8."""
-        return self.plan_batch([image_rgb])[0]
+    def plan(self, image_rgb: np.ndarray, speed: Optional[float] = None) -> Plan:
+        """Plan from one RGB image (H, W, 3) uint8; ``speed``: the vehicle's speed (m/s)
+        at the image time, for a planner with ``ego_speed`` (and only then)."""
+        return self.plan_batch([image_rgb], speeds=None if speed is None else [speed])[0]
 
     def plan_batch(self, images: Sequence[np.ndarray],
-                   descriptions: Optional[Sequence[str]] = None) -> List[Plan]:
+                   descriptions: Optional[Sequence[str]] = None,
+                   speeds: Optional[Sequence[float]] = None) -> List[Plan]:
         """Plan for several images in one batched, left-padded decode.
 
         ``descriptions`` (reason mode, constrained): teacher-forced descriptions, one per
         image (e.g. the ground truth's refined language); the model then writes only the
         trajectory after each, so language and trajectory decoding can be told apart.
+        ``speeds``: each image's vehicle speed (m/s), for a planner with ``ego_speed``.
         Timings of each plan are the batch's, divided evenly over its plans: ``preprocess_s``
         (images and prompt), ``vision_s`` (vision tower), ``prefill_s`` (prompt pass),
         ``decode_s`` (the decode loop), ``generate_s`` (vision + prefill + decode),
@@ -322,7 +353,7 @@ class VlaPlanner:
             raise ValueError('forced descriptions need reason mode with constrained decoding '
                              'and no in-context demos')
         t0 = time.perf_counter()
-        inputs = self.model_inputs(images, descriptions).to(self.device)
+        inputs = self.model_inputs(images, descriptions, speeds).to(self.device)
         if 'pixel_values' in inputs:
             inputs['pixel_values'] = inputs['pixel_values'].to(self.model.dtype)
         t1 = time.perf_counter()

@@ -7,7 +7,9 @@ has something fixed to follow while the vehicle moves on. The transform comes fr
 output frame at that stamp or raises :class:`PoseUnavailable` saying why. :class:`OdometryBuffer`
 implements it from ``nav_msgs/Odometry`` samples (position interpolated linearly, orientation by
 slerp, between the two samples around the stamp); a tf2 buffer (``lookup_transform(output_frame,
-base_frame, stamp, timeout)``) can implement the same method once tf2 is available.
+base_frame, stamp, timeout)``) can implement the same method once tf2 is available. The
+buffer also gives the vehicle's speed at a stamp (``speed_at``), from the positions as
+:func:`window_speeds` measures it in training, for a planner with the speed in its prompt.
 """
 from __future__ import annotations
 
@@ -24,6 +26,29 @@ import numpy as np
 DEFAULT_HORIZON_S = 10.0
 # Largest gap between two samples still interpolated across.
 DEFAULT_MAX_GAP_S = 1.0
+# The vehicle's speed at an image: measured over its positions this long before and after the
+# image stamp, by the training records (from poses) and the node (from odometry) alike.
+SPEED_HALF_WINDOW_S = 0.1
+
+
+def window_speeds(t_pose, xyz, t_query, half_window: float = SPEED_HALF_WINDOW_S) -> np.ndarray:
+    """Speed (m/s) at each query time: the distance between the positions interpolated
+    ``half_window`` before and after it over the time between them, the window kept within
+    the samples (one-sided at either end); NaN outside the samples. Times in seconds, sorted
+    sample times ``t_pose`` (M,), positions ``xyz`` (M, 3)."""
+    t_pose = np.asarray(t_pose, dtype=np.float64)
+    t_query = np.asarray(t_query, dtype=np.float64)
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    lo = np.clip(t_query - half_window, t_pose[0], t_pose[-1])
+    hi = np.clip(t_query + half_window, t_pose[0], t_pose[-1])
+
+    def at(t):
+        return np.stack([np.interp(t, t_pose, xyz[:, a]) for a in range(3)], -1)
+
+    span = hi - lo
+    speed = np.linalg.norm(at(hi) - at(lo), axis=-1) / np.where(span > 0, span, 1.0)
+    inside = (t_query >= t_pose[0]) & (t_query <= t_pose[-1]) & (span > 0)
+    return np.where(inside, speed, np.nan)
 
 
 class PoseUnavailable(LookupError):
@@ -181,6 +206,54 @@ class OdometryBuffer:
                                   f'stamp')
         alpha = (stamp_ns - t0) / (t1 - t0)
         return RigidTransform(p0 + alpha * (p1 - p0), slerp(q0, q1, alpha))
+
+    def speed_at(self, stamp_ns: int, timeout_s: float = 0.0) -> float:
+        """The vehicle's speed (m/s) at ``stamp_ns``, measured as the training records measure
+        it: :func:`window_speeds` over the buffered positions (the distance between the
+        positions interpolated ``SPEED_HALF_WINDOW_S`` before and after the stamp over the time
+        between them; the window starts at the oldest sample kept when that is later). Waits
+        up to ``timeout_s`` for a sample at or after ``stamp + SPEED_HALF_WINDOW_S``.
+
+        Raises:
+            PoseUnavailable: no odometry yet, the stamp is older than the buffer, no sample
+                ``SPEED_HALF_WINDOW_S`` after it arrived in time, or the two samples around
+                either end of the window are further apart than ``max_gap_s``.
+        """
+        stamp_ns = int(stamp_ns)
+        half_ns = int(round(SPEED_HALF_WINDOW_S * 1e9))
+        end_ns = stamp_ns + half_ns
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._cond:
+            while not self._stamps or self._stamps[-1] < end_ns:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            if not self._stamps:
+                raise PoseUnavailable('no odometry received yet')
+            newest, oldest = self._stamps[-1], self._stamps[0]
+            if newest < end_ns:
+                raise PoseUnavailable(
+                    f'no odometry {SPEED_HALF_WINDOW_S:g} s after the image stamp within '
+                    f'{timeout_s:g} s (newest sample {(newest - stamp_ns) / 1e9:+.3f} s from '
+                    f'the image)')
+            if stamp_ns < oldest:
+                raise PoseUnavailable(f'image stamp is {(oldest - stamp_ns) / 1e9:.3f} s older '
+                                      f'than the oldest odometry kept')
+            # The samples window_speeds interpolates between: from the one at or before the
+            # window's start to the one at or after its end (the window's ends are inside).
+            first = bisect.bisect_right(self._stamps, max(stamp_ns - half_ns, oldest)) - 1
+            last = bisect.bisect_left(self._stamps, end_ns)
+            stamps = np.array(self._stamps[first:last + 1], dtype=np.int64)
+            xyz = np.array([p for p, _ in self._poses[first:last + 1]], dtype=np.float64)
+        for at_ns, which in ((max(stamp_ns - half_ns, oldest), 'start'), (end_ns, 'end')):
+            i = int(np.searchsorted(stamps, at_ns))
+            if stamps[i] != at_ns and stamps[i] - stamps[i - 1] > self.max_gap_ns:
+                raise PoseUnavailable(
+                    f'odometry gap of {(stamps[i] - stamps[i - 1]) / 1e9:.3f} s around the '
+                    f'{which} of the speed window ({(at_ns - stamp_ns) / 1e9:+.3f} s from the '
+                    f'image stamp)')
+        return float(window_speeds((stamps - stamp_ns) / 1e9, xyz, [0.0])[0])
 
     def newest_stamp(self) -> Optional[int]:
         with self._cond:

@@ -39,6 +39,26 @@ _TRAJECTORY_ONLY_TASK_COMPACT = (
 )
 
 
+# The vehicle's speed at the image time, after the instruction of a planner trained with it
+# (``answer_format.AnswerFormat.speed_prompt`` saves the template an adapter was trained on).
+# One image shows where the track goes but hardly how fast the vehicle moves; a vehicle's
+# odometry does, and the forward error of a plan is mostly that speed.
+SPEED_PROMPT = 'The vehicle moves at {speed:.1f} m/s.'
+
+
+def speed_sentence(speed: float, template: str = SPEED_PROMPT) -> str:
+    """The speed sentence of one query; ``speed`` in m/s (finite, >= 0)."""
+    value = float(speed)
+    if not (value >= 0.0 and value < float('inf')):
+        raise ValueError(f'speed must be a finite number of m/s >= 0, got {speed!r}')
+    return template.format(speed=value)
+
+
+def with_speed(instruction: str, speed: float, template: str = SPEED_PROMPT) -> str:
+    """The instruction of a query with the vehicle's speed after it (its own line)."""
+    return f'{instruction}\n{speed_sentence(speed, template)}'
+
+
 def check_mode(mode: str) -> str:
     """Return ``mode`` if it is a known planner mode, else raise ValueError naming the choices."""
     if mode not in MODES:
@@ -74,7 +94,8 @@ def prompt_messages(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.
                     demos: Optional[Sequence[Tuple[object, str]]] = None,
                     system: Optional[str] = None,
                     instruction: Optional[str] = None,
-                    trajectory_format: str = 'text') -> List[dict]:
+                    trajectory_format: str = 'text', speed: Optional[float] = None,
+                    speed_prompt: str = SPEED_PROMPT) -> List[dict]:
     """System + user messages with one image placeholder per image, in image order.
 
     ``demos`` are in-context examples ``(image, answer_text)`` for base models (the paper's
@@ -82,15 +103,18 @@ def prompt_messages(mode: str = 'reason', num_waypoints: int = 8, dt: float = 0.
     an assistant turn with its answer, before the final user turn. The caller passes images in
     the same order (demos first, then the query image). ``system`` and ``instruction`` replace
     the texts built here (a planner passes the very texts its adapter's contract saved).
+    ``speed`` (m/s) adds the vehicle's speed to the query turn (``with_speed``), worded by
+    ``speed_prompt``; demonstrations carry none.
     """
     if instruction is None:
         instruction = user_prompt(mode, num_waypoints, dt, decimals, trajectory_format)
+    query = instruction if speed is None else with_speed(instruction, speed, speed_prompt)
     system = SYSTEM_PROMPT if system is None else system
     messages = [{'role': 'system', 'content': [_text(system)]}]
     for _, answer in demos or ():
         messages.append({'role': 'user', 'content': [{'type': 'image'}, _text(instruction)]})
         messages.append({'role': 'assistant', 'content': [_text(answer)]})
-    messages.append({'role': 'user', 'content': [{'type': 'image'}, _text(instruction)]})
+    messages.append({'role': 'user', 'content': [{'type': 'image'}, _text(query)]})
     return messages
 
 

@@ -8,7 +8,8 @@ from offroad_vla_planner.answer_format import (DEFAULTS, FORMAT_FILE, SCHEMA_VER
                                                AnswerFormat, ContractMismatch, find_contract,
                                                format_from_records, read_format, resolve,
                                                write_format)
-from offroad_vla_planner.prompting import SYSTEM_PROMPT, prompt_messages, user_prompt
+from offroad_vla_planner.prompting import (SPEED_PROMPT, SYSTEM_PROMPT, prompt_messages,
+                                           user_prompt)
 
 
 def _record(decimals=1, n=8, mode='reason', dt=0.5, task=None, target='poses'):
@@ -24,10 +25,38 @@ def test_format_from_records_reads_meta_and_prompt_and_ignores_caption_records()
     assert fmt == AnswerFormat(mode='reason', num_waypoints=6, decimals=1, dt=0.5,
                                target='poses', system_prompt=SYSTEM_PROMPT,
                                user_prompt=user_prompt('reason', 6, 0.5, 1),
-                               trajectory_format='text')
+                               trajectory_format='text', ego_speed=False)
     assert format_from_records([_record(task='caption')]) is None
     # local_path targets have no interval; the prompt's default one is kept.
     assert format_from_records([_record(dt=None, target='local_path')]).target == 'local_path'
+
+
+def _speed_record(speed, said=None):
+    record = _record()
+    record['prompt'] = prompt_messages('reason', 8, 0.5, 1, speed=speed if said is None
+                                       else said)
+    record['meta'].update(speed=speed, speed_prompt=SPEED_PROMPT)
+    return record
+
+
+def test_records_with_the_speed_give_one_contract_with_the_speed_and_its_wording(tmp_path):
+    fmt = format_from_records([_speed_record(3.14), _speed_record(5.0)])
+    assert fmt.ego_speed is True and fmt.speed_prompt == SPEED_PROMPT
+    # The saved instruction is the one every record shares, without the speed.
+    assert fmt.user_prompt == user_prompt('reason', 8, 0.5, 1)
+    assert read_format(write_format(tmp_path, fmt).parent) == fmt
+    # A record whose prompt does not say its speed, or records with and without it.
+    with pytest.raises(ValueError, match='does not end with'):
+        format_from_records([_speed_record(3.14, said=2.0)])
+    with pytest.raises(ValueError, match='record 1'):
+        format_from_records([_speed_record(3.14), _record()])
+    # A planner asked for no speed by an adapter trained with it is refused.
+    with pytest.raises(ContractMismatch, match='ego_speed'):
+        resolve(fmt, {'ego_speed': False})
+    assert resolve(fmt, {})['ego_speed'] is True
+    assert resolve(None, {})['ego_speed'] is False
+    with pytest.raises(ValueError, match='speed_prompt'):
+        AnswerFormat(speed_prompt='no field here {}')
 
 
 def test_disagreeing_records_are_an_error_naming_the_record():

@@ -45,8 +45,16 @@ def test_floor_scores_the_same_frames_with_the_evaluate_metrics(world, kind):
     out = world['tmp'] / f'floor_{kind}'
     result = floors.run_floor(world['records'], world['like'], out, kind)
     train = world['train']
+    per_frame = None
     if kind == 'mean':
         expected = train.mean(axis=0)
+    elif kind == 'speed':
+        # Straight ahead at each frame's own speed (from its poses), 0.5 s per waypoint.
+        assert all(f.speed is not None for f in world['frames'])
+        assert result['run']['num_frames_without_speed'] == 0
+        per_frame = [np.column_stack([np.zeros(8), f.speed * 0.5 * np.arange(1, 9),
+                                      np.zeros(8)]) for f in world['frames']]
+        assert len({round(f.speed, 3) for f in world['frames']}) > 1
     else:
         steps = np.diff(np.concatenate([np.zeros((len(train), 1, 3)), train], 1)[..., :2], axis=1)
         length = np.linalg.norm(steps, axis=-1).sum(axis=1).mean()
@@ -54,19 +62,21 @@ def test_floor_scores_the_same_frames_with_the_evaluate_metrics(world, kind):
         expected[:, 1] = length * np.arange(1, 9) / 8
         assert result['run']['mean_training_speed_mps'] == pytest.approx(length / 4.0)
         assert np.all(np.diff(expected[:, 1]) > 0) and not expected[:, [0, 2]].any()
-    assert np.allclose(result['run']['trajectory'], expected)
+    if per_frame is None:
+        assert np.allclose(result['run']['trajectory'], expected)
+        per_frame = [expected] * len(world['frames'])
 
     # Same frames, same order, same ground truth as the run it is like; every frame answered.
     rows = _lines(out / 'predictions.jsonl')
     like_rows = _lines(world['like'] / 'predictions.jsonl')
     assert [r['key'] for r in rows] == [r['key'] for r in like_rows]
     assert [r['gt'] for r in rows] == [r['gt'] for r in like_rows]
-    assert all(np.allclose(r['pred'], expected) for r in rows)
+    assert all(np.allclose(r['pred'], want) for r, want in zip(rows, per_frame))
 
     # The metrics are the accumulator's, with each frame's occupancy (S_trav defined).
     acc = MetricsAccumulator(dt=0.5)
-    for frame in world['frames']:
-        acc.add(expected, frame.waypoints, occupancy=load_occupancy(frame.occupancy_path))
+    for frame, want in zip(world['frames'], per_frame):
+        acc.add(want, frame.waypoints, occupancy=load_occupancy(frame.occupancy_path))
     want = acc.result()
     got = json.loads((out / 'metrics.json').read_text())
     m = got['metrics']
@@ -84,7 +94,7 @@ def test_floor_scores_the_same_frames_with_the_evaluate_metrics(world, kind):
 
 def test_make_floors_reuses_current_folders_and_redoes_stale_ones(world, tmp_path):
     made = floors.make_floors(world['records'], world['like'], tmp_path)
-    assert set(made) == {'mean', 'straight'}
+    assert set(made) == {'mean', 'straight', 'speed'}
     assert made['mean'] == floors.floor_dir(tmp_path, 'mean')
     assert floors.floor_is_current(made['mean'], world['records'], world['like'])
     stamp = (made['mean'] / 'metrics.json').stat().st_mtime_ns
@@ -195,10 +205,10 @@ def test_report_has_floors_intervals_paired_differences_and_directions(world, tm
     # The contract each run followed (evaluate records it in metrics.json).
     assert '| SFT, raw language | `sft_refined` | reason | text | 8 | 1 | 12288 | - |' in text
 
-    # Paired differences: the refined arm is far below both floors on L2.
+    # Paired differences: the refined arm is far below every floor on L2.
     pairs = [line for line in text.splitlines()
              if line.startswith('| SFT, refined language | Floor:')]
-    assert len(pairs) == 2
+    assert len(pairs) == len(floors.KINDS)
     for line in pairs:
         l2_cell = line.split(' | ')[2]
         value, low, high = (float(v) for v in l2_cell.replace('[', '').replace(']', '')

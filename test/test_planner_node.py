@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from helpers.procs import Processes, read_jsonl
-from helpers.scripted_planner import fixed_waypoints, start_time
+from helpers.scripted_planner import ScriptedPlanner, fixed_waypoints, start_time
 from offroad_vla_planner.trajectory import model_to_ros
 
 HELPERS = Path(__file__).resolve().parent / 'helpers'
@@ -28,6 +28,29 @@ PY = sys.executable
 GOOD_KINDS = ('good', 'good2', 'good3')
 DT = 0.5  # the scripted planner's waypoint spacing (the default)
 EXIT_LIMIT_S = 10.0  # generous: a loaded 2-core machine; bench_shutdown.py measures the 2 s
+T_ODOM_NS = 1_700_000_000_000_000_000  # odometry stamps of the in-process tests
+
+
+class SpeedRecordingPlanner(ScriptedPlanner):
+    """A planner trained with the speed in its prompt (``ego_speed``): ``plan`` must get
+    ``speed`` (a call without it raises TypeError); it keeps every speed and writes it into
+    the description (``speed=<repr>``), so a test can read it from the node's outputs."""
+
+    ego_speed = True
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.speeds = []
+
+    def plan(self, image_rgb, speed):
+        self.speeds.append(speed)
+        plan = super().plan(image_rgb)
+        plan.description += f' speed={speed!r}'
+        return plan
+
+
+def _speed_of(text):
+    return float(text.rsplit('speed=', 1)[1].split()[0])
 
 
 @pytest.fixture
@@ -276,6 +299,120 @@ def test_min_period_limits_plan_starts_and_the_rest_is_dropped():
         assert values['paths_published'] == values['frames_planned']
         assert node.stop()
     finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def _drive_samples(count=60, seed=0):
+    """Stamps (ns, jittered ~50 Hz) and positions of an accelerating, curving drive."""
+    rng = np.random.default_rng(seed)
+    ns = T_ODOM_NS + np.cumsum(rng.integers(12_000_000, 28_000_000, count))
+    t = (ns - T_ODOM_NS) / 1e9
+    return ns, np.stack([3.0 * t + 0.8 * t ** 2, np.sin(2.0 * t), 0.1 * t], axis=1)
+
+
+def test_odometry_speed_at_is_window_speeds_of_the_buffered_samples():
+    """Pure (no ROS): the node's speed is the training records' (poses.window_speeds) on the
+    same samples, waits for odometry after the window and says why it has none."""
+    import threading
+
+    from offroad_vla_planner.poses import (SPEED_HALF_WINDOW_S, OdometryBuffer,
+                                           PoseUnavailable, window_speeds)
+
+    ns, xyz = _drive_samples()
+    buffer = OdometryBuffer(max_gap_s=0.1)
+    with pytest.raises(PoseUnavailable, match='^no odometry received yet$'):
+        buffer.speed_at(int(ns[10]))
+    for stamp, p in zip(ns, xyz):
+        buffer.add(int(stamp), p, (0.0, 0.0, 0.0, 1.0))
+    t = (ns - T_ODOM_NS) / 1e9
+    half = int(SPEED_HALF_WINDOW_S * 1e9)
+    # At samples, between them, at the very first (one-sided window, as window_speeds clips)
+    # and with the window's end exactly on the newest sample.
+    queries = [int(ns[0]), int(ns[0]) + 30_000_000, int(ns[20]), int(ns[20]) + 7_654_321,
+               int(ns[40]) - 1, int(ns[-1]) - half]
+    for query in queries:
+        expected = window_speeds(t, xyz, [(query - T_ODOM_NS) / 1e9])[0]
+        assert buffer.speed_at(query) == pytest.approx(expected, rel=1e-12, abs=1e-12), query
+    # Not yet: no sample 0.1 s after the stamp (after waiting timeout_s for one).
+    t0 = time.monotonic()
+    with pytest.raises(PoseUnavailable, match=r'^no odometry 0\.1 s after the image stamp '
+                                              r'within 0\.05 s \(newest sample \+0\.050 s'):
+        buffer.speed_at(int(ns[-1]) - 50_000_000, timeout_s=0.05)
+    assert time.monotonic() - t0 >= 0.045
+    with pytest.raises(PoseUnavailable, match='older than the oldest odometry kept'):
+        buffer.speed_at(int(ns[0]) - 1)
+    # ... and the sample that arrives while it waits is used.
+    later = int(ns[-1]) + 20_000_000
+    adder = threading.Timer(0.05, buffer.add, (later, xyz[-1] + (0.06, 0.0, 0.0),
+                                               (0.0, 0.0, 0.0, 1.0)))
+    adder.start()
+    stamp = int(ns[-1]) - 90_000_000
+    speed = buffer.speed_at(stamp, timeout_s=5.0)
+    adder.join()
+    expected = window_speeds(np.append(t, (later - T_ODOM_NS) / 1e9),
+                             np.vstack([xyz, xyz[-1] + (0.06, 0.0, 0.0)]),
+                             [(stamp - T_ODOM_NS) / 1e9])[0]
+    assert speed == pytest.approx(expected, rel=1e-12)
+    # A gap wider than max_gap_s around either end of the window.
+    gappy = OdometryBuffer(max_gap_s=0.1)
+    for k in (0, 1, 2, 3, 10, 11, 12, 19, 20):  # samples every 20 ms, two 140 ms gaps
+        gappy.add(T_ODOM_NS + k * 20_000_000, (0.06 * k, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+    assert gappy.speed_at(T_ODOM_NS + 11 * 20_000_000 - 100_000_000) == pytest.approx(3.0)
+    with pytest.raises(PoseUnavailable, match=r'gap of 0\.140 s around the end of the speed '
+                                              r'window \(\+0\.100 s'):
+        gappy.speed_at(T_ODOM_NS + 2 * 20_000_000)
+    with pytest.raises(PoseUnavailable, match=r'gap of 0\.140 s around the start'):
+        gappy.speed_at(T_ODOM_NS + 12 * 20_000_000 + 5_000_000)
+
+
+def _odometry(stamp_ns, x, frame_id='odom', child='base_link'):
+    from nav_msgs.msg import Odometry
+
+    msg = Odometry()
+    msg.header.frame_id, msg.child_frame_id = frame_id, child
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.pose.pose.position.x = float(x)
+    msg.pose.pose.orientation.w = 1.0
+    return msg
+
+
+def test_only_an_ego_speed_planner_gets_a_speed_and_needs_odometry():
+    """In-process: a planner without ego_speed is called plan(rgb) (ScriptedPlanner takes no
+    speed) with no odometry subscribed; an ego_speed one gets the speed of the odometry on
+    odom_topic, in any fixed frame while output_frame is unset (the child must be frame_id)."""
+    import rclpy
+
+    from offroad_vla_planner.messages import rgb_to_image
+    from offroad_vla_planner.planner_node import PlannerNode
+
+    context = _context()
+    plain = PlannerNode(planner=ScriptedPlanner(), context=context, node_name='plain')
+    speedy = SpeedRecordingPlanner()
+    node = PlannerNode(planner=speedy, context=context, node_name='speedy')
+    try:
+        msg = rgb_to_image(np.full((8, 8, 3), 40, np.uint8))
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(T_ODOM_NS + 500_000_000,
+                                                                1_000_000_000)
+        assert plain._io.odom is None and plain._pose_source is None
+        plain._on_image(msg, {'publication_sequence_number': 1})
+        assert node._io.odom is not None and node._io.odom.topic_name == '/odom'
+        for k in range(50):  # 3 m/s along x in 'map', 20 ms apart
+            node._on_odometry(_odometry(T_ODOM_NS + k * 20_000_000, 0.06 * k, frame_id='map'))
+        node._on_odometry(_odometry(T_ODOM_NS + 990_000_000, 99.0, child='camera'))
+        node._on_image(msg, {'publication_sequence_number': 1})
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and not (
+                plain.diagnostic_values()['paths_published'] and speedy.speeds):
+            time.sleep(0.01)
+        values = plain.diagnostic_values()
+        assert values['paths_published'] == 1 and values['planner_errors'] == 0, values
+        assert values['odometry_publishers'] == 0 and values['frames_without_speed'] == 0
+        assert speedy.speeds == [3.0]
+        values = node.diagnostic_values()
+        assert values['odometry_rejected'] == 1 and values['frames_planned'] == 1, values
+    finally:
+        plain.destroy_node()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
 
@@ -775,6 +912,63 @@ def test_odom_frame_path_matches_the_scripted_drive(procs, tmp_path):
 
 @pytest.mark.ros
 @pytest.mark.slow
+def test_ego_speed_planner_plans_with_the_odometry_speed_and_not_without_it(procs, tmp_path):
+    """A node whose planner needs the speed (ego_speed), no output_frame: without odometry
+    every frame is answered "no plan", counted and not planned; once a vehicle drives 3 m/s
+    along x, every frame is planned with window_speeds of those odometry samples."""
+    from offroad_vla_planner.poses import window_speeds
+
+    rec = _start_pipeline(procs, tmp_path, [PY, __file__, 'speed-node', '--ros-args',
+                                            '-p', 'odom_timeout_s:=0.5'])
+    sent = _run_camera(procs, tmp_path, rec, '--rate', '1.5', '--count', '3')
+
+    def settled():
+        d = _last_diag(rec)
+        return (int(d.get('frames_without_speed', 0)) >= len(sent) - 1
+                and d['frames_without_speed'] == d['frames_received'])
+    procs.wait_until(settled, 20, 'the frames without speed')
+    diag = _last_diag(rec)
+    assert diag['frames_planned'] == '0' and diag['planner_errors'] == '0', diag
+    no_speed = int(diag['frames_without_speed'])
+    assert 'no vehicle speed from odometry on /odom: no odometry received yet' in \
+        diag['last_invalid']
+    procs.wait_until(lambda: len(_records(rec, 'reasoning')) >= no_speed, 10, 'the answers')
+    assert all(not p['poses'] and p['frame_id'] == 'base_link' for p in _records(rec, 'path'))
+    assert all(r['data'].startswith('[no valid trajectory: no vehicle speed from odometry on '
+                                    '/odom: no odometry received yet]')
+               for r in _records(rec, 'reasoning'))
+    # Odometry arrives: the node plans again, each frame with the speed at its stamp.
+    odom_log = tmp_path / 'odom.jsonl'
+    procs.start('odom', [PY, __file__, 'line-odometry', '--log', str(odom_log),
+                         '--speed', '3.0'])
+    procs.wait_until(lambda: _last_diag(rec).get('odometry_publishers') == '1'
+                     and len(read_jsonl(odom_log)) >= 25
+                     and _last_diag(rec).get('input_publishers') == '0', 60,
+                     'the node to match the odometry (and lose the first camera)')
+    sent = _run_camera(procs, tmp_path, rec, '--rate', '5', '--count', '5', name='camera2')
+    procs.wait_until(lambda: len(_valid(_records(rec, 'path'))) >= len(sent) - 1, 20,
+                     'the Paths')
+    time.sleep(0.3)
+    samples = read_jsonl(odom_log)
+    ns0 = samples[0]['ns']  # times relative to it: seconds since 1970 lose 0.2 us in a float
+    t_odom = np.array([s['ns'] - ns0 for s in samples], dtype=np.float64) / 1e9
+    x_odom = np.array([[s['x'], 0.0, 0.0] for s in samples])
+    texts = [m for r in _records(rec, 'markers') for m in r['markers'] if 'speed=' in m['text']]
+    assert len(texts) == len(_valid(_records(rec, 'path'))) >= len(sent) - 1
+    for marker in texts:
+        speed = _speed_of(marker['text'])
+        expected = window_speeds(t_odom, x_odom, [marker['stamp'] - ns0 / 1e9])[0]
+        assert abs(speed - expected) < 1e-6 and abs(speed - 3.0) < 1e-6, (speed, expected)
+    diag = _last_diag(rec)
+    assert int(diag['frames_without_speed']) == no_speed, diag
+    assert diag['planner_errors'] == '0', diag
+    log = procs.output('node')
+    assert 'vehicle speed (in the prompt) from odometry positions on /odom' in log, log
+    _assert_stops(procs, signal.SIGTERM)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
 def test_replayed_bag_with_old_stamps_plans_under_sim_time_and_max_plan_age(procs, tmp_path):
     """A 2023 bag replayed with --clock: the use_sim_time node finds its plans fresh
     (max_plan_age_s on); the same node on the wall clock drops every plan as too old and
@@ -1162,3 +1356,62 @@ def test_node_plans_with_the_adapter_contract_and_no_settings(procs, tmp_path,
     assert f'{NUM_WAYPOINTS} waypoints' in log and '2048 pixels' in log, log
     assert f'{trajectory_format} trajectory format' in log, log
     _assert_stops(procs, signal.SIGTERM, limit=10.0)
+
+
+# ---------------------------------------------------------------------------- child processes
+
+def _speed_node_main(argv):
+    """``speed-node --ros-args ...``: the real PlannerNode with a SpeedRecordingPlanner, spun
+    as ``planner_node`` is (test/helpers/scripted_node.py does the same for ScriptedPlanner)."""
+    from offroad_vla_planner.node_run import run_and_exit
+    from offroad_vla_planner.planner_node import PlannerNode
+
+    planner = SpeedRecordingPlanner()
+    return run_and_exit(lambda: PlannerNode(planner=planner), args=argv)
+
+
+def _line_odometry_main(argv):
+    """``line-odometry --log FILE --speed V``: base_link in odom driving V m/s along x,
+    stamped with the wall clock at 50 Hz; every sample is logged ``{"ns", "x"}``."""
+    import argparse
+    import json
+
+    import rclpy
+    from nav_msgs.msg import Odometry
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--topic', default='/odom')
+    parser.add_argument('--speed', type=float, required=True)
+    parser.add_argument('--rate', type=float, default=50.0)
+    parser.add_argument('--duration', type=float, default=120.0)
+    parser.add_argument('--log', required=True)
+    opts = parser.parse_args(argv[2:])
+    rclpy.init()
+    node = rclpy.create_node('line_odometry')
+    pub = node.create_publisher(Odometry, opts.topic, 50)
+    msg = Odometry()
+    msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
+    msg.pose.pose.orientation.w = 1.0
+    t0_ns = time.time_ns()
+    try:
+        with open(opts.log, 'w') as log:
+            while rclpy.ok() and time.time_ns() - t0_ns < opts.duration * 1e9:
+                ns = time.time_ns()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+                msg.pose.pose.position.x = opts.speed * (ns - t0_ns) / 1e9
+                pub.publish(msg)
+                log.write(json.dumps({'ns': ns, 'x': msg.pose.pose.position.x}) + '\n')
+                log.flush()
+                time.sleep(1.0 / opts.rate)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    # The test's own child processes: python test/test_planner_node.py speed-node|line-odometry
+    sys.exit({'speed-node': _speed_node_main,
+              'line-odometry': _line_odometry_main}[sys.argv[1]](sys.argv))

@@ -232,6 +232,72 @@ def test_bag_source_builds_the_same_kind_of_records(synthetic_root, tmp_path):
         assert len(parse_trajectory(record['completion'][0]['content'][0]['text'], 8)) == 8
 
 
+def _window_speed(seq_dir, timestamp, half=0.1):
+    """Independent of the reader: positions half a window either side of the image time
+    (clipped to the poses), by linear interpolation, over the time between them."""
+    ts, poses = poses_file(seq_dir / 'poses.txt')
+    t = (ts - ts[0]) / 1000.0
+    now = (int(timestamp) - ts[0]) / 1000.0
+    lo, hi = max(now - half, t[0]), min(now + half, t[-1])
+    at = [np.array([np.interp(q, t, poses[:, a]) for a in range(3)]) for q in (lo, hi)]
+    return float(np.linalg.norm(at[1] - at[0]) / (hi - lo))
+
+
+def test_ego_speed_records_say_the_speed_the_poses_give(synthetic_root, tmp_path):
+    from offroad_vla_planner.answer_format import format_from_records
+
+    out = tmp_path / 'speed.jsonl'
+    assert run(['--dataset', synthetic_root, '--split', 'training', '--ego-speed',
+                '--out', out]) == 0
+    records = read_jsonl(out)
+    plain = read_jsonl(tmp_path / 'plain.jsonl') if run([
+        '--dataset', synthetic_root, '--split', 'training', '--out',
+        tmp_path / 'plain.jsonl']) == 0 else None
+    assert len(records) == len(plain) > 10
+    speeds = []
+    for record, other in zip(records, plain):
+        meta = record['meta']
+        seq_dir = synthetic_root / 'training' / meta['sequence']
+        assert meta['speed'] == pytest.approx(_window_speed(seq_dir, meta['timestamp']),
+                                              abs=1e-3)
+        user = record['prompt'][-1]['content'][-1]['text']
+        assert user.endswith(f'\nThe vehicle moves at {meta["speed"]:.1f} m/s.')
+        # Everything else is the record without the speed.
+        assert user.split('\n')[0] == other['prompt'][-1]['content'][-1]['text']
+        assert record['completion'] == other['completion'] and 'speed' not in other['meta']
+        speeds.append(meta['speed'])
+    # The synthetic driver slows for bends, grades and rough ground: the speed varies.
+    assert 2.0 < min(speeds) < max(speeds) - 0.5 < 5.5
+    contract = format_from_records(records)
+    assert contract.ego_speed and contract.user_prompt == format_from_records(plain).user_prompt
+
+
+def test_ego_speed_bag_records_match_the_recorded_twist(synthetic_root, tmp_path):
+    """Bag frames get their speed from the pose topic's positions; the synthetic bag's
+    odometry also carries the driver's true velocity, an independent check."""
+    from rosbags.highlevel import AnyReader
+
+    bag = sorted((synthetic_root.parent / 'bags' / 'training').iterdir())[0]
+    out = tmp_path / 'bag.jsonl'
+    assert run(['--bag', bag, '--ego-speed', '--out', out, '--limit', '12']) == 0
+    records = read_jsonl(out)
+    assert len(records) == 12
+    twist = {}
+    with AnyReader([bag]) as reader:
+        odom = [c for c in reader.connections if c.topic == '/odom']
+        for connection, stamp, raw in reader.messages(connections=odom):
+            msg = reader.deserialize(raw, connection.msgtype)
+            v = msg.twist.twist.linear
+            twist[stamp] = float(np.linalg.norm([v.x, v.y, v.z]))
+    stamps = np.array(sorted(twist))
+    for record in records:
+        stamp = int(record['meta']['stamp_ns']) if 'stamp_ns' in record['meta'] else None
+        if stamp is None:
+            stamp = int(record['meta']['timestamp']) * 1_000_000
+        nearest = stamps[np.argmin(np.abs(stamps - stamp))]
+        assert record['meta']['speed'] == pytest.approx(twist[nearest], rel=0.05, abs=0.05)
+
+
 def test_calib_fixture_text_is_the_design_format():
     # The reader tests' hand-written calibration follows the same key order as the layout.
     assert [line.split(':')[0] for line in CALIB_TEXT.splitlines()] == \

@@ -77,3 +77,60 @@ def test_options_are_checked(tmp_path):
     assert load_stamps(tmp_path / 's.txt') == {'1700000000013', '1700000000113'}
     (tmp_path / 's.json').write_text('["1700000000013"]')
     assert load_stamps(tmp_path / 's.json') == {'1700000000013'}
+    with pytest.raises(ValueError, match='--lead must be >= 0'):
+        run(parser.parse_args(['x', '--lead', '-1']))
+
+
+def test_lead_plays_the_other_topics_ahead_of_the_gated_images():
+    """--lead: each image goes out only after the odometry logged up to the lead after it (a
+    node waiting for odometry after the image has it while step mode holds the bag back);
+    /clock follows the bag without those messages played ahead and never goes back."""
+    from types import SimpleNamespace
+
+    from offroad_vla_training.evaluation.replay import _play, lead_order
+
+    def msg(topic, ms):
+        return SimpleNamespace(topic=topic, log_ns=ms * 1_000_000, data=b'%d' % ms)
+
+    # Images every 100 ms, odometry every 20 ms, from 0 to 300 ms (the bag's log order).
+    bag = sorted([msg('/cam', ms) for ms in range(0, 301, 100)]
+                 + [msg('/odom', ms) for ms in range(10, 301, 20)], key=lambda m: m.log_ns)
+    played = list(lead_order(bag, '/cam', 150_000_000))
+    assert sorted(m.log_ns for m, _, _ in played) == [m.log_ns for m in bag]
+    assert {first for _, _, first in played} == {0}
+    for i, (m, ahead, _) in enumerate(played):
+        before = [p for p, _, _ in played[:i]]
+        if m.topic == '/cam':  # everything up to 150 ms after it went first, nothing else
+            assert {p.log_ns for p in before if p.topic == '/odom'} == {
+                o.log_ns for o in bag if o.topic == '/odom' and o.log_ns <= m.log_ns + 150e6}
+        else:
+            assert ahead == any(c.log_ns < m.log_ns for c in bag if c.topic == '/cam'
+                                and c not in before)
+    assert list(lead_order(bag, '/cam', 0)) == [(m, False, 0) for m in bag]
+
+    class Source:
+        error = None
+
+        def messages(self, topics):
+            return iter(bag)
+
+    out = []
+    publishers = {t: SimpleNamespace(publish=lambda data, t=t: out.append(('pub', t, data)))
+                  for t in ('/cam', '/odom')}
+    clock_msg = SimpleNamespace(clock=SimpleNamespace(sec=0, nanosec=0))
+    clock_pub = SimpleNamespace(publish=lambda m: out.append(
+        ('clock', m.clock.sec * 1_000_000_000 + m.clock.nanosec)))
+    opts = SimpleNamespace(start_offset=0.0, duration=None, lead=0.15, rate=50.0,
+                           step_topic=None, progress=False)
+    summary = {'published': {}, 'step_timeouts': 0, 'late_ms': {}}
+    _play(Source(), publishers, None, '/cam', None, opts, SimpleNamespace(is_set=lambda: False),
+          summary, lambda data: None, str, (clock_pub, clock_msg))
+    assert [(t, d) for kind, t, d in (o for o in out if o[0] == 'pub')] == [
+        (m.topic, m.data) for m, _, _ in played]
+    clocks = [o[1] for o in out if o[0] == 'clock']
+    assert clocks == sorted(clocks) and clocks[0] == 0
+    # The clock before each image is the image's own time (the odometry ahead left it alone).
+    for i, o in enumerate(out):
+        if o[0] == 'pub' and o[1] == '/cam':
+            assert out[i - 1] == ('clock', int(o[2]) * 1_000_000)
+    assert summary['published'] == {'/cam': 4, '/odom': 15}

@@ -35,6 +35,7 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from offroad_vla_planner.poses import SPEED_HALF_WINDOW_S
 from offroad_vla_planner.trajectory import ros_to_model
 from offroad_vla_training.common.progress import progress_bar
 from offroad_vla_training.data.bag_images import (DEFAULT_CAMERA_XYZ, DEFAULT_PNG,
@@ -56,6 +57,7 @@ TF_STATIC_TOPIC = '/tf_static'
 
 # Largest spacing (s) of consecutive poses that is still interpolated across.
 DEFAULT_MAX_GAP = 0.3
+SPEED_HALF_WINDOW_NS = int(round(SPEED_HALF_WINDOW_S * 1e9))
 # Images held back waiting for future poses before they are decided with what is known.
 MAX_PENDING_IMAGES = 2000
 # Images whose future is known are sampled this many at a time: the interpolation's fixed
@@ -438,12 +440,31 @@ class _Converter:
         if not ready:
             return []
         waypoints, problems = self.futures(ready)
-        out = [self.frame(item, rel, problem)
-               for item, rel, problem in zip(ready, waypoints, problems)]
-        oldest = self.pending[0].stamp_ns if self.pending else ready[-1].stamp_ns
+        speeds = self.speeds(ready)
+        out = [self.frame(item, rel, problem, speed)
+               for item, rel, problem, speed in zip(ready, waypoints, problems, speeds)]
+        # The speed of the next image needs the poses shortly before it.
+        oldest = (self.pending[0].stamp_ns if self.pending else ready[-1].stamp_ns
+                  ) - SPEED_HALF_WINDOW_NS
         self.track.forget_before(oldest)
         self.tf.forget_before(oldest)
         return out
+
+    def speeds(self, items: List[_Pending]) -> List[Optional[float]]:
+        """Each image's speed (m/s) from its poses ``SPEED_HALF_WINDOW_NS`` before and after
+        it (``poses.window_speeds``); None where they are not there."""
+        times = (np.array([item.stamp_ns for item in items], dtype=np.int64)[:, None]
+                 + np.array([-SPEED_HALF_WINDOW_NS, SPEED_HALF_WINDOW_NS]))
+        if not self.use_tf:
+            positions, _, problems = self.track.sample(times, self.max_gap_ns)
+        elif self.chain is None:
+            return [None] * len(items)
+        else:
+            positions, _, problems = self.tf.sample(self.chain, times, self.max_gap_ns)
+        speed = np.linalg.norm(positions[:, 1] - positions[:, 0], axis=1) / (
+            2 * SPEED_HALF_WINDOW_NS / 1e9)
+        return [None if problem is not None else round(float(v), 3)
+                for v, problem in zip(speed, problems)]
 
     def futures(self, items: List[_Pending]) -> Tuple[np.ndarray, list]:
         """Model-frame waypoints (F, N, 3) of images and per image None or its problem."""
@@ -461,8 +482,8 @@ class _Converter:
         rel = np.einsum('fij,fkj->fki', inverse, positions[:, 1:] - positions[:, :1])
         return ros_to_model(rel), problems
 
-    def frame(self, item: _Pending, waypoints: np.ndarray, problem
-              ) -> Tuple[str, Optional[Frame], object]:
+    def frame(self, item: _Pending, waypoints: np.ndarray, problem,
+              speed: Optional[float] = None) -> Tuple[str, Optional[Frame], object]:
         """``(key, frame or None when skipped, image message)`` of a decided image."""
         key = f'{self.split}_{self.sequence}_{item.timestamp}'
         if problem is not None:
@@ -476,7 +497,7 @@ class _Converter:
             return key, None, None
         frame = Frame(dataset='bag', split=self.split, sequence=self.sequence,
                       timestamp=item.timestamp, image_path=path, waypoints=waypoints, dt=self.dt,
-                      calib=self.calibration(item.stamp_ns), target='poses',
+                      calib=self.calibration(item.stamp_ns), target='poses', speed=speed,
                       extra={'stamp_ns': item.stamp_ns, 'bag': str(self.source.path),
                              'image_topic': self.image_topic, 'pose_topic': self.pose_topic})
         return key, frame, item.msg

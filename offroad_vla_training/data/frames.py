@@ -51,6 +51,8 @@ class Frame:
         occupancy_path: the frame's occupancy file, when present.
         past: (M, 3) past positions in the same frame, when known.
         target: how ``waypoints`` was made (``poses`` time sampling or ``local_path``).
+        speed: the vehicle's speed (m/s) at the image time, from its poses, when known (what
+            odometry tells a planner on the vehicle; ``poses.window_speeds``).
     """
 
     dataset: str
@@ -65,6 +67,7 @@ class Frame:
     occupancy_path: Optional[Path] = None
     past: Optional[np.ndarray] = None
     target: str = 'poses'
+    speed: Optional[float] = None
     extra: Dict[str, object] = field(default_factory=dict)
 
     @property

@@ -30,6 +30,7 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from offroad_vla_planner.poses import window_speeds
 from offroad_vla_training.data.frames import Calibration, Frame, SkipReport
 
 SPLITS = ('training', 'validation', 'testing')
@@ -516,7 +517,7 @@ class OradDataset:
         occupancy = {stem: path for stem, path in _list_dir(folder / 'occupancy').items()
                      if path.endswith(_OCC_SUFFIXES)}
 
-        future = past = reasons = None
+        future = past = reasons = speeds = None
         if target == 'poses':
             try:
                 poses = read_poses(folder / 'poses.txt')
@@ -532,6 +533,10 @@ class OradDataset:
             future, past, reasons = poses_targets(poses, [int(t) for t in good],
                                                   num_waypoints, dt, max_gap)
             past_ok = np.all(np.isfinite(past), axis=2)
+            if len(poses.ts_ms) >= 2:
+                t0 = poses.ts_ms[0]
+                speeds = window_speeds((poses.ts_ms - t0) / 1000.0, poses.xyz,
+                                       (np.array([int(t) for t in good]) - t0) / 1000.0)
 
         for index, ts in enumerate(good):
             key = f'{split}_{name}_{ts}'
@@ -591,4 +596,6 @@ class OradDataset:
                         dt=float(dt), caption=caption, calib=calib,
                         occupancy_path=Path(occupancy[ts]) if ts in occupancy else None,
                         past=frame_past, target=target,
+                        speed=(None if speeds is None or not np.isfinite(speeds[index])
+                               else round(float(speeds[index]), 3)),
                         extra=extra)

@@ -17,12 +17,29 @@ from offroad_vla_planner.trajectory import DEFAULT_DT, DEFAULT_NUM_WAYPOINTS
 from offroad_vla_training.data.frames import Frame, SkipReport
 
 
+def speed_frames(frames: Iterable[Frame], ego_speed: bool, report: Optional[SkipReport]
+                 ) -> Iterator[Frame]:
+    """The frames with their speed for records that put it in the prompt (``ego_speed``;
+    a frame without one is skipped and reported), else with it cleared."""
+    for frame in frames:
+        if not ego_speed:
+            frame.speed = None
+        elif frame.speed is None:
+            if report is not None:
+                report.kept -= 1
+                report.skip(frame.key, 'no speed at the image time (needs poses around it)',
+                            category='no speed')
+            continue
+        yield frame
+
+
 class OradSource:
-    """Frames of one ORAD-3D split (see :class:`offroad_vla_training.data.orad3d.OradDataset`)."""
+    """Frames of one ORAD-3D split (see :class:`offroad_vla_training.data.orad3d.OradDataset`);
+    ``ego_speed`` keeps each frame's speed for the prompt (``speed_frames``)."""
 
     def __init__(self, root, split: str, target: str = 'poses',
                  num_waypoints: int = DEFAULT_NUM_WAYPOINTS, dt: float = DEFAULT_DT,
-                 sequences: Optional[Sequence[str]] = None):
+                 sequences: Optional[Sequence[str]] = None, ego_speed: bool = False):
         from offroad_vla_training.data.orad3d import TARGETS, OradDataset
 
         if target not in TARGETS:
@@ -31,16 +48,17 @@ class OradSource:
         self.dataset.sequences(split)  # fail early, naming the splits present
         self.split, self.target = split, target
         self.num_waypoints, self.dt, self.sequences = num_waypoints, dt, sequences
+        self.ego_speed = bool(ego_speed)
 
     def describe(self) -> Dict[str, object]:
         return {'source': 'orad3d', 'root': str(self.dataset.root), 'split': self.split,
-                'target': self.target}
+                'target': self.target, 'ego_speed': self.ego_speed}
 
     def iter_frames(self, report: Optional[SkipReport] = None, light: bool = False
                     ) -> Iterator[Frame]:
-        return self.dataset.iter_frames(self.split, target=self.target,
-                                        num_waypoints=self.num_waypoints, dt=self.dt,
-                                        report=report, sequences=self.sequences, light=light)
+        return speed_frames(self.dataset.iter_frames(
+            self.split, target=self.target, num_waypoints=self.num_waypoints, dt=self.dt,
+            report=report, sequences=self.sequences, light=light), self.ego_speed, report)
 
     def iter_targets(self) -> Iterator[Tuple[str, List[str], np.ndarray]]:
         """``(sequence, keys, waypoints (F, N, 3))`` per sequence, geometry only (a cheap
@@ -88,7 +106,7 @@ class BagSource:
     def __init__(self, bag, image_dir, image_topic: Optional[str] = None,
                  pose_topic: Optional[str] = None, num_waypoints: int = DEFAULT_NUM_WAYPOINTS,
                  dt: float = DEFAULT_DT, split: str = 'bag', png_level=0,
-                 workers: Optional[int] = None):
+                 workers: Optional[int] = None, ego_speed: bool = False):
         try:
             from offroad_vla_training.data import bags  # noqa: F401  (optional, heavy)
         except ImportError as exc:
@@ -98,20 +116,23 @@ class BagSource:
         self.image_topic, self.pose_topic = image_topic, pose_topic
         self.num_waypoints, self.dt, self.split = num_waypoints, dt, split
         self.png_level, self.workers = png_level, workers
+        self.ego_speed = bool(ego_speed)
         self._spool = None  # the first pass's frames, pickled one after the other
         self._count = 0
         self._skips: Optional[SkipReport] = None
 
     def describe(self) -> Dict[str, object]:
         return {'source': 'bag', 'bag': str(self.bag), 'image_dir': str(self.image_dir),
-                'image_topic': self.image_topic, 'pose_topic': self.pose_topic}
+                'image_topic': self.image_topic, 'pose_topic': self.pose_topic,
+                'ego_speed': self.ego_speed}
 
     def iter_frames(self, report: Optional[SkipReport] = None, light: bool = False
                     ) -> Iterator[Frame]:
         """The bag's frames, counted and skipped in ``report`` (``light`` changes nothing:
         a geometry pass reads the bag as fully as the one after it would)."""
         report = report if report is not None else SkipReport()
-        return self._read(report) if self._spool is None else self._replay(report)
+        return speed_frames(self._read(report) if self._spool is None
+                            else self._replay(report), self.ego_speed, report)
 
     def _read(self, report: SkipReport) -> Iterator[Frame]:
         from offroad_vla_training.data.bags import iter_bag_frames

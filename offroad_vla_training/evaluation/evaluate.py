@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="image budget (default: the contract's, else 65536)")
     model.add_argument('--image-min-pixels', type=int, default=None,
                        help="least pixels the processor resizes to (default: the contract's)")
+    model.add_argument('--ego-speed', default=None, action=argparse.BooleanOptionalAction,
+                       help="the vehicle's speed (from the frames' poses) in the prompt "
+                       "(default: the adapter's contract, else off)")
     model.add_argument('--force-descriptions', default=None, metavar='RECORDS',
                        help='SFT records of the evaluated frames (reason mode): their '
                        'descriptions are forced in and only the trajectory is decoded '
@@ -222,7 +225,7 @@ def make_planner(args: argparse.Namespace):
                       max_new_tokens=args.max_new_tokens, baseline_demos=args.baseline,
                       constrained=constrained_decoding(args),
                       allow_contract_mismatch=args.allow_contract_mismatch,
-                      trajectory_format=args.trajectory_format)
+                      trajectory_format=args.trajectory_format, ego_speed=args.ego_speed)
 
 
 def constrained_decoding(args: argparse.Namespace) -> bool:
@@ -255,13 +258,19 @@ def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
     """Batched ``plan_batch`` over the frames' images; {frame key: Prediction}.
 
     ``descriptions`` ({(sequence, timestamp): text}, every frame's) are forced in before the
-    trajectory (``VlaPlanner.plan_batch``).
+    trajectory (``VlaPlanner.plan_batch``). A planner with ``ego_speed`` gets each frame's
+    speed; a frame without one fails.
     """
+    ego_speed = getattr(planner, 'ego_speed', False)
     out: Dict[str, Prediction] = {}
     batches = [frames[i:i + batch_size] for i in range(0, len(frames), batch_size)]
     for batch in with_progress(batches, progress, 'planning', unit='batch'):
         images, ok = [], []
         for frame in batch:
+            if ego_speed and frame.speed is None:
+                out[frame.key] = Prediction(None, error='no speed at the image time (the '
+                                            'planner needs it: ego_speed)')
+                continue
             try:
                 images.append(read_rgb(frame.image_path))
                 ok.append(frame)
@@ -269,12 +278,13 @@ def predict_in_process(planner, frames: Sequence[Frame], batch_size: int = 4,
                 out[frame.key] = Prediction(None, error=str(exc))
         if not images:
             continue
+        speeds = {'speeds': [f.speed for f in ok]} if ego_speed else {}
         try:
             if descriptions is None:
-                plans = planner.plan_batch(images)
+                plans = planner.plan_batch(images, **speeds)
             else:
                 plans = planner.plan_batch(images, [
-                    descriptions[(f.sequence, str(f.timestamp))] for f in ok])
+                    descriptions[(f.sequence, str(f.timestamp))] for f in ok], **speeds)
         except Exception as exc:  # a failing batch fails its frames, not the run
             for frame in ok:
                 out[frame.key] = Prediction(None, error=f'planner raised {type(exc).__name__}: '
@@ -320,7 +330,7 @@ def evaluate_frames(frames: Sequence[Frame], predictions: Dict[str, Prediction],
         rows.append({
             'key': frame.key, 'dataset': frame.dataset, 'split': frame.split,
             'sequence': frame.sequence, 'timestamp': frame.timestamp,
-            'image': str(frame.image_path), 'gt': frame.waypoints,
+            'image': str(frame.image_path), 'gt': frame.waypoints, 'speed': frame.speed,
             'pred': pred.waypoints, 'description': pred.description,
             'raw_text': pred.raw_text, 'error': pred.error, 'timings': pred.timings,
             'num_generated_tokens': pred.num_generated_tokens,

@@ -1,14 +1,19 @@
 """Image-blind floors: what a planner scores without looking at the image.
 
     python -m offroad_vla_training.evaluation.floors --records R.jsonl --like EVAL_RUN --out DIR \\
-        --kind mean|straight
+        --kind mean|straight|speed
 
-Two floors, both built from the training SFT records' ground truth (``meta.waypoints``) only:
+Three floors, built from the training SFT records' ground truth (``meta.waypoints``) and, for
+the third, each frame's own speed:
 
 - ``mean``: the mean training trajectory, the same answer for every frame;
 - ``straight``: a straight line ahead (model frame: x right, y forward, z up) at the mean
   training speed, waypoint i at ``(i + 1) * dt`` (its XY path length is the mean training
-  path length, so the same line serves distance-spaced ``local_path`` targets).
+  path length, so the same line serves distance-spaced ``local_path`` targets);
+- ``speed``: a straight line ahead at the frame's own speed at the image time (what odometry
+  tells a planner with ``ego_speed``; ``Frame.speed``), waypoint i at ``(i + 1) * dt * v``;
+  a frame without a speed (or distance-spaced targets) gets the ``straight`` line, counted.
+  A planner given the speed must beat this one to show it reads the image.
 
 They are scored on exactly the frames of an earlier evaluation run (``--like``: a folder with
 ``predictions.jsonl`` and ``metrics.json``), through ``evaluate.evaluate_frames``: the same
@@ -32,9 +37,10 @@ import numpy as np
 
 from offroad_vla_training.common.jsonl import read_jsonl
 
-KINDS = ('mean', 'straight')
+KINDS = ('mean', 'straight', 'speed')
 NAMES = {'mean': 'Floor: mean training trajectory',
-         'straight': 'Floor: straight line at the mean training speed'}
+         'straight': 'Floor: straight line at the mean training speed',
+         'speed': "Floor: straight line at the frame's own speed"}
 
 
 def floor_dir(evals_dir, kind: str) -> Path:
@@ -87,11 +93,15 @@ def straight_line(num_waypoints: int, length: float) -> np.ndarray:
     return out
 
 
-def floor_trajectory(kind: str, waypoints: np.ndarray) -> np.ndarray:
-    """The one trajectory a floor answers for every frame."""
+def floor_trajectory(kind: str, waypoints: np.ndarray, speed: Optional[float] = None,
+                     dt: Optional[float] = None) -> np.ndarray:
+    """The trajectory a floor answers: the same for every frame, except ``speed``'s (the
+    frame's ``speed`` in m/s over ``dt``-spaced waypoints; without both, ``straight``'s)."""
     if kind == 'mean':
         return mean_trajectory(waypoints)
-    if kind == 'straight':
+    if kind == 'speed' and speed is not None and dt:
+        return straight_line(waypoints.shape[1], float(speed) * dt * waypoints.shape[1])
+    if kind in ('straight', 'speed'):
         return straight_line(waypoints.shape[1], float(path_lengths(waypoints).mean()))
     raise ValueError(f'kind must be one of {KINDS}, got {kind!r}')
 
@@ -152,7 +162,8 @@ def frames_like(rows: Sequence[dict], run_info: dict) -> Tuple[list, int]:
             missing += 1
             frame = Frame(dataset=row.get('dataset', ''), split=row.get('split', ''),
                           sequence=row.get('sequence', ''), timestamp=row.get('timestamp', ''),
-                          image_path=Path(row.get('image', '')), waypoints=gt, dt=dt)
+                          image_path=Path(row.get('image', '')), waypoints=gt, dt=dt,
+                          speed=row.get('speed'))
         else:
             frame = dataclasses.replace(frame, waypoints=gt)
         frames.append(frame)
@@ -195,10 +206,13 @@ def run_floor(records, like, out, kind: str, name: Optional[str] = None,
     if waypoints.shape[1] != n_run:
         raise ValueError(f'records have {waypoints.shape[1]} waypoints per frame, the run '
                          f'{like} {n_run}')
-    trajectory = floor_trajectory(kind, waypoints)
     frames, missing = frames_like(rows, run_info)
-    predictions = {f.key: Prediction(trajectory.copy(), description='',
-                                     raw_text=f'(image-blind floor: {kind})') for f in frames}
+    target = (run_info.get('source') or {}).get('target', 'poses')
+    run_dt = run_info.get('dt', dt) if target == 'poses' else None
+    predictions = {f.key: Prediction(floor_trajectory(kind, waypoints, f.speed, run_dt),
+                                     description='', raw_text=f'(image-blind floor: {kind})')
+                   for f in frames}
+    trajectory = floor_trajectory(kind, waypoints)
     lengths = path_lengths(waypoints)
     info = {'floor': kind, 'image_blind': True, 'records': _records_stamp(records),
             'like': str(Path(like).resolve()), 'like_keys': _digest(rows),
@@ -207,6 +221,9 @@ def run_floor(records, like, out, kind: str, name: Optional[str] = None,
             'trajectory': trajectory.tolist(),
             'mean_training_path_length_m': float(lengths.mean()),
             'num_frames_without_occupancy_source': missing}
+    if kind == 'speed':
+        info['num_frames_without_speed'] = sum(
+            f.speed is None or not run_dt for f in frames)
     if dt:
         info['mean_training_speed_mps'] = float(lengths.mean() / (n_run * dt))
     return evaluate_frames(frames, predictions, out, name=name or NAMES[kind], run_info=info,

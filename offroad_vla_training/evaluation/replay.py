@@ -21,12 +21,20 @@ the first image topic played) the player waits until one more message arrived on
 ``/replay/sent`` in the recording first, so outputs can be matched to inputs. Evaluation
 through a node uses it so no frame is dropped however slow the planner is.
 
+``--lead S``: the other topics are played up to S seconds of bag time ahead of the gating
+topic: each gated message goes out only after everything logged up to S s after it. A node
+that waits for data just after an image (the planner node waits for odometry
+``SPEED_HALF_WINDOW_S`` after the image to measure the speed) then has it although step mode
+holds the bag back while the node answers. ``/clock`` is not advanced by messages played ahead
+(it never goes back), and the gated topic's lateness in the summary includes the lead.
+
 DDS (DESIGN.md section 8): unless already set, discovery is limited to localhost, Fast DDS to
 shared memory, and the domain is random, before rclpy is imported.
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import importlib
 import json
 import signal
@@ -101,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--step-on', default=None,
                    help='gating topic for step mode (default: the first image topic played)')
     p.add_argument('--step-timeout', type=float, default=30.0)
+    p.add_argument('--lead', type=float, default=0.0,
+                   help='play the other topics up to this many seconds of bag time ahead of '
+                        'the gating topic (data a node waits for after each image)')
     p.add_argument('--stamps', default=None,
                    help='file of 13-digit ms stamps: gated messages with other stamps are not '
                         'played')
@@ -206,6 +217,8 @@ def run(opts: argparse.Namespace) -> dict:
     """
     if opts.rate <= 0:
         raise ValueError(f'--rate must be > 0, got {opts.rate}')
+    if not opts.lead >= 0:
+        raise ValueError(f'--lead must be >= 0, got {opts.lead}')
     if opts.bag is None and not opts.record_topics:
         raise ValueError('give a bag to play, or --record-topics to record')
     if opts.record_topics and not opts.record and opts.bag is None:
@@ -231,8 +244,9 @@ def run(opts: argparse.Namespace) -> dict:
         play_topics = {t: source.topics[t] for t in wanted}
     stamps = load_stamps(opts.stamps) if opts.stamps else None
     gate = opts.step_on or next((t for t, m in play_topics.items() if m in IMAGE_TYPES), None)
-    if (opts.step_topic or stamps is not None) and source is not None and gate is None:
-        raise ValueError('step mode and --stamps need a gating topic (--step-on)')
+    if (opts.step_topic or stamps is not None or opts.lead > 0) and source is not None \
+            and gate is None:
+        raise ValueError('step mode, --stamps and --lead need a gating topic (--step-on)')
 
     if opts.record and Path(opts.record).exists():
         raise ValueError(f'--record {opts.record} exists already; rosbag2 bags are never '
@@ -352,24 +366,45 @@ def _wait_for(node, publishers, subs, opts, stop) -> None:
         time.sleep(0.02)
 
 
+def lead_order(messages, gate: Optional[str], lead_ns: int):
+    """``(message, ahead, first log time)`` in play order: the messages (in log order) with
+    each one on ``gate`` held back until every other message logged up to ``lead_ns`` after it
+    has gone; ``ahead``: played before a gated message logged earlier."""
+    held: collections.deque = collections.deque()
+    first_log = None
+    for msg in messages:
+        if first_log is None:
+            first_log = msg.log_ns
+        if lead_ns <= 0 or msg.topic != gate:
+            while held and msg.log_ns > held[0].log_ns + lead_ns:
+                yield held.popleft(), False, first_log
+            yield msg, bool(held), first_log
+        else:
+            held.append(msg)
+    while held:
+        yield held.popleft(), False, first_log
+
+
 def _play(source, publishers, recorder, gate, stamps, opts, stop, summary, header_stamp_ns,
           ms_timestamp, clock=None) -> None:
     published = summary['published']
     lateness: Dict[str, List[float]] = {}
-    first_log = None
     t0 = None
     paused = 0.0
+    horizon = -float('inf')  # the latest time a message played so far was due
+    clock_ns = None
     start_ns = int(opts.start_offset * 1e9)
     stop_ns = None if opts.duration is None else start_ns + int(opts.duration * 1e9)
-    for msg in source.messages(list(publishers)):
+    lead_ns = int(round(getattr(opts, 'lead', 0.0) * 1e9))
+    for msg, ahead, first_log in lead_order(source.messages(list(publishers)), gate, lead_ns):
         if stop.is_set():
             break
-        if first_log is None:
-            first_log = msg.log_ns
         rel = msg.log_ns - first_log
         if rel < start_ns:
             continue
         if stop_ns is not None and rel >= stop_ns:
+            if ahead:  # gated messages before the end are still held
+                continue
             break
         stamp = None
         if msg.topic == gate:
@@ -388,20 +423,24 @@ def _play(source, publishers, recorder, gate, stamps, opts, stop, summary, heade
         if stamp is not None and opts.step_topic:
             before = recorder.counts.get(opts.step_topic, 0)
             recorder.marker(stamp, msg.topic)
-        if clock is not None:  # the bag's time, just before the message it belongs to
+        if clock is not None and not ahead and (clock_ns is None or msg.log_ns > clock_ns):
+            # the bag's time, just before the message it belongs to (never going back)
+            clock_ns = int(msg.log_ns)
             clock_pub, clock_msg = clock
-            clock_msg.clock.sec, clock_msg.clock.nanosec = divmod(int(msg.log_ns), 1_000_000_000)
+            clock_msg.clock.sec, clock_msg.clock.nanosec = divmod(clock_ns, 1_000_000_000)
             clock_pub.publish(clock_msg)
         now = time.monotonic()
         publishers[msg.topic].publish(msg.data if isinstance(msg.data, bytes)
                                       else bytes(msg.data))
         lateness.setdefault(msg.topic, []).append(1e3 * (now - target))
         published[msg.topic] = published.get(msg.topic, 0) + 1
+        horizon = max(horizon, target)
         if before is not None:
             if not recorder.wait_more(opts.step_topic, before, opts.step_timeout, stop):
                 summary['step_timeouts'] += 1
-            # Recorded timing resumes from here: the wait does not make later messages late.
-            paused += max(0.0, time.monotonic() - target)
+            # Recorded timing resumes from here: the wait does not make later messages late
+            # (counted from the latest message due, which is ahead of this one with --lead).
+            paused += max(0.0, time.monotonic() - horizon)
         if stamp is not None and opts.progress:
             summary['gated'] = summary.get('gated', 0) + 1
             print(json.dumps({'event': 'step', 'n': summary['gated']}), flush=True)

@@ -301,7 +301,9 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
     lines.append(
         f'Floors answer without the image: `{floors.NAMES["mean"]}` repeats the mean of the '
         'training trajectories; `' + floors.NAMES['straight'] + '` drives straight ahead, flat, '
-        'at the mean training speed. Intervals: percentile bootstrap over test scenes '
+        'at the mean training speed; `' + floors.NAMES['speed'] + '` straight ahead at the '
+        "speed the vehicle's poses give at the image time (what an arm with the speed in its "
+        'prompt is told). Intervals: percentile bootstrap over test scenes '
         f'(drives; their frames are near-copies), {resamples} draws, seed {seed}; the paired '
         'intervals use the same draw for both runs on the same frames.')
     for run in runs:

@@ -60,6 +60,10 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
                         help='compact format: reuse the bins of these records (.jsonl), of an '
                         'answer_format.json or of an adapter folder (e.g. ORPO pairs in the '
                         'bins of the SFT records)')
+    parser.add_argument('--ego-speed', action='store_true',
+                        help="put the vehicle's speed at the image time (from the poses) into "
+                        'each prompt; the planner then needs it too (the node reads it from '
+                        'odometry); frames without one are skipped')
     parser.add_argument('--limit', type=int, help='stop after this many records')
     parser.add_argument('--refiner', choices=('offline', 'llm'),
                         help='refinement backend (default: from --refine-config, else offline)')
@@ -102,11 +106,13 @@ def source_from_args(args: argparse.Namespace):
     """OradSource or BagSource from parsed arguments (ValueError for bad roots/splits)."""
     if args.dataset:
         return OradSource(args.dataset, args.split, target=args.target,
-                          num_waypoints=args.num_waypoints, dt=args.dt, sequences=args.sequences)
+                          num_waypoints=args.num_waypoints, dt=args.dt, sequences=args.sequences,
+                          ego_speed=args.ego_speed)
     image_dir = args.image_dir or (str(Path(args.out)) + '.images')
     return BagSource(args.bag, image_dir, image_topic=args.image_topic,
                      pose_topic=args.pose_topic, num_waypoints=args.num_waypoints, dt=args.dt,
-                     split=args.split or 'bag', png_level=args.png_level, workers=args.workers)
+                     split=args.split or 'bag', png_level=args.png_level, workers=args.workers,
+                     ego_speed=args.ego_speed)
 
 
 def read_bins(path) -> CompactBins:

@@ -11,7 +11,8 @@ Preference pairs (``build_orpo``) have ``prompt``, ``chosen``, ``rejected`` (ass
 lists), ``images`` and ``meta``. The prompt text comes only from
 :mod:`offroad_vla_planner.prompting` and the completion text only from
 :func:`offroad_vla_planner.trajectory.format_completion`, so training sees what the node sends.
-Records reference images by path; nothing is decoded.
+Records reference images by path; nothing is decoded. A frame with a ``speed`` (a source
+opened with ``ego_speed``) has it in its prompt and in ``meta`` (``speed``, ``speed_prompt``).
 """
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from offroad_vla_planner.compact import CompactBins
-from offroad_vla_planner.prompting import check_mode, completion_messages, prompt_messages
+from offroad_vla_planner.prompting import (SPEED_PROMPT, check_mode, completion_messages,
+                                           prompt_messages)
 from offroad_vla_planner.trajectory import DEFAULT_DECIMALS, DEFAULT_DT, format_completion
 from offroad_vla_training.data.frames import Frame, SkipReport
 
@@ -39,6 +41,8 @@ def frame_meta(frame: Frame, **extra) -> Dict[str, object]:
             # local_path targets are spaced by distance, not time.
             'dt': None if frame.target == 'local_path' else float(frame.dt),
             'target': frame.target}
+    if frame.speed is not None:
+        meta.update(speed=float(frame.speed), speed_prompt=SPEED_PROMPT)
     meta.update(extra)
     return meta
 
@@ -46,7 +50,8 @@ def frame_meta(frame: Frame, **extra) -> Dict[str, object]:
 def _prompt(frame: Frame, mode: str, decimals: int, bins: Optional[CompactBins]) -> List[dict]:
     return prompt_messages(mode, num_waypoints=len(frame.waypoints),
                            dt=frame.dt if frame.dt else DEFAULT_DT, decimals=decimals,
-                           trajectory_format='text' if bins is None else 'compact')
+                           trajectory_format='text' if bins is None else 'compact',
+                           speed=frame.speed)
 
 
 def _format_meta(bins: Optional[CompactBins]) -> Dict[str, object]:
