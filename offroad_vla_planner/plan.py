@@ -37,7 +37,11 @@ class Plan:
 
 
 class Planner(Protocol):
-    """Anything that turns an RGB image (H, W, 3) uint8 into a Plan."""
+    """Anything that turns an RGB image (H, W, 3) uint8 into a Plan.
+
+    A planner whose prompt holds the vehicle's speed has ``ego_speed = True`` and is called
+    ``plan(image, speed=v)`` (m/s); the node gives it the speed from odometry.
+    """
 
     def plan(self, image_rgb: np.ndarray) -> Plan:
         ...

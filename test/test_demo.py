@@ -51,16 +51,34 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     assert base_info['taught'] and set(base_info['taught']) <= set(PRETRAIN_TASKS)
     assert all(p['chosen'] != p['rejected'] for p in pairs)
 
-    # records -> base -> adapters: the base is a full model, adapters are LoRA on it.
+    # The planning prompts end with the vehicle's speed, the one its poses give.
+    if scale.ego_speed:
+        for record in raw + refined + pairs:
+            said = f'The vehicle moves at {record["meta"]["speed"]:.1f} m/s.'
+            assert record['prompt'][-1]['content'][-1]['text'].endswith('\n' + said)
+        assert all('speed' not in r['meta'] for r in pretrain)
+
+    # records -> base -> arms: the base is a full model; arms are LoRA adapters on it or
+    # whole fine-tuned models (ORPO from SFT starting from the SFT arm's).
     assert (layout.models / 'base' / 'model.safetensors').is_file()
     for name, (kind, _, init) in demo.ADAPTERS.items():
-        config = json.loads((layout.models / name / 'adapter_config.json').read_text())
-        assert Path(config['base_model_name_or_path']).resolve() == (layout.models / 'base')
-        log = json.loads((layout.models / name / 'training_log.json').read_text())
+        folder = layout.models / name
+        log = json.loads((folder / 'training_log.json').read_text())
+        if scale.arm_modules == 'lora':
+            config = json.loads((folder / 'adapter_config.json').read_text())
+            assert Path(config['base_model_name_or_path']).resolve() == (layout.models / 'base')
+            assert bool(log['config'].get('init_adapter')) == bool(init)
+        else:
+            assert (folder / 'model.safetensors').is_file()
+            assert not (folder / 'adapter_config.json').exists()
+            start = layout.models / (init or 'base')
+            assert Path(log['config']['model_name_or_path']).resolve() == start
+        contract = json.loads((folder / 'answer_format.json').read_text())
+        assert contract['ego_speed'] is scale.ego_speed
         # Equal budgets: same steps and supervised (chosen) examples per step for every arm.
         assert log['global_step'] == scale.adapter_steps
         assert log['config']['per_device_train_batch_size'] == scale.batch_size
-        assert bool(log['config'].get('init_adapter')) == bool(init)
+        assert log['config']['train_modules'] == scale.arm_modules
 
     # adapters -> evaluate: every run scored the same held-out frames with its own model.
     keys = None
@@ -68,8 +86,12 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
         folder = demo.eval_dir(layout, name)
         content = json.loads((folder / 'metrics.json').read_text())
         assert content['metrics']['num_frames'] == scale.eval_frames
-        assert (content['run']['adapter'] or None) == (
-            str(layout.models / adapter) if adapter else None)
+        if adapter and scale.arm_modules == 'full':
+            assert content['run']['model'] == str(layout.models / adapter)
+            assert content['run']['adapter'] is None
+        else:
+            assert (content['run']['adapter'] or None) == (
+                str(layout.models / adapter) if adapter else None)
         run_keys = [r['key'] for r in _lines(folder / 'predictions.jsonl')]
         assert all(k.startswith('testing_') for k in run_keys)
         keys = keys or run_keys
@@ -84,6 +106,9 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     # The node's answer is its Path (the String may be empty for a barely trained model).
     answered = [r for r in _lines(node_dirs[0] / 'predictions.jsonl') if r['pred'] is not None]
     assert answered, 'the node answered no frame'
+    if scale.ego_speed:
+        # The node measured the speed from the bag's odometry for every frame.
+        assert len(answered) == scale.node_frames
 
     # report: both tables for every model, with the measured numbers of metrics.json.
     text = report.read_text()

@@ -185,7 +185,8 @@ def _world_balance(root: Path, scenes: Dict[str, int]) -> Dict[str, Dict[str, in
 
 
 def _records_jobs(layout: Layout, scale: DemoScale) -> List[Job]:
-    common = ['--dataset', layout.root, '--decimals', scale.decimals, '--no-progress']
+    common = ['--dataset', layout.root, '--decimals', scale.decimals, '--no-progress',
+              *(['--ego-speed'] if scale.ego_speed else [])]
     rec = layout.records
     jobs = []
     for language in ('raw', 'refined'):
@@ -289,16 +290,27 @@ def adapter_dir(layout: Layout, name: str, seed_index: int = 0) -> Path:
     return layout.models / (name if seed_index == 0 else f'{name}_seed{seed_index}')
 
 
+def arm_model_argv(layout: Layout, scale: DemoScale, name: str, k: int = 0) -> list:
+    """How a planner of arm ``name`` is loaded: the base model and its LoRA adapter, or the
+    arm's own whole model (``arm_modules`` 'full')."""
+    if scale.arm_modules == 'lora':
+        return ['--model', layout.models / 'base', '--adapter', adapter_dir(layout, name, k)]
+    return ['--model', adapter_dir(layout, name, k)]
+
+
 def _adapter_job(layout: Layout, scale: DemoScale, name: str, k: int) -> Job:
     kind, records, init = ADAPTERS[name]
     # Equal budgets: every arm sees adapter_steps x batch_size supervised (chosen) examples;
     # an ORPO step of batch_size pairs scores 2 x batch_size rows.
     extra = ['--seed', scale.seed + k]
-    if init:
+    start = layout.models / 'base'
+    if init and scale.arm_modules == 'lora':
         extra += ['--init_adapter', adapter_dir(layout, init, k)]
+    elif init:
+        start = adapter_dir(layout, init, k)  # the whole fine-tuned model
     return Job(adapter_dir(layout, name, k).name, _train_argv(
-        kind, layout.models / 'base', layout.records / records, adapter_dir(layout, name, k),
-        scale, scale.adapter_steps, scale.learning_rate, 'lora', extra),
+        kind, start, layout.records / records, adapter_dir(layout, name, k),
+        scale, scale.adapter_steps, scale.learning_rate, scale.arm_modules, extra),
         layout.logs / f'train_{adapter_dir(layout, name, k).name}.log')
 
 
@@ -346,13 +358,14 @@ def stage_evaluate(layout: Layout, scale: DemoScale) -> dict:
         for k in range(max(1, scale.seeds) if adapter else 1):
             out = eval_dir(layout, name, k)
             runs.setdefault(name, []).append(str(out))
-            argv = ['--dataset', layout.root, '--split', 'testing', '--model', model,
+            argv = ['--dataset', layout.root, '--split', 'testing',
                     '--out', out, '--name', name if k == 0 else f'{name} (seed {k})',
                     '--max-frames', scale.eval_frames, '--batch-size', 8, '--plots', 6,
                     '--device', 'cpu', '--no-progress']
             if adapter:
-                argv += ['--adapter', adapter_dir(layout, adapter, k)]
+                argv += arm_model_argv(layout, scale, adapter, k)
             else:
+                argv += ['--model', model]
                 # No adapter, no contract file: the settings the adapters are trained with.
                 argv += ['--decimals', scale.decimals]
                 if '--image-max-pixels' in options:
@@ -370,8 +383,8 @@ def stage_node(layout: Layout, scale: DemoScale) -> dict:
     jobs = []
     for bag in bags:
         name = f'ORPO through planner_node ({bag.name})'
-        argv = ['--bag', bag, '--through-node', '--model', layout.models / 'base',
-                '--adapter', layout.models / 'orpo', '--out', layout.evals / f'node_{bag.name}',
+        argv = ['--bag', bag, '--through-node', *arm_model_argv(layout, scale, 'orpo'),
+                '--out', layout.evals / f'node_{bag.name}',
                 '--name', name, '--max-frames', scale.node_frames, '--plots', 4,
                 '--device', 'cpu', '--no-progress']
         jobs.append(Job(name, module('offroad_vla_training.evaluate', *argv),

@@ -48,11 +48,17 @@ class DemoScale:
     # accuracy 0.84; 64 bins 1.39 m, 0.80 (text format 1.33 m, 0.84). Mean quantisation error
     # at 256: 2 cm in x and y.
     compact_bins: int = 256
+    # How the arms train: 'lora' (the paper's) or 'full' (every weight). The vehicle's speed
+    # in the prompt (``ego_speed``: records built with --ego-speed, the node reads odometry).
+    arm_modules: str = 'lora'
+    ego_speed: bool = False
 
     def __post_init__(self) -> None:
         if self.orpo_steps != self.adapter_steps:
             raise ValueError(f'equal budgets: orpo_steps ({self.orpo_steps}) must equal '
                              f'adapter_steps ({self.adapter_steps})')
+        if self.arm_modules not in ('lora', 'full'):
+            raise ValueError(f"arm_modules must be 'lora' or 'full', got {self.arm_modules!r}")
 
 
 # decimals=2 in 'full': at 1 decimal the first waypoints of a gentle turn round to 0.0 (57 %
@@ -79,7 +85,8 @@ SCALES = {
         width=128, height=96, node_drives=1, node_drive_frames=4,
         image_max_pixels=128 * 96, decimals=1, pretrain_steps=2, adapter_steps=2,
         orpo_steps=2, batch_size=2, learning_rate=1e-3, pretrain_learning_rate=1e-3,
-        lora_r=8, eval_frames=4, node_frames=3, pretrain_batch_size=2,
+        lora_r=8, eval_frames=4, node_frames=3, pretrain_batch_size=2, arm_modules='full',
+        ego_speed=True,
         model=dict(text_hidden_size=64, text_layers=1, num_attention_heads=2,
                    num_key_value_heads=1, head_dim=32, text_intermediate_size=128,
                    mrope_section=(8, 4, 4), vision_depth=1, vision_hidden_size=32,

@@ -519,8 +519,15 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         'taught') or {}
     for task, what in taught.items():
         lines.append(f'  - taught `{task}`: {what}')
-    lines.append(f'- Adapters: LoRA rank {scale.lora_r} on the decoder linear layers only '
-                 f'(vision tower frozen), lr {scale.learning_rate:g}, batch '
+    trained = (f'LoRA rank {scale.lora_r} on the decoder linear layers only (vision tower '
+               'frozen)' if scale.arm_modules == 'lora' else
+               'every weight of the base (full fine-tuning; with LoRA this tiny base does not '
+               'learn to read the speed in its prompt)')
+    if scale.ego_speed:
+        lines.append("- Prompts: every planning prompt ends with the vehicle's speed at the "
+                     "image time (from its poses; on the vehicle from odometry), so each arm's "
+                     "own floor is the straight line at that speed.")
+    lines.append(f'- Adapters: {trained}, lr {scale.learning_rate:g}, batch '
                  f'{scale.batch_size}, {scale.adapter_steps} steps for SFT and '
                  f'{scale.orpo_steps} for ORPO (each ORPO step scores chosen and rejected); '
                  'ORPO starts from the base model, as the paper\'s authors did. lr is '
