@@ -382,3 +382,48 @@ def test_a_setting_that_contradicts_the_contract_is_refused(budget_adapter, tiny
     assert code == 2
     assert f'num_waypoints=8 was asked for, but the model was trained with num_waypoints=' \
         f'{NUM_WAYPOINTS}' in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_speed_in_the_prompt_reaches_the_planner_unchanged(tiny_byte_model_dir, records,
+                                                               tmp_path):
+    """Records with the vehicle's speed (as ``build_sft --ego-speed`` writes them) train an
+    adapter whose contract says so; the planner then renders, for each record's speed, exactly
+    the prompt training saw, and refuses to plan without a speed."""
+    from offroad_vla_planner.answer_format import read_format
+    from offroad_vla_planner.model_io import render_prompt
+    from offroad_vla_planner.policy import VlaPlanner
+    from offroad_vla_planner.prompting import SPEED_PROMPT, speed_sentence
+    from offroad_vla_training.training.collate import render_texts
+
+    lines = []
+    for i, line in enumerate(records['sft'].read_text().splitlines()):
+        record = json.loads(line)
+        speed = round(2.0 + 0.737 * i, 3)
+        record['prompt'][-1]['content'][-1]['text'] += '\n' + speed_sentence(speed)
+        record['meta'].update(speed=speed, speed_prompt=SPEED_PROMPT)
+        lines.append(json.dumps(record))
+    speed_records = tmp_path / 'speed.jsonl'
+    speed_records.write_text('\n'.join(lines) + '\n')
+    out = tmp_path / 'adapter'
+    run(sft_args(tiny_byte_model_dir, {'sft': speed_records}, out, '--max_steps', '1',
+                 '--lora_r', '4', '--lora_alpha', '8'))
+    contract = read_format(out)
+    assert contract.ego_speed is True and contract.speed_prompt == SPEED_PROMPT
+
+    planner = VlaPlanner(str(tiny_byte_model_dir), adapter=str(out), device='cpu')
+    assert planner.ego_speed
+    image = np.zeros((64, 96, 3), np.uint8)
+    for line in lines:
+        record = json.loads(line)
+        trained, _ = render_texts(planner.processor, record['prompt'], record['completion'])
+        speed = record['meta']['speed']
+        assert render_prompt(planner.processor, planner.messages(speed=speed)) == trained
+        served = planner.processor.tokenizer.decode(
+            planner.model_inputs([image], speeds=[speed])['input_ids'][0])
+        assert served.endswith(trained.split('<|vision_end|>')[-1])
+    image = np.asarray(Image.open(json.loads(lines[0])['images'][0]).convert('RGB'))
+    with pytest.raises(ValueError, match='speed'):
+        planner.plan(image)
+    plan = planner.plan(image, speed=3.2)
+    assert plan.raw_text is not None and plan.num_generated_tokens > 0

@@ -50,6 +50,13 @@ class DemoScale:
     compact_bins: int = 256
     # How the arms train: 'lora' (the paper's) or 'full' (every weight). The vehicle's speed
     # in the prompt (``ego_speed``: records built with --ego-speed, the node reads odometry).
+    # Chosen on the validation split (compact arm, SFT on refined language, same base): without
+    # the speed, LoRA 300 steps 1.24-1.27 m L2 avg (floors 1.29-1.30 m). With it, LoRA 300
+    # steps 1.36 m and text LoRA 1.28 m: their final forward position ignores the speed
+    # (r -0.10 and 0.00), this tiny base does not learn to read a number in its prompt under
+    # LoRA. Full fine-tuning reads it: lr 5e-4 300 steps 0.91 m, 600 steps 0.64 m (failure
+    # 50 %), 900 steps 0.68 m; lr 2e-3 300 steps 0.94 m. The straight line at the frame's own
+    # speed scores 0.78 m (61.5 %) on those frames.
     arm_modules: str = 'lora'
     ego_speed: bool = False
 
@@ -70,9 +77,9 @@ SCALES = {
     'full': DemoScale(
         train_scenes=96, val_scenes=32, test_scenes=40, frames=16, eval_drive_frames=3,
         width=256, height=192,
-        image_max_pixels=128 * 96, decimals=2, pretrain_steps=800, adapter_steps=300,
-        orpo_steps=300, batch_size=8, learning_rate=4e-3, pretrain_learning_rate=1e-3,
-        lora_r=32, eval_frames=120, node_frames=40,
+        image_max_pixels=128 * 96, decimals=2, pretrain_steps=800, adapter_steps=600,
+        orpo_steps=600, batch_size=8, learning_rate=5e-4, pretrain_learning_rate=1e-3,
+        lora_r=32, eval_frames=120, node_frames=40, arm_modules='full', ego_speed=True,
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
                    num_key_value_heads=2, head_dim=32, text_intermediate_size=384,
                    mrope_section=(8, 4, 4), vision_depth=2, vision_hidden_size=64,
