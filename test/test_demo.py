@@ -61,7 +61,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     # records -> base -> arms: the base is a full model; arms are LoRA adapters on it or
     # whole fine-tuned models (ORPO from SFT starting from the SFT arm's).
     assert (layout.models / 'base' / 'model.safetensors').is_file()
-    for name, (kind, _, init) in demo.ADAPTERS.items():
+    for name, (kind, _, init) in demo.demo_adapters(scale).items():
         folder = layout.models / name
         log = json.loads((folder / 'training_log.json').read_text())
         if scale.arm_modules == 'lora':
@@ -82,7 +82,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
 
     # adapters -> evaluate: every run scored the same held-out frames with its own model.
     keys = None
-    for name, (adapter, *_) in demo.EVAL_RUNS.items():
+    for name, (adapter, *_) in demo.demo_eval_runs(scale).items():
         folder = demo.eval_dir(layout, name)
         content = json.loads((folder / 'metrics.json').read_text())
         assert content['metrics']['num_frames'] == scale.eval_frames
@@ -112,7 +112,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
 
     # report: both tables for every model, with the measured numbers of metrics.json.
     text = report.read_text()
-    for name in demo.EVAL_RUNS:
+    for name in demo.demo_eval_runs(scale):
         assert f'| {name} |' in text
     assert 'through planner_node' in text and 'training_curves.png' in text
     assert (out / 'figures' / 'training_curves.png').is_file()

@@ -18,11 +18,13 @@ changed or it is forced:
    (track edges at image rows, how high the track reaches, the track's shape in words),
    locating objects in metres, counting, and captions (``PRETRAIN_TASKS``; the stage info
    says what it was taught). The planning skill must come from the adapters.
-4. ``adapters``: LoRA on the decoder only, equal budgets (every arm the same steps and the
-   same number of supervised examples; an ORPO pair counts once): SFT on raw language, SFT
-   on refined language (in the paper's text format and in the compact one-token-per-coordinate
-   format), terrain-aware ORPO from the base model (as the paper's authors did) and ORPO from
-   the SFT-refined adapter; ``--seeds N`` trains each N times.
+4. ``adapters``: the arms, LoRA on the decoder only or every weight (``arm_modules``), equal
+   budgets (every arm the same steps and the same number of supervised examples; an ORPO pair
+   counts once): SFT on raw language, SFT on refined language, terrain-aware ORPO from the
+   base model (as the paper's authors did) and ORPO from the SFT-refined arm, all in
+   ``arm_format`` (the paper's text or the compact one-token-per-coordinate format), plus SFT
+   on refined language in the other format; ``--seeds N`` trains each N times. With
+   ``ego_speed`` every planning prompt ends with the vehicle's speed.
 5. ``evaluate``: every model on the held-out testing split, in-process: the untrained
    (random) model, the base model with the paper's in-context protocol and plain, and every
    arm (every seed).
@@ -184,6 +186,18 @@ def _world_balance(root: Path, scenes: Dict[str, int]) -> Dict[str, Dict[str, in
     return out
 
 
+def other_format(scale: DemoScale) -> str:
+    """The trajectory format of the one arm that compares formats (not ``arm_format``)."""
+    return 'text' if scale.arm_format == 'compact' else 'compact'
+
+
+def _format_argv(scale: DemoScale, trajectory_format: str) -> list:
+    if trajectory_format == 'text':
+        return []
+    # Bins fitted on the training trajectories: the same for every builder of the split.
+    return ['--trajectory-format', 'compact', '--compact-bins', scale.compact_bins]
+
+
 def _records_jobs(layout: Layout, scale: DemoScale) -> List[Job]:
     common = ['--dataset', layout.root, '--decimals', scale.decimals, '--no-progress',
               *(['--ego-speed'] if scale.ego_speed else [])]
@@ -192,18 +206,21 @@ def _records_jobs(layout: Layout, scale: DemoScale) -> List[Job]:
     for language in ('raw', 'refined'):
         jobs.append(Job(f'build_sft {language}', module(
             'offroad_vla_training.build_sft', *common, '--split', 'training', '--language',
-            language, '--out', rec / f'sft_{language}_train.jsonl',
+            language, *_format_argv(scale, scale.arm_format),
+            '--out', rec / f'sft_{language}_train.jsonl',
             '--report', rec / f'sft_{language}_train.report.json'),
             layout.logs / f'build_sft_{language}.log'))
-    # The compact trajectory format (one token per coordinate) on the same refined language.
-    jobs.append(Job('build_sft refined compact', module(
+    # The other trajectory format on the same refined language: the format comparison.
+    other = other_format(scale)
+    jobs.append(Job(f'build_sft refined {other}', module(
         'offroad_vla_training.build_sft', *common, '--split', 'training', '--language',
-        'refined', '--trajectory-format', 'compact', '--compact-bins', scale.compact_bins,
-        '--out', rec / 'sft_refined_compact_train.jsonl',
-        '--report', rec / 'sft_refined_compact_train.report.json'),
-        layout.logs / 'build_sft_refined_compact.log'))
+        'refined', *_format_argv(scale, other),
+        '--out', rec / f'sft_refined_{other}_train.jsonl',
+        '--report', rec / f'sft_refined_{other}_train.report.json'),
+        layout.logs / f'build_sft_refined_{other}.log'))
     jobs.append(Job('build_orpo', module(
-        'offroad_vla_training.build_orpo', *common, '--split', 'training', '--out',
+        'offroad_vla_training.build_orpo', *common, '--split', 'training',
+        *_format_argv(scale, scale.arm_format), '--out',
         rec / 'orpo_train.jsonl', '--report', rec / 'orpo_train.report.json'),
         layout.logs / 'build_orpo.log'))
     return jobs
@@ -275,14 +292,18 @@ def stage_base(layout: Layout, scale: DemoScale) -> dict:
             'task_examples': records.get('examples', {})}
 
 
-# name: (trainer, training records, adapter it starts from or None for the base model)
-ADAPTERS = {
-    'sft_raw': ('sft', 'sft_raw_train.jsonl', None),
-    'sft_refined': ('sft', 'sft_refined_train.jsonl', None),
-    'sft_refined_compact': ('sft', 'sft_refined_compact_train.jsonl', None),
-    'orpo': ('orpo', 'orpo_train.jsonl', None),
-    'orpo_from_sft': ('orpo', 'orpo_train.jsonl', 'sft_refined'),
-}
+def demo_adapters(scale: DemoScale) -> Dict[str, tuple]:
+    """The arms, name: (trainer, training records, arm it starts from or None for the base
+    model). The paper's arms write ``arm_format``; one more SFT arm on refined language writes
+    the other format."""
+    other = other_format(scale)
+    return {
+        'sft_raw': ('sft', 'sft_raw_train.jsonl', None),
+        'sft_refined': ('sft', 'sft_refined_train.jsonl', None),
+        f'sft_refined_{other}': ('sft', f'sft_refined_{other}_train.jsonl', None),
+        'orpo': ('orpo', 'orpo_train.jsonl', None),
+        'orpo_from_sft': ('orpo', 'orpo_train.jsonl', 'sft_refined'),
+    }
 
 
 def adapter_dir(layout: Layout, name: str, seed_index: int = 0) -> Path:
@@ -299,7 +320,7 @@ def arm_model_argv(layout: Layout, scale: DemoScale, name: str, k: int = 0) -> l
 
 
 def _adapter_job(layout: Layout, scale: DemoScale, name: str, k: int) -> Job:
-    kind, records, init = ADAPTERS[name]
+    kind, records, init = demo_adapters(scale)[name]
     # Equal budgets: every arm sees adapter_steps x batch_size supervised (chosen) examples;
     # an ORPO step of batch_size pairs scores 2 x batch_size rows.
     extra = ['--seed', scale.seed + k]
@@ -316,8 +337,9 @@ def _adapter_job(layout: Layout, scale: DemoScale, name: str, k: int) -> Job:
 
 def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
     seeds = max(1, scale.seeds)
-    first = [n for n, spec in ADAPTERS.items() if spec[2] is None and spec[0] == 'sft']
-    later = [n for n in ADAPTERS if n not in first]
+    arms = demo_adapters(scale)
+    first = [n for n, spec in arms.items() if spec[2] is None and spec[0] == 'sft']
+    later = [n for n in arms if n not in first]
     seconds = {}
     # SFT arms first (ORPO from the SFT-refined adapter needs it), then both ORPO arms.
     for wave in (first, later):
@@ -327,20 +349,22 @@ def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
             'examples_per_arm': scale.adapter_steps * scale.batch_size,
             'arms': {n: {'trainer': kind, 'records': rec, 'init': init or 'base model',
                          'folders': [str(adapter_dir(layout, n, k)) for k in range(seeds)]}
-                     for n, (kind, rec, init) in ADAPTERS.items()}}
+                     for n, (kind, rec, init) in arms.items()}}
 
 
-EVAL_RUNS = {
-    # name in the tables: (adapter, baseline in-context demos[, model folder under models/])
-    'Untrained model (random weights)': (None, False, 'untrained'),
-    'Base model + in-context demos': (None, True),
-    'Base model (no adapter)': (None, False),
-    'SFT, raw language': ('sft_raw', False),
-    'SFT, refined language': ('sft_refined', False),
-    'SFT, refined language, compact format': ('sft_refined_compact', False),
-    'Terrain-aware ORPO': ('orpo', False),
-    'ORPO from SFT-refined adapter': ('orpo_from_sft', False),
-}
+def demo_eval_runs(scale: DemoScale) -> Dict[str, tuple]:
+    """name in the tables: (arm, baseline in-context demos[, model folder under models/])."""
+    other = other_format(scale)
+    return {
+        'Untrained model (random weights)': (None, False, 'untrained'),
+        'Base model + in-context demos': (None, True),
+        'Base model (no adapter)': (None, False),
+        'SFT, raw language': ('sft_raw', False),
+        'SFT, refined language': ('sft_refined', False),
+        f'SFT, refined language, {other} format': (f'sft_refined_{other}', False),
+        'Terrain-aware ORPO': ('orpo', False),
+        'ORPO from SFT-refined adapter': ('orpo_from_sft', False),
+    }
 
 
 def _evaluate_options() -> set:
@@ -352,7 +376,7 @@ def _evaluate_options() -> set:
 def stage_evaluate(layout: Layout, scale: DemoScale) -> dict:
     jobs, runs = [], {}
     options = _evaluate_options()
-    for name, spec in EVAL_RUNS.items():
+    for name, spec in demo_eval_runs(scale).items():
         adapter, baseline = spec[0], spec[1]
         model = layout.models / (spec[2] if len(spec) > 2 else 'base')
         for k in range(max(1, scale.seeds) if adapter else 1):
@@ -395,7 +419,7 @@ def stage_node(layout: Layout, scale: DemoScale) -> dict:
 def stage_report(layout: Layout, scale: DemoScale) -> dict:
     from offroad_vla_training.evaluation.report import write_report
 
-    path = write_report(layout, scale, EVAL_RUNS, ADAPTERS)
+    path = write_report(layout, scale, demo_eval_runs(scale), demo_adapters(scale))
     return {'report': str(path)}
 
 

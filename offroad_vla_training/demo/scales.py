@@ -59,11 +59,19 @@ class DemoScale:
     # speed scores 0.78 m (61.5 %) on those frames.
     arm_modules: str = 'lora'
     ego_speed: bool = False
+    # The trajectory format of the paper's arms (raw and refined SFT, both ORPO arms); one
+    # more SFT arm on refined language writes the other format. With the speed in the prompt
+    # the text-format arms of this tiny base ignore it (final forward position against the
+    # speed: r -0.18-0.11 on the test drives, full fine-tuning, 600 steps; the compact arm
+    # 0.95), so the full demo's arms write the compact format.
+    arm_format: str = 'text'
 
     def __post_init__(self) -> None:
         if self.orpo_steps != self.adapter_steps:
             raise ValueError(f'equal budgets: orpo_steps ({self.orpo_steps}) must equal '
                              f'adapter_steps ({self.adapter_steps})')
+        if self.arm_format not in ('text', 'compact'):
+            raise ValueError(f"arm_format must be 'text' or 'compact', got {self.arm_format!r}")
         if self.arm_modules not in ('lora', 'full'):
             raise ValueError(f"arm_modules must be 'lora' or 'full', got {self.arm_modules!r}")
 
@@ -80,6 +88,7 @@ SCALES = {
         image_max_pixels=128 * 96, decimals=2, pretrain_steps=800, adapter_steps=600,
         orpo_steps=600, batch_size=8, learning_rate=5e-4, pretrain_learning_rate=1e-3,
         lora_r=32, eval_frames=120, node_frames=40, arm_modules='full', ego_speed=True,
+        arm_format='compact',
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
                    num_key_value_heads=2, head_dim=32, text_intermediate_size=384,
                    mrope_section=(8, 4, 4), vision_depth=2, vision_hidden_size=64,
@@ -93,7 +102,7 @@ SCALES = {
         image_max_pixels=128 * 96, decimals=1, pretrain_steps=2, adapter_steps=2,
         orpo_steps=2, batch_size=2, learning_rate=1e-3, pretrain_learning_rate=1e-3,
         lora_r=8, eval_frames=4, node_frames=3, pretrain_batch_size=2, arm_modules='full',
-        ego_speed=True,
+        ego_speed=True, arm_format='compact',
         model=dict(text_hidden_size=64, text_layers=1, num_attention_heads=2,
                    num_key_value_heads=1, head_dim=32, text_intermediate_size=128,
                    mrope_section=(8, 4, 4), vision_depth=1, vision_hidden_size=32,

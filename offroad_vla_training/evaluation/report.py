@@ -62,7 +62,7 @@ def training_curves(layout, names: Dict[str, str], out: Path) -> Optional[Path]:
         plt.close(fig)
         return None
     axes[0].set_title('Pretraining of the demo base model (captions)')
-    axes[1].set_title('LoRA adapters (decoder only)')
+    axes[1].set_title('The arms (SFT and ORPO)')
     for ax in axes:
         ax.set_xlabel('optimizer step')
         ax.set_ylabel('loss')
@@ -183,8 +183,8 @@ def _spec(value) -> Tuple[Optional[str], bool]:
 
 
 def _arm_kind(adapter: str, adapters: Dict[str, tuple]) -> Tuple[Optional[str], Optional[str]]:
-    """(sft|orpo, raw|refined[, compact]) of an adapter from the demo's ``ADAPTERS``
-    table."""
+    """(sft|orpo, raw|refined[, compact|text]) of an arm from the demo's arms table
+    (``demo_adapters``)."""
     spec = adapters.get(adapter)
     if isinstance(spec, dict):
         kind, records = spec.get('kind'), str(spec.get('records', ''))
@@ -194,9 +194,10 @@ def _arm_kind(adapter: str, adapters: Dict[str, tuple]) -> Tuple[Optional[str], 
         kind, records = ('orpo' if 'orpo' in adapter else 'sft'), adapter
     text = f'{adapter} {records}'
     language = 'raw' if 'raw' in text else 'refined'
-    # The compact format is this project's addition, not one of the paper's arms: the paper's
-    # directions compare the text-format runs.
-    return kind, language + (', compact' if 'compact' in text else '')
+    # The arm in the other trajectory format (``sft_refined_<format>``) is this project's
+    # format comparison, not one of the paper's arms: the paper's directions compare the rest.
+    fmt = next((f for f in ('compact', 'text') if adapter.endswith('_' + f)), None)
+    return kind, language + (f', {fmt}' if fmt else '')
 
 
 def _load_run(run: MeasuredRun) -> MeasuredRun:
@@ -488,14 +489,17 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     stages = {p.stem: _load(p) or {} for p in sorted(layout.stages.glob('*.json'))}
 
     figures = layout.out / 'figures'
-    curves = training_curves(layout, {'base': 'base (full, captions)', 'sft_raw': 'SFT raw',
-                                      'sft_refined': 'SFT refined',
-                                      'sft_refined_compact': 'SFT refined, compact',
-                                      'orpo': 'ORPO'},
-                             figures / 'training_curves.png')
+    labels = {'sft_raw': 'SFT raw', 'sft_refined': 'SFT refined',
+              'sft_refined_compact': 'SFT refined, compact',
+              'sft_refined_text': 'SFT refined, text', 'orpo': 'ORPO'}
+    curves = training_curves(layout, {'base': 'base (full, captions)', **{
+        name: label for name, label in labels.items() if name in adapters}},
+        figures / 'training_curves.png')
     lines = ['# offroad_vla_planner demo report', '',
              'The whole method on the embedded synthetic off-road world, on this machine, '
-             'with no downloads: data -> refined language -> SFT and ORPO LoRA adapters -> '
+             'with no downloads: data -> refined language -> SFT and ORPO arms ('
+             + ('LoRA adapters' if scale.arm_modules == 'lora' else 'whole fine-tuned models')
+             + ') -> '
              'evaluation in-process and through `planner_node` over DDS. Every number below '
              'was measured in this run.', '']
     lines += ['## What ran', '']
@@ -527,16 +531,20 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         lines.append("- Prompts: every planning prompt ends with the vehicle's speed at the "
                      "image time (from its poses; on the vehicle from odometry), so each arm's "
                      "own floor is the straight line at that speed.")
-    lines.append(f'- Adapters: {trained}, lr {scale.learning_rate:g}, batch '
+    lines.append(f'- Arms: {trained}, lr {scale.learning_rate:g}, batch '
                  f'{scale.batch_size}, {scale.adapter_steps} steps for SFT and '
                  f'{scale.orpo_steps} for ORPO (each ORPO step scores chosen and rejected); '
                  'ORPO starts from the base model, as the paper\'s authors did. lr is '
                  f'{scale.learning_rate / 1e-4:g}x the paper\'s 1e-4 because this base model '
                  'is tiny and trained from scratch; it is the same for all adapters.')
-    lines.append(f'- Trajectories: 8 waypoints at 0.5 s, {scale.decimals} decimal(s), images '
-                 f'resized to {scale.image_max_pixels} pixels; the compact-format arm writes '
-                 f'one token per coordinate from {scale.compact_bins} bins per axis (ranges '
-                 'fitted on the training trajectories) instead of digits.')
+    compact_arms = ('the paper\'s arms write' if scale.arm_format == 'compact' else
+                    'the compact-format arm writes')
+    lines.append(f'- Trajectories: 8 waypoints at 0.5 s, images resized to '
+                 f'{scale.image_max_pixels} pixels; {compact_arms} one token per coordinate '
+                 f'from {scale.compact_bins} bins per axis (ranges fitted on the training '
+                 f'trajectories), the ' + ('text-format arm' if scale.arm_format == 'compact'
+                                           else 'others') + f' digits with {scale.decimals} '
+                 'decimal(s).')
     lines += ['', '## Timings', '', '| Stage | Seconds |', '|---|---:|']
     total = 0.0
     for stage, info in stages.items():
@@ -592,11 +600,14 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     if 'Terrain-aware ORPO' in by_name and 'SFT, refined language' in by_name:
         lines.append('- ' + _compare('ORPO', by_name['Terrain-aware ORPO'], 'refined SFT',
                                      by_name['SFT, refined language']))
-    text, compact = 'SFT, refined language', 'SFT, refined language, compact format'
-    if text in by_name and compact in by_name:
-        lines.append('- ' + _compare('Compact format', by_name[compact], 'text format',
-                                     by_name[text]) + ' ' + _decode_costs(
-            {name: eval_dir(layout, name) for name in (compact, text)}))
+    main = 'SFT, refined language'
+    for fmt, main_fmt in (('compact', 'text'), ('text', 'compact')):
+        other = f'{main}, {fmt} format'
+        if main in by_name and other in by_name:
+            lines.append('- ' + _compare(f'{fmt.capitalize()} format', by_name[other],
+                                         f'{main_fmt} format', by_name[main]) + ' '
+                         + _decode_costs({name: eval_dir(layout, name)
+                                          for name in (other, main)}))
     for name, metrics in runs:
         if metrics['num_frames'] and metrics['num_parse_failures'] == metrics['num_frames']:
             lines.append(f'- {name}: no answer held a trajectory ({metrics["num_frames"]} of '
