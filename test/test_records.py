@@ -279,9 +279,13 @@ def test_ego_speed_bag_records_match_the_recorded_twist(synthetic_root, tmp_path
 
     bag = sorted((synthetic_root.parent / 'bags' / 'training').iterdir())[0]
     out = tmp_path / 'bag.jsonl'
-    assert run(['--bag', bag, '--ego-speed', '--out', out, '--limit', '12']) == 0
+    report = tmp_path / 'bag.report.json'
+    assert run(['--bag', bag, '--ego-speed', '--out', out, '--limit', '12',
+                '--report', report]) == 0
     records = read_jsonl(out)
     assert len(records) == 12
+    # The first image too: its window starts at the first pose, as the node measures it.
+    assert 'no speed' not in json.dumps(json.loads(report.read_text())['skips'])
     twist = {}
     with AnyReader([bag]) as reader:
         odom = [c for c in reader.connections if c.topic == '/odom']

@@ -452,17 +452,26 @@ class _Converter:
 
     def speeds(self, items: List[_Pending]) -> List[Optional[float]]:
         """Each image's speed (m/s) from its poses ``SPEED_HALF_WINDOW_NS`` before and after
-        it (``poses.window_speeds``); None where they are not there."""
-        times = (np.array([item.stamp_ns for item in items], dtype=np.int64)[:, None]
-                 + np.array([-SPEED_HALF_WINDOW_NS, SPEED_HALF_WINDOW_NS]))
+        it, the window starting no earlier than the first pose (``poses.window_speeds``, as
+        the node measures it); None where the poses are not there."""
+        if self.use_tf and self.chain is None:
+            return [None] * len(items)
+        tracks = ([self.track] if not self.use_tf else
+                  [self.tf.dynamic[f] for f, _ in self.chain if f in self.tf.dynamic])
+        firsts = [int(t[0]) for t in (track.arrays()[0] for track in tracks) if len(t)]
+        stamps = np.array([item.stamp_ns for item in items], dtype=np.int64)
+        # Poses a pending image needs are never forgotten (``decide``), so only the first
+        # images of the log can have a window that starts before the first pose.
+        start = stamps - SPEED_HALF_WINDOW_NS
+        if firsts:
+            start = np.maximum(start, max(firsts))
+        times = np.stack([np.minimum(start, stamps), stamps + SPEED_HALF_WINDOW_NS], axis=1)
         if not self.use_tf:
             positions, _, problems = self.track.sample(times, self.max_gap_ns)
-        elif self.chain is None:
-            return [None] * len(items)
         else:
             positions, _, problems = self.tf.sample(self.chain, times, self.max_gap_ns)
         speed = np.linalg.norm(positions[:, 1] - positions[:, 0], axis=1) / (
-            2 * SPEED_HALF_WINDOW_NS / 1e9)
+            (times[:, 1] - times[:, 0]) / 1e9)
         return [None if problem is not None else round(float(v), 3)
                 for v, problem in zip(speed, problems)]
 
