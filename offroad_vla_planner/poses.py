@@ -170,6 +170,29 @@ class OdometryBuffer:
             self._stamps.clear()
             self._poses.clear()
 
+    def _wait_for(self, stamp_ns: int, timeout_s: float) -> Tuple[int, int]:
+        """Under the lock: wait up to ``timeout_s`` for a sample at or after ``stamp_ns``;
+        returns the (newest, oldest) stamps held.
+
+        Raises:
+            PoseUnavailable: no odometry received at all.
+        """
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while not self._stamps or self._stamps[-1] < stamp_ns:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            self._cond.wait(left)
+        if not self._stamps:
+            raise PoseUnavailable('no odometry received yet')
+        return self._stamps[-1], self._stamps[0]
+
+    @staticmethod
+    def _check_not_older(stamp_ns: int, oldest: int) -> None:
+        if stamp_ns < oldest:
+            raise PoseUnavailable(f'image stamp is {(oldest - stamp_ns) / 1e9:.3f} s older '
+                                  f'than the oldest odometry kept')
+
     def transform_at(self, stamp_ns: int, timeout_s: float = 0.0) -> RigidTransform:
         """The pose at ``stamp_ns``, waiting up to ``timeout_s`` for a sample at or after it.
 
@@ -178,23 +201,13 @@ class OdometryBuffer:
                 after it arrived in time, or the samples around it are too far apart.
         """
         stamp_ns = int(stamp_ns)
-        deadline = time.monotonic() + max(0.0, timeout_s)
         with self._cond:
-            while not self._stamps or self._stamps[-1] < stamp_ns:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._cond.wait(left)
-            if not self._stamps:
-                raise PoseUnavailable('no odometry received yet')
-            newest, oldest = self._stamps[-1], self._stamps[0]
+            newest, oldest = self._wait_for(stamp_ns, timeout_s)
             if stamp_ns > newest:
                 raise PoseUnavailable(
                     f'no odometry at or after the image stamp within {timeout_s:g} s (newest '
                     f'sample {(stamp_ns - newest) / 1e9:.3f} s older than the image)')
-            if stamp_ns < oldest:
-                raise PoseUnavailable(f'image stamp is {(oldest - stamp_ns) / 1e9:.3f} s older '
-                                      f'than the oldest odometry kept')
+            self._check_not_older(stamp_ns, oldest)
             i = bisect.bisect_left(self._stamps, stamp_ns)
             if self._stamps[i] == stamp_ns:
                 p, q = self._poses[i]
@@ -222,24 +235,14 @@ class OdometryBuffer:
         stamp_ns = int(stamp_ns)
         half_ns = int(round(SPEED_HALF_WINDOW_S * 1e9))
         end_ns = stamp_ns + half_ns
-        deadline = time.monotonic() + max(0.0, timeout_s)
         with self._cond:
-            while not self._stamps or self._stamps[-1] < end_ns:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._cond.wait(left)
-            if not self._stamps:
-                raise PoseUnavailable('no odometry received yet')
-            newest, oldest = self._stamps[-1], self._stamps[0]
+            newest, oldest = self._wait_for(end_ns, timeout_s)
             if newest < end_ns:
                 raise PoseUnavailable(
                     f'no odometry {SPEED_HALF_WINDOW_S:g} s after the image stamp within '
                     f'{timeout_s:g} s (newest sample {(newest - stamp_ns) / 1e9:+.3f} s from '
                     f'the image)')
-            if stamp_ns < oldest:
-                raise PoseUnavailable(f'image stamp is {(oldest - stamp_ns) / 1e9:.3f} s older '
-                                      f'than the oldest odometry kept')
+            self._check_not_older(stamp_ns, oldest)
             # The samples window_speeds interpolates between: from the one at or before the
             # window's start to the one at or after its end (the window's ends are inside).
             first = bisect.bisect_right(self._stamps, max(stamp_ns - half_ns, oldest)) - 1

@@ -92,6 +92,11 @@ class SkipReport:
     def keep(self) -> None:
         self.kept += 1
 
+    def drop(self, key: str, reason: str, category: Optional[str] = None) -> None:
+        """Skip a frame already counted as kept (a later stage found it unusable)."""
+        self.kept -= 1
+        self.skip(key, reason, category=category or reason.split(' (')[0])
+
     def add_skips(self, other: 'SkipReport') -> None:
         """Count the skips of ``other`` here too (its kept frames are not added)."""
         self.counts.update(other.counts)

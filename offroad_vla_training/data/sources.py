@@ -26,8 +26,7 @@ def speed_frames(frames: Iterable[Frame], ego_speed: bool, report: Optional[Skip
             frame.speed = None
         elif frame.speed is None:
             if report is not None:
-                report.kept -= 1
-                report.skip(frame.key, 'no speed at the image time (needs poses around it)',
+                report.drop(frame.key, 'no speed at the image time (needs poses around it)',
                             category='no speed')
             continue
         yield frame

@@ -45,7 +45,7 @@ from offroad_vla_training.data.sources import chunks
 from offroad_vla_training.records.build_sft import Describer, source_and_describer
 from offroad_vla_training.records.cli import (add_source_arguments, atomic_output,
                                               bins_from_args, check_arguments, write_report)
-from offroad_vla_training.records.format import drop, dumps, preference_record
+from offroad_vla_training.records.format import dumps, preference_record
 from offroad_vla_training.records.preference import (DEFAULT_EXCLUDE_S, DEFAULT_LAMBDA_GEO,
                                                      DEFAULT_MIN_DZ, FLIP_PIVOTS, SCENE_WINDOW_S,
                                                      distances, frame_times, negatives, z_flip)
@@ -77,7 +77,7 @@ def _spooled_sequences(frames: Iterable[Frame], describer: Describer, report: Sk
             kept = []
             for frame, (text, meta) in zip(chunk, describer.many(chunk)):
                 if text is None:
-                    drop(report, frame.key, meta['reason'])
+                    report.drop(frame.key, meta['reason'])
                     continue
                 pickle.dump((frame, text, meta), spool, protocol=pickle.HIGHEST_PROTOCOL)
                 stamps.append(frame.timestamp)
@@ -128,7 +128,7 @@ def build_orpo(source, out, describer: Describer, lambda_geo: float = DEFAULT_LA
                 frame, text, meta = pickle.load(spool)
                 kind = found.kind[i]
                 if not kind:
-                    drop(report, frame.key, no_negative)
+                    report.drop(frame.key, no_negative)
                     continue
                 extra = settings if kind == 'hard' else {'pivot': flip_pivot,
                                                          'min_dz': float(min_dz)}

@@ -27,7 +27,7 @@ from offroad_vla_training.language.motion import MotionPool
 from offroad_vla_training.records.cli import (add_source_arguments, atomic_output,
                                               bins_from_args, check_arguments,
                                               source_from_args, write_report)
-from offroad_vla_training.records.format import drop, dumps, sft_record
+from offroad_vla_training.records.format import dumps, sft_record
 
 
 class Describer:
@@ -129,7 +129,7 @@ def build_sft(source, out, describer: Describer, decimals: int = 2,
                                              None if limit is None else limit - written, bins)
             handle.write(text)
             for key, reason in dropped:
-                drop(report, key, reason)
+                report.drop(key, reason)
             written += count
             if limit is not None and written >= limit:
                 break

@@ -27,7 +27,7 @@ from offroad_vla_planner.compact import CompactBins
 from offroad_vla_planner.prompting import (SPEED_PROMPT, check_mode, completion_messages,
                                            prompt_messages)
 from offroad_vla_planner.trajectory import DEFAULT_DECIMALS, DEFAULT_DT, format_completion
-from offroad_vla_training.data.frames import Frame, SkipReport
+from offroad_vla_training.data.frames import Frame
 
 # ---------------------------------------------------------------------------------------------
 # Records (pure functions of a frame and its text)
@@ -93,12 +93,6 @@ def preference_record(frame: Frame, description: str, rejected_waypoints,
             'images': [os.path.abspath(frame.image_path)],
             'meta': frame_meta(frame, mode=mode, decimals=decimals, **_format_meta(bins),
                                **meta)}
-
-
-def drop(report: SkipReport, key: str, reason: str, category: Optional[str] = None) -> None:
-    """Skip a frame the source already counted as kept."""
-    report.kept -= 1
-    report.skip(key, reason, category=category or reason.split(' (')[0])
 
 
 def dumps(record: dict) -> str:
