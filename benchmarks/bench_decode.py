@@ -6,28 +6,21 @@
 One run, one model, one machine, every figure measured side by side (variants interleaved,
 best of ``--repeats``):
 
-1. Tokens with the real Qwen3 tokenizer for the real ORAD-3D samples (8 waypoints): answer
-   tokens per mode and decimals, the share the token grammar forces (the marker, ``.`` after a
-   leading ``0``, the closing ``]``, end of sequence) and so the decoder passes an answer needs.
-2. A randomly initialised Qwen3-VL with the real 2B architecture (``Qwen/Qwen3-VL-2B-Instruct``
-   dimensions; bf16 on GPU; on CPU the same layers at reduced depth, ``--text-layers`` /
-   ``--vision-depth``), teacher-forced to real answers (random weights would write nothing of
-   real length): per mode, vision / prefill / decode milliseconds per plan, plans per second,
-   decoder passes per plan and the forced share, for
-   - ``today``: ``model.generate`` one token per pass with the step-by-step logits processor,
-   - the decode loop step by step (``jump_forward=False``), with jump-forward, with a static
-     cache, and with torch.compile over it (default on CUDA; ``--compile on`` on CPU, where
-     compiling takes minutes),
-   and the decode-phase ratio of each against today's (on CPU the 151,936-row output layer
-   is most of a reduced-depth step).
-3. Batched evaluation throughput (left-padded batch of ``--batch`` images, trajectory_only):
-   today's batched generate, the loop one plan at a time, the loop batched.
-4. Constrained-decoding overhead per token: the loop step by step with the grammar (the
-   row of section 2) vs without any constraint on the very same tokens, and the time inside
-   the constraint.
-5. The compact trajectory format (one token per coordinate) on the same model, images and
-   samples: tokens, decoder passes and decode milliseconds per plan, step by step and with
-   jump-forward, against the text format's rows of section 2.
+1. Tokens (real Qwen3 tokenizer, real ORAD-3D answers, 8 waypoints) per mode and decimals,
+   and the share the token grammar forces (marker, ``.`` after a leading ``0``, ``]``, EOS).
+2. A random Qwen3-VL of the real 2B architecture (``Qwen/Qwen3-VL-2B-Instruct`` dimensions;
+   bf16 on GPU; on CPU at reduced depth, ``--text-layers`` / ``--vision-depth``),
+   teacher-forced to real answers (random weights write nothing of real length): per mode,
+   vision / prefill / decode ms per plan, plans/s, decoder passes and the forced share, for
+   ``today`` (``model.generate`` with the step-by-step logits processor) and the decode loop
+   step by step, with jump-forward, with a static cache and with torch.compile over it
+   (default on CUDA; ``--compile on`` on CPU), each as a decode-phase ratio to ``today``.
+3. Batched evaluation (left-padded ``--batch`` images, trajectory_only): today's batched
+   generate, the loop one plan at a time, the loop batched.
+4. Constrained-decoding overhead per token: the loop with the grammar vs without any
+   constraint on the very same tokens, and the time inside the constraint.
+5. The compact format (one token per coordinate) on the same model, images and samples:
+   tokens, passes and decode ms per plan against the text format's rows of section 2.
 """
 from __future__ import annotations
 

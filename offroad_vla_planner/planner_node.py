@@ -6,8 +6,9 @@ Run it as ``ros2 run offroad_vla_planner planner_node --ros-args -p adapter:=...
 constructor argument, so tests and benchmarks run it with a test double; only when none is
 given does it load the VLM (``offroad_vla_planner.policy.VlaPlanner``, imported lazily so a
 double needs no torch). The node is assembled from parts: this module (parameters, loading,
-scheduling), ``node_output`` (what it publishes), ``node_diagnostics`` (its health),
-``node_lifecycle`` (the managed node) and ``node_run`` (the process).
+scheduling), ``node_odometry`` (pose and speed from odometry), ``node_output`` (what it
+publishes), ``node_diagnostics`` (its health), ``node_lifecycle`` (the managed node) and
+``node_run`` (the process).
 
 Start-up: the node comes up at once (parameters, diagnostics, signal handling); the model loads
 in the background (plain mode; diagnostics say "loading", a failed load exits 1 with one
@@ -37,7 +38,7 @@ adapter's contract) is called ``plan(rgb, speed=v)``, any other ``plan(rgb)``. T
 subscribes to ``odom_topic`` whatever ``output_frame`` is and measures ``v`` from the odometry
 positions exactly as the training records do (``poses.window_speeds``: the distance between
 the positions ``poses.SPEED_HALF_WINDOW_S`` before and after the image stamp over the time
-between them, rounded to the records' ``SPEED_DECIMALS``; never the Odometry twist, which
+between them, rounded as the records round it; never the Odometry twist, which
 many publishers leave zero). It waits up to ``odom_timeout_s`` for odometry that far after
 the image stamp, so planning starts at least that long after the image was taken. Without a
 speed (no odometry, too old, a gap) the frame is not planned: it is counted
@@ -75,16 +76,13 @@ from offroad_vla_planner.node_parameters import (FLOAT_PARAMETERS, PARAMETERS, R
                                                  TOPIC_PARAMETERS, as_float_parameter, descriptor,
                                                  type_problem, validate_parameter)
 from offroad_vla_planner.node_diagnostics import NodeDiagnostics
+from offroad_vla_planner.node_odometry import NodeOdometry
 from offroad_vla_planner.node_output import NodeIo, NodeOutputs
 from offroad_vla_planner.node_run import NODE_NAME, STOP_TIMEOUT_S, PlannerLoadError
 from offroad_vla_planner.node_state import LOG_THROTTLE_S, CameraFrame, LatestSlot, NodeStats
 from offroad_vla_planner.plan import Plan, Planner
 from offroad_vla_planner.poses import OdometryBuffer, PoseUnavailable
 from offroad_vla_planner.trajectory import DEFAULT_DT, DEFAULT_NUM_WAYPOINTS
-
-# Decimals the training records keep of a frame's speed (``round(speed, 3)`` in the ORAD-3D
-# and bag readers): the prompt is formatted from that value, so the node rounds alike.
-SPEED_DECIMALS = 3
 
 
 def input_topic(image_topic: str, compressed: bool) -> str:
@@ -101,7 +99,7 @@ def sensor_qos(depth: int = 1) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
+class PlannerNode(NodeDiagnostics, NodeOdometry, NodeOutputs, Node):
     """Plans on the newest camera frame and publishes Path, reasoning, markers, diagnostics.
 
     Args:
@@ -471,35 +469,6 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
         except Exception as exc:  # noqa: BLE001 - no message may take the node down
             self._reject('exception', f'{type(exc).__name__} while checking: {exc}')
 
-    def _on_odometry(self, msg: Odometry) -> None:
-        try:
-            source = self._pose_source
-            if source is None:
-                return
-            problem = None
-            # Without output_frame (odometry only for the speed) any fixed frame will do.
-            if self._output_frame and \
-                    msg.header.frame_id.lstrip('/') != self._output_frame.lstrip('/'):
-                problem = (f'odometry is in {msg.header.frame_id!r}, output_frame is '
-                           f'{self._output_frame!r}')
-            elif msg.child_frame_id and msg.child_frame_id.lstrip('/') != str(
-                    self._params['frame_id']).lstrip('/'):
-                problem = (f'odometry is of {msg.child_frame_id!r}, frame_id is '
-                           f'{self._params["frame_id"]!r}')
-            elif msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
-                problem = 'odometry stamp is zero'
-            if problem is None:
-                p, q = msg.pose.pose.position, msg.pose.pose.orientation
-                source.add(messages.stamp_ns(msg.header.stamp), (p.x, p.y, p.z),
-                           (q.x, q.y, q.z, q.w))
-                return
-        except Exception as exc:  # noqa: BLE001
-            problem = f'{type(exc).__name__}: {exc}'
-        with self._stats.lock:
-            self._stats.odom_rejected += 1
-        self.get_logger().warning(f'ignoring odometry: {problem}',
-                                  throttle_duration_sec=LOG_THROTTLE_S)
-
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._camera_info = msg
 
@@ -603,20 +572,6 @@ class PlannerNode(NodeDiagnostics, NodeOutputs, Node):
                 float(timings.get('decode_s', math.nan))))
         if self._params['debug_image']:
             self._publish_debug(frame, rgb, plan if problem is None else None)
-
-    def _speed_at(self, frame: CameraFrame) -> float:
-        """The vehicle's speed (m/s) at the frame's stamp from the odometry positions, as the
-        training records have it (``OdometryBuffer.speed_at``, rounded alike).
-
-        Raises:
-            PoseUnavailable: no speed can be measured (the message says why).
-        """
-        source = self._pose_source
-        if source is None:
-            raise PoseUnavailable('no odometry subscription')
-        speed = source.speed_at(messages.stamp_ns(frame.stamp),
-                                float(self._params['odom_timeout_s']))
-        return round(speed, SPEED_DECIMALS)
 
     def _count_error(self, text: str) -> None:
         with self._stats.lock:

@@ -40,6 +40,7 @@ ROS_MODULES = frozenset({
     'offroad_vla_planner.planner_node',
     'offroad_vla_planner.node_diagnostics',
     'offroad_vla_planner.node_output',
+    'offroad_vla_planner.node_odometry',
     'offroad_vla_planner.node_lifecycle',
     'offroad_vla_planner.node_run',
     'offroad_vla_planner.node_parameters',

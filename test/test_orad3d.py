@@ -252,13 +252,10 @@ def test_poses_header_line_and_bad_lines(mini, tmp_path):
         assert len(poses) == len(clean) - 1 and len(poses.bad_ms) == int(kept_ts)
 
 
-def test_one_calibration_text_is_parsed_once_per_sequence(mini):
+def test_each_frame_carries_its_own_calibration_file(mini):
     root, _ = mini
-    frames = list(orad3d.OradDataset(root).iter_frames('training'))
-    by_sequence = {}
-    for f in frames:
-        by_sequence.setdefault(f.sequence, set()).add(id(f.calib))
-    assert all(len(ids) == 1 for ids in by_sequence.values())  # the files are identical
-    assert not frames[0].calib.K.flags.writeable  # shared, so read-only
-    np.testing.assert_array_equal(frames[0].calib.K, orad3d.read_calib(
-        root / 'training' / frames[0].sequence / 'calib' / f'{frames[0].timestamp}.txt').K)
+    for frame in orad3d.OradDataset(root).iter_frames('training'):
+        calib = orad3d.read_calib(
+            root / 'training' / frame.sequence / 'calib' / f'{frame.timestamp}.txt')
+        np.testing.assert_array_equal(frame.calib.K, calib.K)
+        np.testing.assert_array_equal(frame.calib.RT, calib.RT)

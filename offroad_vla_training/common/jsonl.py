@@ -1,9 +1,10 @@
-"""Reading JSON lines (records, predictions): the one helper for it."""
+"""Reading JSON lines (records, predictions) and JSON files that may be missing: the one
+helper for each."""
 from __future__ import annotations
 
 import json
 import os
-from typing import Iterator, List, Union
+from typing import Iterator, List, Optional, Union
 
 
 def iter_jsonl(path: Union[str, os.PathLike]) -> Iterator[dict]:
@@ -25,3 +26,12 @@ def iter_jsonl(path: Union[str, os.PathLike]) -> Iterator[dict]:
 def read_jsonl(path: Union[str, os.PathLike]) -> List[dict]:
     """All objects of a JSON-lines file (see :func:`iter_jsonl`)."""
     return list(iter_jsonl(path))
+
+
+def read_json(path: Union[str, os.PathLike]) -> Optional[dict]:
+    """The JSON in ``path``, or None when it is missing or not JSON (a stage not run yet)."""
+    try:
+        with open(path, encoding='utf-8') as handle:
+            return json.load(handle)
+    except (OSError, json.JSONDecodeError):
+        return None

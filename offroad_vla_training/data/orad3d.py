@@ -116,26 +116,6 @@ def parse_calib(text: str) -> Calibration:
                        lidar_T=values['lidar_T'] if 'lidar_T' in values else None)
 
 
-class _CalibCache:
-    """Parsed calibrations by file text: the files of a sequence are nearly always identical,
-    so each distinct text is parsed once (the read is still per frame)."""
-
-    def __init__(self, size: int = 8):
-        self._parsed: Dict[str, Calibration] = {}
-        self._size = size
-
-    def read(self, path) -> Calibration:
-        with open(path, 'r', encoding='utf-8', errors='replace') as handle:
-            text = handle.read()
-        calib = self._parsed.get(text)
-        if calib is None:
-            calib = parse_calib(text)  # raises on a malformed file: nothing is cached then
-            if len(self._parsed) >= self._size:
-                self._parsed.pop(next(iter(self._parsed)))
-            self._parsed[text] = calib
-        return calib
-
-
 @dataclass
 class Poses:
     """The parsed ``poses.txt`` of one sequence.
@@ -511,7 +491,6 @@ class OradDataset:
                             category='sequence: no images')
             return
         calibs = {} if light else _list_dir(folder / 'calib')
-        calib_cache = _CalibCache()
         captions = _list_dir(folder / 'scene_data') if load_caption else {}
         paths = _list_dir(folder / 'local_path')
         occupancy = {stem: path for stem, path in _list_dir(folder / 'occupancy').items()
@@ -574,7 +553,7 @@ class OradDataset:
                     _skip(report, key, 'calib: missing')
                     continue
                 try:
-                    calib = calib_cache.read(calibs[ts])
+                    calib = read_calib(calibs[ts])
                 except OSError as exc:
                     _skip(report, key, f'calib: unreadable ({exc.strerror})')
                     continue

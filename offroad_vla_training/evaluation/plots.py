@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
 from offroad_vla_training.common.file_output import open_atomic, write_atomic
+from offroad_vla_training.common.jsonl import read_json
 from offroad_vla_training.common.numbers import fixed
 
 GT_COLOR = (0, 160, 0)      # RGB
@@ -274,3 +275,41 @@ def color_near(image: np.ndarray, pixel, color, radius: int = 2, tol: int = 40) 
     if patch.size == 0:
         return False
     return bool(np.any(np.all(np.abs(patch - np.asarray(color)) <= tol, axis=-1)))
+
+
+def training_curves(layout, names: Dict[str, str], out: Path) -> Optional[Path]:
+    """Loss against step for every trained model; returns the PNG path (None without logs)."""
+    plt = _mpl()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    drawn = False
+    for folder, label in names.items():
+        log = read_json(layout.models / folder / 'training_log.json')
+        if not log:
+            continue
+        hist = [h for h in log.get('log_history', []) if 'loss' in h and 'step' in h]
+        if not hist:
+            continue
+        ax = axes[0] if folder == 'base' else axes[1]
+        ax.plot([h['step'] for h in hist], [h['loss'] for h in hist], label=label)
+        drawn = True
+        margins = [h for h in log.get('log_history', []) if 'margin' in h or 'log_odds_margin'
+                   in h]
+        if margins and folder == 'orpo':
+            key = 'margin' if 'margin' in margins[0] else 'log_odds_margin'
+            axes[1].plot([h['step'] for h in margins], [h[key] for h in margins], '--',
+                         label=f'{label}: chosen - rejected log-odds')
+    if not drawn:
+        plt.close(fig)
+        return None
+    axes[0].set_title('Pretraining of the demo base model (captions)')
+    axes[1].set_title('The arms (SFT and ORPO)')
+    for ax in axes:
+        ax.set_xlabel('optimizer step')
+        ax.set_ylabel('loss')
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _save(fig, out)
+    plt.close(fig)
+    return out

@@ -18,61 +18,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
-import numpy as np
-
 from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.common.jsonl import read_json
 from offroad_vla_training.common.numbers import fixed, percent
 from offroad_vla_training.evaluation.metrics import from_jsonable
+from offroad_vla_training.evaluation.plots import training_curves
 from offroad_vla_training.evaluation.seeds import point, seed_section
-
-
-def _load(path: Path) -> Optional[dict]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-
-
-def training_curves(layout, names: Dict[str, str], out: Path) -> Optional[Path]:
-    """Loss against step for every trained model; returns the PNG path (None without logs)."""
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    drawn = False
-    for folder, label in names.items():
-        log = _load(layout.models / folder / 'training_log.json')
-        if not log:
-            continue
-        hist = [h for h in log.get('log_history', []) if 'loss' in h and 'step' in h]
-        if not hist:
-            continue
-        ax = axes[0] if folder == 'base' else axes[1]
-        ax.plot([h['step'] for h in hist], [h['loss'] for h in hist], label=label)
-        drawn = True
-        margins = [h for h in log.get('log_history', []) if 'margin' in h or 'log_odds_margin'
-                   in h]
-        if margins and folder == 'orpo':
-            key = 'margin' if 'margin' in margins[0] else 'log_odds_margin'
-            axes[1].plot([h['step'] for h in margins], [h[key] for h in margins], '--',
-                         label=f'{label}: chosen - rejected log-odds')
-    if not drawn:
-        plt.close(fig)
-        return None
-    axes[0].set_title('Pretraining of the demo base model (captions)')
-    axes[1].set_title('The arms (SFT and ORPO)')
-    for ax in axes:
-        ax.set_xlabel('optimizer step')
-        ax.set_ylabel('loss')
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+from offroad_vla_training.evaluation.tables import contract_section, decode_costs
 
 
 def _row(metrics: dict) -> Tuple[float, float, float, float]:
@@ -95,25 +47,6 @@ def _compare(label_a: str, a: dict, label_b: str, b: dict) -> str:
             f'failure rate {100 * fa:.1f} vs {100 * fb:.1f} % ({word(fa, fb, True)}), '
             f'S_trav {ta:.3f} vs {tb:.3f} ({word(ta, tb, False)}), '
             f'S_z {za:.3f} vs {zb:.3f} ({word(za, zb, True)}).')
-
-
-def _decode_costs(folders: Dict[str, Path]) -> str:
-    """Mean generated tokens and decode milliseconds per plan of each run (batched
-    in-process evaluation on this CPU, so compare them with each other only)."""
-    parts = []
-    for name, folder in folders.items():
-        try:
-            rows = [json.loads(line) for line in (folder / 'predictions.jsonl').open()]
-        except (OSError, json.JSONDecodeError):
-            continue
-        tokens = [r['num_generated_tokens'] for r in rows if r.get('num_generated_tokens')]
-        decode = [r['timings']['decode_s'] for r in rows if (r.get('timings') or {}).get(
-            'decode_s') is not None]
-        if tokens and decode:
-            parts.append(f'{name}: {np.mean(tokens):.0f} tokens and '
-                         f'{1000 * np.mean(decode):.0f} ms of decoding per plan')
-    return ('Answer length and decode time (description included): ' + '; '.join(parts)
-            + '.') if parts else ''
 
 
 # --------------------------------------------------------------------------------------------
@@ -233,7 +166,7 @@ def gather_runs(layout, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple],
     for folder in sorted(layout.evals.glob('floor_*')) if layout.evals.is_dir() else []:
         if folder.name in known or not folder.is_dir():
             continue
-        content = _load(folder / 'metrics.json') or {}
+        content = read_json(folder / 'metrics.json') or {}
         blind = bool((content.get('run') or {}).get('image_blind'))
         runs.append(_load_run(MeasuredRun(content.get('name') or folder.name, folder,
                                           ROLE_BLIND if blind else ROLE_MODEL_FLOOR)))
@@ -308,7 +241,7 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
         f'(drives; their frames are near-copies), {resamples} draws, seed {seed}; the paired '
         'intervals use the same draw for both runs on the same frames.')
     for run in runs:
-        info = ((_load(run.folder / 'metrics.json') or {}).get('run') or {}
+        info = ((read_json(run.folder / 'metrics.json') or {}).get('run') or {}
                 if run.role == ROLE_BLIND and run.metrics is not None else {})
         if info.get('num_training_trajectories'):
             speed = info.get('mean_training_speed_mps')
@@ -438,29 +371,6 @@ def _finite(value: float) -> float:
     return value if math.isfinite(value) else math.inf
 
 
-def contract_section(contents: Dict[str, dict]) -> List[str]:
-    """Which train/serve contract (answer_format.json) each evaluated run followed."""
-    lines = ['', '### The train/serve contract each run followed', '',
-             'Settings not given to `evaluate` come from the adapter\'s `answer_format.json` '
-             '(gaps from the base model\'s); a given one that contradicted it would have been '
-             'refused.', '',
-             '| Run | Contract | Mode | Format | Waypoints | Decimals | Image pixels | Given |',
-             '|---|---|---|---|---:|---:|---:|---|']
-    for name, content in contents.items():
-        info = (content.get('run') or {}).get('contract') or {}
-        settings = info.get('settings') or {}
-        source = str(info.get('source', 'not recorded'))
-        if source not in ('none', 'not recorded'):
-            source = ' + '.join(f'`{Path(part.strip(" ()+")).parent.name}`'
-                                for part in source.split('(+'))
-        given = ', '.join(f'{k}={v}' for k, v in (info.get('given') or {}).items()) or '-'
-        lines.append(f'| {name} | {source} | {settings.get("mode", "?")} | '
-                     f'{settings.get("trajectory_format", "text")} | '
-                     f'{settings.get("num_waypoints", "?")} | {settings.get("decimals", "?")} | '
-                     f'{settings.get("image_max_pixels", "?")} | {given} |')
-    return lines
-
-
 def _seed_lines(layout, eval_runs: Dict[str, tuple], seeds: int) -> List[str]:
     from offroad_vla_training.evaluation import floors
 
@@ -476,17 +386,17 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
     runs: List[Tuple[str, dict]] = []
     contents: Dict[str, dict] = {}
     for name in eval_runs:
-        content = _load(eval_dir(layout, name) / 'metrics.json')
+        content = read_json(eval_dir(layout, name) / 'metrics.json')
         if content:
             contents[name] = content
             runs.append((name, from_jsonable(content['metrics'])))
     node_runs = []
     for folder in sorted(layout.evals.glob('node_*')):
-        content = _load(folder / 'metrics.json')
+        content = read_json(folder / 'metrics.json')
         if content:
             node_runs.append((content.get('name', folder.name), from_jsonable(content['metrics']),
                               content, folder))
-    stages = {p.stem: _load(p) or {} for p in sorted(layout.stages.glob('*.json'))}
+    stages = {p.stem: read_json(p) or {} for p in sorted(layout.stages.glob('*.json'))}
 
     figures = layout.out / 'figures'
     labels = {'sft_raw': 'SFT raw', 'sft_refined': 'SFT refined',
@@ -606,8 +516,8 @@ def write_report(layout, scale, eval_runs: Dict[str, tuple], adapters: Dict[str,
         if main in by_name and other in by_name:
             lines.append('- ' + _compare(f'{fmt.capitalize()} format', by_name[other],
                                          f'{main_fmt} format', by_name[main]) + ' '
-                         + _decode_costs({name: eval_dir(layout, name)
-                                          for name in (other, main)}))
+                         + decode_costs({name: eval_dir(layout, name)
+                                         for name in (other, main)}))
     for name, metrics in runs:
         if metrics['num_frames'] and metrics['num_parse_failures'] == metrics['num_frames']:
             lines.append(f'- {name}: no answer held a trajectory ({metrics["num_frames"]} of '

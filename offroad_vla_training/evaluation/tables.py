@@ -1,10 +1,12 @@
-"""The paper's two tables (planar accuracy, terrain awareness) as Markdown, for one run or
-several."""
+"""Markdown tables of evaluated runs: the paper's two (planar accuracy, terrain awareness), for
+one run or several; the train/serve contract each run followed; answer length and decode time."""
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Union
+
+import numpy as np
 
 from offroad_vla_training.common.file_output import write_text_atomic
 from offroad_vla_training.common.numbers import fixed
@@ -85,3 +87,45 @@ def compare_runs(run_dirs: Sequence[Union[str, Path]], out_dir=None) -> str:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         write_text_atomic(Path(out_dir) / 'comparison.md', text)
     return text
+
+
+def decode_costs(folders: Dict[str, Path]) -> str:
+    """Mean generated tokens and decode milliseconds per plan of each run (batched
+    in-process evaluation on this CPU, so compare them with each other only)."""
+    parts = []
+    for name, folder in folders.items():
+        try:
+            rows = [json.loads(line) for line in (folder / 'predictions.jsonl').open()]
+        except (OSError, json.JSONDecodeError):
+            continue
+        tokens = [r['num_generated_tokens'] for r in rows if r.get('num_generated_tokens')]
+        decode = [r['timings']['decode_s'] for r in rows if (r.get('timings') or {}).get(
+            'decode_s') is not None]
+        if tokens and decode:
+            parts.append(f'{name}: {np.mean(tokens):.0f} tokens and '
+                         f'{1000 * np.mean(decode):.0f} ms of decoding per plan')
+    return ('Answer length and decode time (description included): ' + '; '.join(parts)
+            + '.') if parts else ''
+
+
+def contract_section(contents: Dict[str, dict]) -> List[str]:
+    """Which train/serve contract (answer_format.json) each evaluated run followed."""
+    lines = ['', '### The train/serve contract each run followed', '',
+             'Settings not given to `evaluate` come from the adapter\'s `answer_format.json` '
+             '(gaps from the base model\'s); a given one that contradicted it would have been '
+             'refused.', '',
+             '| Run | Contract | Mode | Format | Waypoints | Decimals | Image pixels | Given |',
+             '|---|---|---|---|---:|---:|---:|---|']
+    for name, content in contents.items():
+        info = (content.get('run') or {}).get('contract') or {}
+        settings = info.get('settings') or {}
+        source = str(info.get('source', 'not recorded'))
+        if source not in ('none', 'not recorded'):
+            source = ' + '.join(f'`{Path(part.strip(" ()+")).parent.name}`'
+                                for part in source.split('(+'))
+        given = ', '.join(f'{k}={v}' for k, v in (info.get('given') or {}).items()) or '-'
+        lines.append(f'| {name} | {source} | {settings.get("mode", "?")} | '
+                     f'{settings.get("trajectory_format", "text")} | '
+                     f'{settings.get("num_waypoints", "?")} | {settings.get("decimals", "?")} | '
+                     f'{settings.get("image_max_pixels", "?")} | {given} |')
+    return lines
