@@ -54,7 +54,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from offroad_vla_training.common.file_output import write_text_atomic
-from offroad_vla_training.common.jsonl import iter_jsonl
+from offroad_vla_training.common.jsonl import iter_jsonl, read_json
 from offroad_vla_training.evaluation.report import eval_dir
 
 from offroad_vla_training.demo.jobs import Job, StageFailed, module, run_jobs, say
@@ -123,12 +123,8 @@ def _stage_file(layout: Layout, stage: str) -> Path:
 
 
 def stage_done(layout: Layout, stage: str, scale: DemoScale) -> Optional[dict]:
-    path = _stage_file(layout, stage)
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return info if info.get('settings') == _settings_hash(stage, scale) else None
+    info = read_json(_stage_file(layout, stage))
+    return info if info and info.get('settings') == _settings_hash(stage, scale) else None
 
 
 def mark_done(layout: Layout, stage: str, scale: DemoScale, seconds: float,

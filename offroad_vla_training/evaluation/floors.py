@@ -35,7 +35,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from offroad_vla_training.common.jsonl import read_jsonl
+from offroad_vla_training.common.jsonl import read_json, read_jsonl
 
 KINDS = ('mean', 'straight', 'speed')
 NAMES = {'mean': 'Floor: mean training trajectory',
@@ -116,10 +116,7 @@ def _like_content(like) -> Tuple[List[dict], dict]:
         rows = read_jsonl(like / 'predictions.jsonl')
     except OSError as exc:
         raise ValueError(f'--like {like}: cannot read predictions.jsonl: {exc}') from None
-    try:
-        content = json.loads((like / 'metrics.json').read_text())
-    except (OSError, json.JSONDecodeError):
-        content = {}
+    content = read_json(like / 'metrics.json') or {}
     if not rows:
         raise ValueError(f'--like {like}: predictions.jsonl has no frames')
     return rows, content

@@ -9,6 +9,7 @@ from typing import Dict, List, Optional, Sequence, Union
 import numpy as np
 
 from offroad_vla_training.common.file_output import write_text_atomic
+from offroad_vla_training.common.jsonl import read_jsonl
 from offroad_vla_training.common.numbers import fixed
 from offroad_vla_training.data.frames import SkipReport
 
@@ -95,8 +96,8 @@ def decode_costs(folders: Dict[str, Path]) -> str:
     parts = []
     for name, folder in folders.items():
         try:
-            rows = [json.loads(line) for line in (folder / 'predictions.jsonl').open()]
-        except (OSError, json.JSONDecodeError):
+            rows = read_jsonl(folder / 'predictions.jsonl')
+        except (OSError, ValueError):
             continue
         tokens = [r['num_generated_tokens'] for r in rows if r.get('num_generated_tokens')]
         decode = [r['timings']['decode_s'] for r in rows if (r.get('timings') or {}).get(
