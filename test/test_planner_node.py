@@ -939,8 +939,8 @@ def test_ego_speed_planner_plans_with_the_odometry_speed_and_not_without_it(proc
                for r in _records(rec, 'reasoning'))
     # Odometry arrives: the node plans again, each frame with the speed at its stamp.
     odom_log = tmp_path / 'odom.jsonl'
-    procs.start('odom', [PY, __file__, 'line-odometry', '--log', str(odom_log),
-                         '--speed', '3.0'])
+    procs.start('odom', [PY, str(HELPERS / 'odom.py'), '--line-speed', '3.0',
+                         '--duration', '120', '--log', str(odom_log)])
     procs.wait_until(lambda: _last_diag(rec).get('odometry_publishers') == '1'
                      and len(read_jsonl(odom_log)) >= 25
                      and _last_diag(rec).get('input_publishers') == '0', 60,
@@ -1370,48 +1370,6 @@ def _speed_node_main(argv):
     return run_and_exit(lambda: PlannerNode(planner=planner), args=argv)
 
 
-def _line_odometry_main(argv):
-    """``line-odometry --log FILE --speed V``: base_link in odom driving V m/s along x,
-    stamped with the wall clock at 50 Hz; every sample is logged ``{"ns", "x"}``."""
-    import argparse
-    import json
-
-    import rclpy
-    from nav_msgs.msg import Odometry
-
-    parser = argparse.ArgumentParser()
-    parser.add_argument('--topic', default='/odom')
-    parser.add_argument('--speed', type=float, required=True)
-    parser.add_argument('--rate', type=float, default=50.0)
-    parser.add_argument('--duration', type=float, default=120.0)
-    parser.add_argument('--log', required=True)
-    opts = parser.parse_args(argv[2:])
-    rclpy.init()
-    node = rclpy.create_node('line_odometry')
-    pub = node.create_publisher(Odometry, opts.topic, 50)
-    msg = Odometry()
-    msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
-    msg.pose.pose.orientation.w = 1.0
-    t0_ns = time.time_ns()
-    try:
-        with open(opts.log, 'w') as log:
-            while rclpy.ok() and time.time_ns() - t0_ns < opts.duration * 1e9:
-                ns = time.time_ns()
-                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
-                msg.pose.pose.position.x = opts.speed * (ns - t0_ns) / 1e9
-                pub.publish(msg)
-                log.write(json.dumps({'ns': ns, 'x': msg.pose.pose.position.x}) + '\n')
-                log.flush()
-                time.sleep(1.0 / opts.rate)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
 if __name__ == '__main__':
-    # The test's own child processes: python test/test_planner_node.py speed-node|line-odometry
-    sys.exit({'speed-node': _speed_node_main,
-              'line-odometry': _line_odometry_main}[sys.argv[1]](sys.argv))
+    # The test's own child process: python test/test_planner_node.py speed-node
+    sys.exit({'speed-node': _speed_node_main}[sys.argv[1]](sys.argv))
