@@ -98,6 +98,16 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
         assert run_keys == keys
         assert (folder / 'summary.png').stat().st_size > 1000
 
+    # The teacher-forced run planned every frame after the test record's own description.
+    forced = [n for n, spec in demo.demo_eval_runs(scale).items() if len(spec) > 3]
+    assert forced
+    from offroad_vla_training.evaluation.evaluate import record_descriptions
+
+    truth = record_descriptions(layout.records / demo.FORCED_RECORDS)
+    rows = _lines(demo.eval_dir(layout, forced[0]) / 'predictions.jsonl')
+    assert rows and all(r['description'] == truth[(r['sequence'], r['timestamp'])]
+                        for r in rows)
+
     # node: the ORPO adapter answered over DDS for the replayed bag frames.
     node_dirs = sorted(layout.evals.glob('node_*'))
     assert len(node_dirs) == scale.node_drives
@@ -115,6 +125,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     for name in demo.demo_eval_runs(scale):
         assert f'| {name} |' in text
     assert 'through planner_node' in text and 'training_curves.png' in text
+    assert f'- {forced[0]} vs SFT, refined language: L2 avg ' in text
     assert (out / 'figures' / 'training_curves.png').is_file()
 
     # A second run reuses every finished stage.

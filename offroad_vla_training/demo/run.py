@@ -214,6 +214,11 @@ def _records_jobs(layout: Layout, scale: DemoScale) -> List[Job]:
         '--out', rec / f'sft_refined_{other}_train.jsonl',
         '--report', rec / f'sft_refined_{other}_train.report.json'),
         layout.logs / f'build_sft_refined_{other}.log'))
+    jobs.append(Job('build_sft refined testing', module(
+        'offroad_vla_training.build_sft', *common, '--split', 'testing', '--language',
+        'refined', *_format_argv(scale, scale.arm_format), '--out', rec / FORCED_RECORDS,
+        '--report', rec / FORCED_RECORDS.replace('.jsonl', '.report.json')),
+        layout.logs / 'build_sft_refined_testing.log'))
     jobs.append(Job('build_orpo', module(
         'offroad_vla_training.build_orpo', *common, '--split', 'training',
         *_format_argv(scale, scale.arm_format), '--out',
@@ -348,8 +353,14 @@ def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
                      for n, (kind, rec, init) in arms.items()}}
 
 
+# The testing split's refined SFT records: their descriptions are forced into the teacher-forced
+# run (only the description is read; the trajectory is decoded).
+FORCED_RECORDS = 'sft_refined_test.jsonl'
+
+
 def demo_eval_runs(scale: DemoScale) -> Dict[str, tuple]:
-    """name in the tables: (arm, baseline in-context demos[, model folder under models/])."""
+    """name in the tables: (arm, baseline in-context demos[, model folder under models/
+    (None: the arm's or the base), records whose descriptions are forced in])."""
     other = other_format(scale)
     return {
         'Untrained model (random weights)': (None, False, 'untrained'),
@@ -360,6 +371,9 @@ def demo_eval_runs(scale: DemoScale) -> Dict[str, tuple]:
         f'SFT, refined language, {other} format': (f'sft_refined_{other}', False),
         'Terrain-aware ORPO': ('orpo', False),
         'ORPO from SFT-refined adapter': ('orpo_from_sft', False),
+        # Language or trajectory decoding? The same arm with the true description forced in.
+        'SFT, refined language, true description forced in': (
+            'sft_refined', False, None, FORCED_RECORDS),
     }
 
 
@@ -374,8 +388,9 @@ def stage_evaluate(layout: Layout, scale: DemoScale) -> dict:
     options = _evaluate_options()
     for name, spec in demo_eval_runs(scale).items():
         adapter, baseline = spec[0], spec[1]
-        model = layout.models / (spec[2] if len(spec) > 2 else 'base')
-        for k in range(max(1, scale.seeds) if adapter else 1):
+        model = layout.models / ((spec[2] if len(spec) > 2 else None) or 'base')
+        forced = spec[3] if len(spec) > 3 else None
+        for k in range(max(1, scale.seeds) if adapter and not forced else 1):
             out = eval_dir(layout, name, k)
             runs.setdefault(name, []).append(str(out))
             argv = ['--dataset', layout.root, '--split', 'testing',
@@ -392,6 +407,8 @@ def stage_evaluate(layout: Layout, scale: DemoScale) -> dict:
                     argv += ['--image-max-pixels', scale.image_max_pixels]
             if baseline:
                 argv += ['--baseline', layout.records / 'sft_refined_train.jsonl']
+            if forced:
+                argv += ['--force-descriptions', layout.records / forced]
             jobs.append(Job(f'evaluate {out.name}', module('offroad_vla_training.evaluate',
                                                            *argv),
                             layout.logs / f'eval_{out.name}.log'))

@@ -56,6 +56,7 @@ FLOOR_RECORDS = ('sft_refined_train.jsonl', 'sft_raw_train.jsonl')
 ROLE_BLIND = 'image-blind floor'
 ROLE_MODEL_FLOOR = 'model floor (no adapter)'
 ROLE_ARM = 'trained arm'
+ROLE_FORCED = 'trained arm, true description forced in'
 RESAMPLES = 2000
 
 
@@ -68,6 +69,7 @@ class MeasuredRun:
     role: str
     kind: Optional[str] = None      # sft / orpo for trained arms
     language: Optional[str] = None  # raw / refined for SFT arms
+    arm: Optional[str] = None       # the trained model's folder under models/
     rows: Optional[list] = None
     metrics: Optional[dict] = None
     missing: Optional[str] = None
@@ -113,6 +115,13 @@ def _spec(value) -> Tuple[Optional[str], bool]:
         return value.get('adapter'), bool(value.get('baseline'))
     value = tuple(value) + (None, False)
     return value[0], bool(value[1])
+
+
+def _forced(value) -> Optional[str]:
+    """The records whose descriptions an ``EVAL_RUNS`` entry forces in (None: its own)."""
+    if isinstance(value, dict):
+        return value.get('forced')
+    return value[3] if len(value) > 3 else None
 
 
 def _arm_kind(adapter: str, adapters: Dict[str, tuple]) -> Tuple[Optional[str], Optional[str]]:
@@ -173,9 +182,11 @@ def gather_runs(layout, eval_runs: Dict[str, tuple], adapters: Dict[str, tuple],
     for name, value in eval_runs.items():
         adapter, _ = _spec(value)
         run = MeasuredRun(name, eval_dir(layout, name),
-                          ROLE_ARM if adapter else ROLE_MODEL_FLOOR)
+                          ROLE_FORCED if _forced(value) else ROLE_ARM if adapter
+                          else ROLE_MODEL_FLOOR)
         if adapter:
             run.kind, run.language = _arm_kind(adapter, adapters)
+            run.arm = adapter
         runs.append(_load_run(run))
     return {'runs': runs, 'floor_error': floor_error}
 
@@ -341,6 +352,7 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
     if not present:
         lines.append('| (no run found) | | | | |')
 
+    lines += _forced_lines(present, arms, resamples)
     lines += ['', '### The paper\'s directions, as measured here', '']
     sft = {r.language: r for r in arms if r.kind == 'sft'}
     orpos = [r for r in arms if r.kind == 'orpo']
@@ -367,6 +379,39 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
     return lines
 
 
+def _forced_lines(present: List[MeasuredRun], arms: List[MeasuredRun],
+                  resamples: int) -> List[str]:
+    """Language or trajectory decoding: each teacher-forced run against its arm (paired)."""
+    from offroad_vla_training.evaluation.intervals import format_interval, paired_intervals
+
+    forced = [r for r in present if r.role == ROLE_FORCED]
+    if not forced:
+        return []
+    lines = ['', '### Language or trajectory decoding? The true description forced in', '',
+             'The same model, the same frames; its generated description replaced by the '
+             'refined description of the test record (ground truth), only the trajectory '
+             'decoded. Differences are forced minus generated (negative: the true description '
+             'helps, so the language is what fails).', '']
+    for run in forced:
+        own = next((a for a in arms if a.arm == run.arm), None)
+        if own is None:
+            lines.append(f'- {run.name}: its arm with its own descriptions was not measured.')
+            continue
+        try:
+            d = paired_intervals(run.rows, own.rows, resamples=resamples)
+        except ValueError as exc:
+            lines.append(f'- {run.name} vs {own.name}: not paired ({exc}).')
+            continue
+        lines.append(f'- {run.name} vs {own.name}: L2 avg {point(run.metrics, "l2_avg"):.2f} '
+                     f'vs {point(own.metrics, "l2_avg"):.2f} m, difference '
+                     f'{format_interval(d["l2_avg"])} m; failure rate '
+                     f'{percent(run.metrics["failure_rate"])} vs '
+                     f'{percent(own.metrics["failure_rate"])}, difference '
+                     f'{format_interval(d["failure_rate"], 1, 100.0)} pp (paired, 95 % over '
+                     'test scenes).')
+    return lines
+
+
 def _finite(value: float) -> float:
     return value if math.isfinite(value) else math.inf
 
@@ -375,7 +420,7 @@ def _seed_lines(layout, eval_runs: Dict[str, tuple], seeds: int) -> List[str]:
     from offroad_vla_training.evaluation import floors
 
     arms = {name: [eval_dir(layout, name, k) for k in range(seeds)]
-            for name, value in eval_runs.items() if _spec(value)[0]}
+            for name, value in eval_runs.items() if _spec(value)[0] and not _forced(value)}
     blind = {floors.NAMES[kind]: floors.floor_dir(layout.evals, kind) for kind in floors.KINDS}
     return seed_section(arms, blind)
 
