@@ -172,6 +172,10 @@ def test_argument_errors_are_named(tmp_path):
     with pytest.raises(ValueError, match='--baseline cannot go --through-node'):
         evaluate.run_evaluation(['--bag', 'b', '--model', 'm', '--through-node', '--baseline',
                                  'r.jsonl', '--out', str(tmp_path)])
+    with pytest.raises(ValueError, match='--allow-contract-mismatch cannot go --through-node'):
+        evaluate.run_evaluation(['--bag', 'b', '--model', 'm', '--through-node',
+                                 '--allow-contract-mismatch', '--no-ego-speed',
+                                 '--out', str(tmp_path)])
     with pytest.raises(ValueError, match='/compressed'):
         through_node.node_topic_settings('/cam/jpeg', 'sensor_msgs/msg/CompressedImage')
     assert through_node.node_topic_settings('/c/image_raw/compressed',

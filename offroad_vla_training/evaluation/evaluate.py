@@ -131,6 +131,10 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.through_node and args.baseline:
         raise ValueError('--baseline cannot go --through-node: planner_node has no in-context '
                          'demo parameter; evaluate baselines in-process')
+    if args.through_node and args.allow_contract_mismatch:
+        raise ValueError('--allow-contract-mismatch cannot go --through-node: planner_node '
+                         'plans with the adapter\'s contract (it refuses a contradicting '
+                         'setting and has no ego_speed parameter); evaluate in-process')
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f'--max-frames must be >= 1, got {args.max_frames}')
     if args.batch_size < 1:
