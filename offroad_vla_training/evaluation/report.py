@@ -407,8 +407,10 @@ def _forced_lines(present: List[MeasuredRun], arms: List[MeasuredRun],
                      f'{format_interval(d["l2_avg"])} m; failure rate '
                      f'{percent(run.metrics["failure_rate"])} vs '
                      f'{percent(own.metrics["failure_rate"])}, difference '
-                     f'{format_interval(d["failure_rate"], 1, 100.0)} pp (paired, 95 % over '
-                     'test scenes).')
+                     f'{format_interval(d["failure_rate"], 1, 100.0)} pp; S_z '
+                     f'{point(run.metrics, "s_z"):.3f} vs {point(own.metrics, "s_z"):.3f}, '
+                     f'difference {format_interval(d["s_z"], 3)} (paired, 95 % over test '
+                     'scenes). Turn side and slope sign of both: the table above.')
     return lines
 
 
