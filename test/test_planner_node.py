@@ -856,14 +856,19 @@ def test_odom_frame_path_matches_the_scripted_drive(procs, tmp_path):
     t0 = time.time()
     procs.start('odom', [PY, str(HELPERS / 'odom.py'), '--topic', '/odom', '--rate', '50',
                          '--t0', str(t0), '--duration', '120'])
-    rec = _start_pipeline(procs, tmp_path, _node_cmd('output_frame:=odom', 'odom_topic:=/odom'),
+    # odom_timeout_s 1 s: the odometry publisher stalls for up to ~0.35 s at times while the
+    # other processes join (measured from its own publish times), longer than the 0.2 s default.
+    rec = _start_pipeline(procs, tmp_path, _node_cmd('output_frame:=odom', 'odom_topic:=/odom',
+                                                     'odom_timeout_s:=1.0'),
                           recorder_args=('--local-path-topic', '/planner/path_local'))
     sent = _run_camera(procs, tmp_path, rec, '--rate', '5', '--count', '20')
     procs.wait_until(lambda: len(_records(rec, 'path')) >= len(sent) - 2, 20, 'the Paths')
     time.sleep(0.5)
     paths = _records(rec, 'path')
     local = {p['stamp']: p for p in _records(rec, 'path_local')}
-    assert len(_valid(paths)) == len(paths) >= len(sent) - 2, _last_diag(rec)
+    diag = _last_diag(rec)
+    assert len(_valid(paths)) == len(paths) >= len(sent) - 2, (
+        diag.get('last_invalid'), diag.get('frames_without_pose'), len(paths))
     base = model_to_ros(fixed_waypoints(8))
     worst = 0.0
     for path in paths:
@@ -876,12 +881,15 @@ def test_odom_frame_path_matches_the_scripted_drive(procs, tmp_path):
         got = np.asarray(path['poses'])[:, :3]
         worst = max(worst, float(np.abs(got - expected).max()))
         np.testing.assert_allclose(got, expected, atol=0.01)  # within 1 cm
-        # Orientations turned with the vehicle: each pose's x axis along its odom segment.
+        # Orientations turned with the vehicle: each pose's x axis along its odom segment
+        # (the first from the vehicle's position: the analytic one differs from the node's
+        # interpolated one by millimetres, which tilts that short segment by up to ~1e-2).
         steps = np.diff(np.vstack([position, got]), axis=0)
-        for pose, step in zip(path['poses'], steps):
+        for k, (pose, step) in enumerate(zip(path['poses'], steps)):
             x, y, z, w = pose[3:]
             axis = rotation((x, y, z, w))[:, 0]
-            np.testing.assert_allclose(axis, step / np.linalg.norm(step), atol=1e-3)
+            np.testing.assert_allclose(axis, step / np.linalg.norm(step),
+                                       atol=2e-2 if k == 0 else 1e-3)
         # The base_link Path of the same image stays available.
         np.testing.assert_allclose(np.asarray(local[path['stamp']]['poses'])[:, :3], base,
                                    atol=1e-9)
