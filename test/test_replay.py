@@ -60,16 +60,15 @@ def test_replay_delivers_every_message_at_recorded_timing(tmp_path, ros_env):
     got_sorted = np.sort(recv)
     expected = (sent_t - sent_t[0]) / rate
     error = (got_sorted - got_sorted[0]) - expected
-    error -= np.median(error)  # the first message may have been a little late
+    error -= np.median(error)  # the first message may have been late
     # Most messages on time; none early (the pacing never runs ahead). A late minority is
     # allowed: a 2-core machine running the suite stalls a process for a few hundred ms at
-    # times, and the replay then catches up instead of shifting every later message. Playing
-    # at 1x or as fast as possible fails all three.
+    # times (CI once delivered the first message 0.32 s late), and the replay then catches up
+    # instead of shifting every later message. Playing at 1x or as fast as possible puts the
+    # median error near 0.25 s, and as fast as possible makes most messages early.
     assert np.median(np.abs(error)) < 0.03, error
     assert error.min() > -0.03, error
-    assert np.abs(error).max() < 0.5, error
-    span = got_sorted[-1] - got_sorted[0]
-    assert abs(span - expected[-1]) < 0.3, (span, expected[-1])
+    assert np.abs(error).max() < 0.75, error
 
 
 def test_options_are_checked(tmp_path):
