@@ -160,3 +160,27 @@ def test_equal_budgets_and_seed_folders(tmp_path):
         assert same == (stage in demo.SEED_FREE_STAGES), stage
     with pytest.raises(SystemExit):
         demo.main(['--seeds', '0'])
+
+
+def _stamp_job(tmp_path, name, after=(), seconds=0.0):
+    """A child that checks its prerequisites' stamps exist, waits, then writes its own."""
+    from offroad_vla_training.demo.jobs import Job
+    code = (f'import pathlib, sys, time; d = pathlib.Path({str(tmp_path)!r}); '
+            f'missing = [a for a in {list(after)!r} if not (d / (a + ".done")).exists()]; '
+            f'sys.exit(3) if missing else time.sleep({seconds}); '
+            f'(d / "{name}.done").write_text("")')
+    return Job(name, ['-c', code], tmp_path / f'{name}.log', after=tuple(after))
+
+
+def test_jobs_start_only_after_the_jobs_they_wait_for(tmp_path):
+    from offroad_vla_training.demo.jobs import StageFailed, run_jobs
+    # "slow" holds one slot; "second" would start next in list order, but waits for "first".
+    jobs = [_stamp_job(tmp_path, 'slow', seconds=2.0), _stamp_job(tmp_path, 'second', ['first']),
+            _stamp_job(tmp_path, 'first'), _stamp_job(tmp_path, 'last', ['slow', 'second'])]
+    seconds = run_jobs(jobs, parallel=2)
+    assert set(seconds) == {'slow', 'second', 'first', 'last'}
+    assert all((tmp_path / f'{n}.done').exists() for n in seconds)
+    with pytest.raises(ValueError, match=r"b waits for jobs that are not given: \['nothing'\]"):
+        run_jobs([_stamp_job(tmp_path, 'b', ['nothing'])])
+    with pytest.raises(StageFailed, match='jobs wait for each other: x after'):
+        run_jobs([_stamp_job(tmp_path, 'x', ['y']), _stamp_job(tmp_path, 'y', ['x'])])

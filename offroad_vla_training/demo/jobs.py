@@ -7,7 +7,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Sequence
+from typing import Dict, List, Sequence, Tuple
 
 from offroad_vla_training.common.processes import Child, log_tail, loopback_env
 
@@ -30,6 +30,7 @@ class Job:
     argv: List[str]
     log: Path
     threads: int = 1
+    after: Tuple[str, ...] = ()  # jobs that must have finished before this one starts
 
 
 def child_env(threads: int) -> dict:
@@ -43,9 +44,15 @@ def child_env(threads: int) -> dict:
 def run_jobs(jobs: Sequence[Job], parallel: int = 2) -> Dict[str, float]:
     """Run module invocations as child processes, ``parallel`` at a time; raise on failure.
 
-    Returns each job's wall time. Progress: one line when a job starts and when it ends, and
-    every 30 s the last line of each running job's log.
+    A free slot takes the first pending job whose ``after`` jobs have finished. Returns each
+    job's wall time. Progress: one line when a job starts and when it ends, and every 30 s the
+    last line of each running job's log.
     """
+    names = {job.name for job in jobs}
+    for job in jobs:
+        if not set(job.after) <= names:
+            raise ValueError(f'{job.name} waits for jobs that are not given: '
+                             f'{sorted(set(job.after) - names)}')
     pending = list(jobs)
     running: Dict[str, tuple] = {}
     seconds: Dict[str, float] = {}
@@ -53,7 +60,15 @@ def run_jobs(jobs: Sequence[Job], parallel: int = 2) -> Dict[str, float]:
     try:
         while pending or running:
             while pending and len(running) < parallel:
-                job = pending.pop(0)
+                ready = [j for j in pending if all(a in seconds for a in j.after)]
+                if not ready and not running:
+                    raise StageFailed('jobs wait for each other: '
+                                      + ', '.join(f'{j.name} after {list(j.after)}'
+                                                  for j in pending))
+                if not ready:
+                    break
+                job = ready[0]
+                pending.remove(job)
                 child = Child(job.name, [sys.executable, *job.argv], job.log,
                               child_env(job.threads))
                 running[job.name] = (child, time.monotonic(), job)

@@ -333,19 +333,21 @@ def _adapter_job(layout: Layout, scale: DemoScale, name: str, k: int) -> Job:
     return Job(adapter_dir(layout, name, k).name, _train_argv(
         kind, start, layout.records / records, adapter_dir(layout, name, k),
         scale, scale.adapter_steps, scale.learning_rate, scale.arm_modules, extra),
-        layout.logs / f'train_{adapter_dir(layout, name, k).name}.log')
+        layout.logs / f'train_{adapter_dir(layout, name, k).name}.log',
+        after=(adapter_dir(layout, init, k).name,) if init else ())
 
 
 def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
     seeds = max(1, scale.seeds)
     arms = demo_adapters(scale)
-    first = [n for n, spec in arms.items() if spec[2] is None and spec[0] == 'sft']
-    later = [n for n in arms if n not in first]
-    seconds = {}
-    # SFT arms first (ORPO from the SFT-refined adapter needs it), then both ORPO arms.
-    for wave in (first, later):
-        seconds.update(run_jobs([_adapter_job(layout, scale, n, k) for k in range(seeds)
-                                 for n in wave], parallel=2))
+    # Two at a time, the longest first where nothing waits: the other-format SFT arm (longer
+    # answers, ~400 s at full scale against ~240 s) beside the other SFT arms, then ORPO
+    # (~410 s); ORPO from SFT waits for its SFT-refined model. At full scale this finishes in
+    # about 890 s where SFT-then-ORPO waves took 1,060 s.
+    order = sorted(arms, key=lambda n: (arms[n][0] != 'sft', arms[n][2] is not None,
+                                        n != f'sft_refined_{other_format(scale)}'))
+    seconds = run_jobs([_adapter_job(layout, scale, n, k) for k in range(seeds)
+                        for n in order], parallel=2)
     return {'jobs': seconds, 'seeds': seeds,
             'examples_per_arm': scale.adapter_steps * scale.batch_size,
             'arms': {n: {'trainer': kind, 'records': rec, 'init': init or 'base model',
