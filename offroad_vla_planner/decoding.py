@@ -340,10 +340,6 @@ class TrajectoryGrammar:
 
     # ----- queries -----
 
-    def is_grammar(self, state: int) -> bool:
-        """Whether ``state`` is past the description (the marker or the trajectory)."""
-        return state >= self.num_desc
-
     def is_description(self, state: int) -> bool:
         return 0 <= state < self.num_desc
 
@@ -421,10 +417,6 @@ class TrajectoryGrammar:
                    else ('allow', tuple(self._allowed[state])))
             row_of.append(rows.setdefault(key, len(rows)))
         return sorted(rows, key=rows.get), row_of
-
-    @property
-    def num_mask_rows(self) -> int:
-        return len(self._rows)
 
     def mask_row(self, state: int) -> int:
         """Row of :meth:`mask_table` for ``state`` (0: everything allowed)."""

@@ -68,11 +68,6 @@ class DecodeResult:
     # Seconds between consecutive choices: one decode pass each (with the choosing around it).
     step_seconds: List[float] = field(default_factory=list)
 
-    @property
-    def forced_share(self) -> float:
-        total = sum(len(t) for t in self.tokens)
-        return sum(self.forced_tokens) / total if total else 0.0
-
 
 class FreeConstraint:
     """No constraint: every token allowed, nothing forced (unconstrained decoding)."""

@@ -20,7 +20,7 @@ import os
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
-from transformers import AutoProcessor, AutoTokenizer, Qwen3VLConfig
+from transformers import AutoProcessor, Qwen3VLConfig
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 from transformers.models.qwen3_vl.processing_qwen3_vl import Qwen3VLProcessor
 
@@ -155,15 +155,6 @@ def load_processor(name_or_path: PathLike, min_pixels: Optional[int] = None,
                          f'{size["longest_edge"]}')
     processor.image_processor.size = size
     return processor
-
-
-def load_tokenizer(name_or_path: PathLike):
-    """Just the tokenizer of a model folder or id."""
-    name = resolve_model_path(name_or_path, 'tokenizer')
-    try:
-        return AutoTokenizer.from_pretrained(name, trust_remote_code=False)
-    except (OSError, ValueError) as exc:
-        raise _hub_error('tokenizer', name, exc) from exc
 
 
 def render_prompt(processor, messages: Sequence[dict], add_generation_prompt: bool = True

@@ -221,12 +221,6 @@ class VlaPlanner:
                 'base model the adapter was trained on')
         return ids
 
-    def contract_info(self) -> dict:
-        """Which contract this planner follows and the settings it resolved (for reports)."""
-        return {'source': self.contract_source,
-                'contract': None if self.contract is None else self.contract.to_dict(),
-                'settings': dict(self.settings)}
-
     # ----- prompt -----
 
     def messages(self, speed: Optional[float] = None) -> List[dict]:

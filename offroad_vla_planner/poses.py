@@ -18,7 +18,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import List, Optional, Protocol, Tuple
+from typing import List, Protocol, Tuple
 
 import numpy as np
 
@@ -257,7 +257,3 @@ class OdometryBuffer:
                     f'{which} of the speed window ({(at_ns - stamp_ns) / 1e9:+.3f} s from the '
                     f'image stamp)')
         return float(window_speeds((stamps - stamp_ns) / 1e9, xyz, [0.0])[0])
-
-    def newest_stamp(self) -> Optional[int]:
-        with self._cond:
-            return self._stamps[-1] if self._stamps else None

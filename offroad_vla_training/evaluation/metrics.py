@@ -122,12 +122,6 @@ def planar_l2(pred, gt, dt: float = 0.5, convention: str = 'window') -> Dict[str
     return _l2_values(errors, float(dt), (convention,))[convention]
 
 
-def final_l2(pred, gt) -> float:
-    """XY L2 of the last waypoint of the common prefix (NaN when either is empty)."""
-    errors = pointwise_l2(pred, gt)
-    return float(errors[-1]) if len(errors) else math.nan
-
-
 # ----------------------------------------------------------------------------- geometry
 
 def _arc_profile(points: np.ndarray, prepend_origin: bool) -> Tuple[np.ndarray, np.ndarray]:
