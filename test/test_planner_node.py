@@ -931,8 +931,9 @@ def test_ego_speed_planner_plans_with_the_odometry_speed_and_not_without_it(proc
     along x, every frame is planned with window_speeds of those odometry samples."""
     from offroad_vla_planner.poses import window_speeds
 
+    # odom_timeout_s 1 s: the odometry publisher stalls up to ~0.35 s on a loaded machine.
     rec = _start_pipeline(procs, tmp_path, [PY, __file__, 'speed-node', '--ros-args',
-                                            '-p', 'odom_timeout_s:=0.5'])
+                                            '-p', 'odom_timeout_s:=1.0'])
     sent = _run_camera(procs, tmp_path, rec, '--rate', '1.5', '--count', '3')
 
     def settled():
@@ -1118,7 +1119,9 @@ def test_lifecycle_transitions_through_the_standard_services(procs, tmp_path):
             GetParameters.Request(names=['model', 'num_waypoints'])), timeout=10)
         assert not configure.done(), 'parameters answered only after the load'
         assert answer.values[1].integer_value == 8 and time.monotonic() - t0 < 1.5
-        procs.wait_until(lambda: _last_diag(rec).get('state') == 'loading', 10, 'loading')
+        # Any report, not the last: on a stalled machine the load may end before a poll.
+        procs.wait_until(lambda: any(d['values'].get('state') == 'loading'
+                                     for d in _diags(rec)), 10, 'loading')
         assert client.result(configure).success
         assert client.state() == 'inactive'
         assert not client.set_parameter('num_waypoints', 6).successful  # configured now
@@ -1132,7 +1135,7 @@ def test_lifecycle_transitions_through_the_standard_services(procs, tmp_path):
         assert client.result(client.transition('activate')).success
         procs.wait_until(lambda: len(_records(rec, 'path')) >= 5, 30, 'Paths once active')
         assert client.result(client.transition('deactivate')).success
-        time.sleep(0.5)
+        time.sleep(1.0)  # a Path sent just before may still be on its way to the recorder
         n = len(_records(rec, 'path'))
         time.sleep(1.0)
         assert len(_records(rec, 'path')) == n  # deactivated: planning stopped
