@@ -341,9 +341,8 @@ def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
     seeds = max(1, scale.seeds)
     arms = demo_adapters(scale)
     # Two at a time, the longest first where nothing waits: the other-format SFT arm (longer
-    # answers, ~400 s at full scale against ~240 s) beside the other SFT arms, then ORPO
-    # (~410 s); ORPO from SFT waits for its SFT-refined model. At full scale this finishes in
-    # about 890 s where SFT-then-ORPO waves took 1,060 s.
+    # answers) beside the other SFT arms, then ORPO; ORPO from SFT waits only for its own
+    # SFT-refined model, so no slot idles behind a wave of SFT jobs.
     order = sorted(arms, key=lambda n: (arms[n][0] != 'sft', arms[n][2] is not None,
                                         n != f'sft_refined_{other_format(scale)}'))
     seconds = run_jobs([_adapter_job(layout, scale, n, k) for k in range(seeds)
