@@ -60,14 +60,13 @@ def run_jobs(jobs: Sequence[Job], parallel: int = 2) -> Dict[str, float]:
     try:
         while pending or running:
             while pending and len(running) < parallel:
-                ready = [j for j in pending if all(a in seconds for a in j.after)]
-                if not ready and not running:
+                job = next((j for j in pending if all(a in seconds for a in j.after)), None)
+                if job is None and not running:
                     raise StageFailed('jobs wait for each other: '
                                       + ', '.join(f'{j.name} after {list(j.after)}'
                                                   for j in pending))
-                if not ready:
+                if job is None:
                     break
-                job = ready[0]
                 pending.remove(job)
                 child = Child(job.name, [sys.executable, *job.argv], job.log,
                               child_env(job.threads))
