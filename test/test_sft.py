@@ -159,6 +159,36 @@ def test_full_training_mode_saves_a_whole_model(tiny_byte_model_dir, records, tm
     assert any('visual' in n for n in changed) and any('language_model' in n for n in changed)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize('kind', ['sft', 'orpo'])
+def test_language_mode_trains_every_weight_but_the_vision_tower(tiny_byte_model_dir, records,
+                                                                tmp_path, kind):
+    from offroad_vla_planner.model_io import load_model
+    from offroad_vla_training.training.orpo import run_orpo
+
+    out = tmp_path / 'language'
+    args = sft_args(tiny_byte_model_dir, records, out, '--max_steps', '2',
+                    '--train_modules', 'language', '--learning_rate', '1e-3',
+                    '--train_file', str(records[kind]))
+    if kind == 'sft':
+        summary = run(args)
+    else:
+        cfg = parse_config(OrpoConfig, args)
+        cfg.check_ready()
+        summary = run_orpo(cfg)
+    assert summary['train_modules'] == 'language'
+    assert (out / 'model.safetensors').is_file()
+    assert not (out / 'adapter_config.json').exists()
+    base = dict(load_model(str(tiny_byte_model_dir), device='cpu').named_parameters())
+    tuned = dict(load_model(str(out), device='cpu').named_parameters())
+    assert base.keys() == tuned.keys()
+    changed = {n for n in base
+               if not np.array_equal(base[n].detach().numpy(), tuned[n].detach().numpy())}
+    vision = {n for n in base if n.startswith('model.visual.')}
+    assert vision and not changed & vision
+    assert any('language_model' in n for n in changed)
+
+
 # ----- collator -----
 
 def test_collator_masks_everything_but_the_completion(tiny_byte_model_dir, records):

@@ -161,9 +161,25 @@ def load_base(cfg: TrainConfig, bf16: bool):
     dtype = 'bfloat16' if (bf16 and cfg.train_modules == 'lora') else 'float32'
     model = load_model(cfg.model_name_or_path, dtype=dtype, device='cpu')
     model.train()
+    if cfg.train_modules == 'language':
+        LOG.info('vision tower frozen: %s parameters', f'{freeze_vision_tower(model):,}')
     if getattr(model.config, 'use_cache', None) is not None:
         model.config.use_cache = False
     return model, processor
+
+
+def freeze_vision_tower(model) -> int:
+    """Freeze the vision tower (patch embedding, blocks and mergers) of a Qwen3-VL model;
+    returns how many parameters were frozen."""
+    visual = getattr(getattr(model, 'model', None), 'visual', None)
+    if visual is None:
+        raise ValueError("train_modules 'language' needs a vision-language model with its "
+                         f'vision tower at model.visual; {type(model).__name__} has none')
+    count = 0
+    for param in visual.parameters():
+        param.requires_grad_(False)
+        count += param.numel()
+    return count
 
 
 def describe_trainable(model) -> str:
@@ -263,7 +279,7 @@ def training_arguments(cfg: TrainConfig, use_cpu: bool, bf16: bool,
         disable_tqdm=True,
         # LoRA weights sit in every decoder layer and are used on every step; a full run on a
         # batch without images leaves the vision tower unused, which DDP must be told about.
-        ddp_find_unused_parameters=cfg.train_modules == 'full',
+        ddp_find_unused_parameters=cfg.train_modules != 'lora',
         **eval_kwargs,
     )
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Type, TypeVar
 
-TRAIN_MODULES = ('lora', 'full')
+TRAIN_MODULES = ('lora', 'full', 'language')
 BF16_CHOICES = ('auto', 'true', 'false')
 DEVICE_CHOICES = ('auto', 'cpu', 'cuda')
 LR_SCHEDULERS = ('linear', 'cosine', 'cosine_with_restarts', 'polynomial', 'constant',
@@ -55,7 +55,8 @@ class TrainConfig:
     max_train_samples: int = _f(0, 'use only the first N training records (0 = all)')
     # --- what is trained ---
     train_modules: str = _f('lora', "'lora': LoRA on the decoder's linear layers only; "
-                                    "'full': every parameter (tiny from-scratch models)")
+                                    "'full': every parameter (tiny from-scratch models); "
+                                    "'language': every parameter but the vision tower's")
     lora_r: int = _f(32, 'LoRA rank')
     lora_alpha: int = _f(64, 'LoRA alpha (scale = alpha / r)')
     lora_dropout: float = _f(0.0, 'dropout on the LoRA branch')
