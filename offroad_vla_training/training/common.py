@@ -278,7 +278,8 @@ def training_arguments(cfg: TrainConfig, use_cpu: bool, bf16: bool,
         dataloader_pin_memory=not use_cpu,
         disable_tqdm=True,
         # LoRA weights sit in every decoder layer and are used on every step; a full run on a
-        # batch without images leaves the vision tower unused, which DDP must be told about.
+        # batch without images leaves the vision tower unused, which DDP must be told about
+        # ('language' runs take the same safe setting: DDP checks, at a small cost per step).
         ddp_find_unused_parameters=cfg.train_modules != 'lora',
         **eval_kwargs,
     )
