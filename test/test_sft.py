@@ -25,12 +25,13 @@ def sft_args(model_dir, records, out, *extra):
             '--dataloader_num_workers', '0', *extra]
 
 
-def run(args):
+def run(args, kind='sft'):
+    from offroad_vla_training.training.orpo import run_orpo
     from offroad_vla_training.training.sft import run_sft
 
-    cfg = parse_config(SftConfig, args)
+    cfg = parse_config(SftConfig if kind == 'sft' else OrpoConfig, args)
     cfg.check_ready()
-    return run_sft(cfg)
+    return (run_sft if kind == 'sft' else run_orpo)(cfg)
 
 
 def losses(summary):
@@ -164,18 +165,10 @@ def test_full_training_mode_saves_a_whole_model(tiny_byte_model_dir, records, tm
 def test_language_mode_trains_every_weight_but_the_vision_tower(tiny_byte_model_dir, records,
                                                                 tmp_path, kind):
     from offroad_vla_planner.model_io import load_model
-    from offroad_vla_training.training.orpo import run_orpo
 
     out = tmp_path / 'language'
-    args = sft_args(tiny_byte_model_dir, records, out, '--max_steps', '2',
-                    '--train_modules', 'language', '--learning_rate', '1e-3',
-                    '--train_file', str(records[kind]))
-    if kind == 'sft':
-        summary = run(args)
-    else:
-        cfg = parse_config(OrpoConfig, args)
-        cfg.check_ready()
-        summary = run_orpo(cfg)
+    summary = run(sft_args(tiny_byte_model_dir, {'sft': records[kind]}, out, '--max_steps', '2',
+                           '--train_modules', 'language', '--learning_rate', '1e-3'), kind)
     assert summary['train_modules'] == 'language'
     assert (out / 'model.safetensors').is_file()
     assert not (out / 'adapter_config.json').exists()
