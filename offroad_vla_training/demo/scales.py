@@ -81,12 +81,17 @@ class DemoScale:
 # before the turn's side is written and the rest extrapolates it. Measured on the validation
 # split, same base and steps, SFT on refined language: trajectory turn-side balanced accuracy
 # 0.00 -> 0.84, slope sign 0.02 -> 0.66, L2 avg 1.31 -> 1.23 m (floors 1.29-1.30 m).
+# pretrain_steps=1600 with learning_rate=8e-4: the base learns to read the image in pretraining
+# and the arms then need a larger step to learn to read the speed. Validation split, SFT on
+# refined language, 600 steps: base 800 steps / arm lr 5e-4 L2 avg 0.71 m, failure 57.3 %,
+# final lateral offset r 0.66; base 1600 / lr 5e-4 0.74 m, r 0.84 (the forward position worse);
+# base 1600 / lr 8e-4 0.62 m, 52.1 %, r 0.81 (own-speed line 0.78 m). Base 400 steps: blind.
 SCALES = {
     'full': DemoScale(
         train_scenes=96, val_scenes=32, test_scenes=40, frames=16, eval_drive_frames=3,
         width=256, height=192,
-        image_max_pixels=128 * 96, decimals=2, pretrain_steps=800, adapter_steps=600,
-        orpo_steps=600, batch_size=8, learning_rate=5e-4, pretrain_learning_rate=1e-3,
+        image_max_pixels=128 * 96, decimals=2, pretrain_steps=1600, adapter_steps=600,
+        orpo_steps=600, batch_size=8, learning_rate=8e-4, pretrain_learning_rate=1e-3,
         lora_r=32, eval_frames=120, node_frames=40, arm_modules='full', ego_speed=True,
         arm_format='compact',
         model=dict(text_hidden_size=128, text_layers=4, num_attention_heads=4,
