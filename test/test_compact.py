@@ -284,6 +284,34 @@ def test_compact_tokens_start_training_from_the_ordinal_rows(tiny_byte_model_dir
     assert trainable and np.allclose(trainable[0].detach().numpy(), start)
 
 
+def test_sft_plain_loss_is_the_completion_nll_from_the_completion_positions_only(
+        tiny_byte_model_dir, compact_records):
+    from offroad_vla_planner.model_io import load_model, load_processor
+    from offroad_vla_training.common.jsonl import iter_jsonl
+    from offroad_vla_training.training.collate import VlmCollator
+    from offroad_vla_training.training.common import compact_tokens
+    from offroad_vla_training.training.sft import _plain_loss_trainer
+
+    processor = load_processor(tiny_byte_model_dir)
+    model = load_model(tiny_byte_model_dir, device='cpu')
+    records = list(iter_jsonl(compact_records['sft']))
+    compact_tokens(records, processor, model)
+    batch = VlmCollator(processor)([{k: r[k] for k in ('prompt', 'completion', 'images')}
+                                    for r in records[:3]])
+    labels = batch['labels']
+    with torch.no_grad():
+        full = model(**{k: v for k, v in batch.items() if k != 'labels'}).logits
+        nll = torch.nn.functional.cross_entropy(
+            full[:, :-1].reshape(-1, full.shape[-1]).float(), labels[:, 1:].reshape(-1),
+            ignore_index=-100)
+        loss, outputs = _plain_loss_trainer().compute_loss(None, model, batch,
+                                                           return_outputs=True)
+    assert torch.allclose(loss, nll, atol=1e-5), (loss, nll)
+    # The head ran from the earliest completion token on, not over the prompt and image.
+    first = int((labels != -100).int().argmax(dim=1).min())
+    assert outputs.logits.shape[1] == labels.shape[1] - first + 1 < labels.shape[1] // 2
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize('kind', ['sft', 'orpo'])
 def test_compact_training_trains_the_new_tokens_and_the_planner_serves_them(

@@ -95,7 +95,8 @@ def test_fused_and_plain_log_probs_agree_with_the_full_logits(tiny_byte_model_di
 
     from offroad_vla_planner.model_io import load_model, load_processor
     from offroad_vla_training.training.collate import PreferenceCollator, read_records
-    from offroad_vla_training.training.orpo import add_fused_head, completion_logps
+    from offroad_vla_training.training.logprobs import completion_logps
+    from offroad_vla_training.training.orpo import add_fused_head
 
     processor = load_processor(str(tiny_byte_model_dir))
     model = load_model(str(tiny_byte_model_dir), device='cpu')

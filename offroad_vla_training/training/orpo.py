@@ -36,6 +36,7 @@ from offroad_vla_training.training.common import (LOG, check_lora_placement, com
                                                   save_answer_format, training_arguments,
                                                   training_data)
 from offroad_vla_training.training.config import OrpoConfig
+from offroad_vla_training.training.logprobs import completion_logps
 
 METRICS = ('nll', 'or_loss', 'log_odds_chosen', 'log_odds_rejected', 'log_odds_margin',
            'logps_chosen', 'logps_rejected', 'pref_accuracy')
@@ -73,46 +74,6 @@ def orpo_terms(chosen_logps, rejected_logps, orpo_lambda: float) -> Tuple[object
              'logps_chosen': chosen_logps, 'logps_rejected': rejected_logps,
              'pref_accuracy': (margin > 0).float()}
     return loss, {k: v.detach() for k, v in parts.items()}
-
-
-def completion_logps_from_logits(logits, labels):
-    """(mean per-token log-prob, token count) per row; ``logits`` cover the last positions.
-
-    ``logits`` is (R, K, V) for the last K positions of the rows (K <= L); the next-token
-    labels of those positions are ``labels[:, L-K+1:]``.
-    """
-    import torch
-
-    keep = logits.shape[1]
-    targets = labels[:, labels.shape[1] - keep + 1:]
-    logits = logits[:, :-1].float()
-    mask = targets != -100
-    logp = torch.log_softmax(logits, dim=-1)
-    token = logp.gather(-1, targets.clamp(min=0).unsqueeze(-1)).squeeze(-1) * mask
-    count = mask.sum(-1)
-    return token.sum(-1) / count.clamp(min=1), count
-
-
-def completion_logps(model, inputs: dict, fused: bool):
-    """Mean completion log-prob per row of a collated batch (labels = -100 outside it).
-
-    ``fused``: the model carries trl's fused LM head (``add_fused_lm_head``), which scores the
-    labels in vocabulary tiles without building the (rows, length, vocab) logits. Otherwise the
-    logits are computed only for the positions from the earliest completion token on.
-    """
-    labels = inputs['labels']
-    rest = {k: v for k, v in inputs.items() if k != 'labels'}
-    rest['use_cache'] = False
-    if fused:
-        out = model(**rest, labels=labels, fused_lm_head=True)
-        mask = out.label_mask
-        count = mask.sum(-1)
-        return (out.log_probs * mask).sum(-1) / count.clamp(min=1), count
-    valid = labels != -100
-    first = int(valid.int().argmax(dim=1)[valid.any(dim=1)].min()) if valid.any() else 1
-    keep = labels.shape[1] - first + 1
-    out = model(**rest, logits_to_keep=keep)
-    return completion_logps_from_logits(out.logits, labels)
 
 
 def add_fused_head(model) -> bool:

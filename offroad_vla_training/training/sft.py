@@ -79,23 +79,21 @@ def _plain_loss_trainer():
     trl's SFTTrainer scores tokens with a fused LM head that multiplies by ``lm_head.weight``
     directly, past peft's trainable token rows, so the compact tokens' output rows would never
     be used or trained. This subclass computes the same loss (the mean negative
-    log-likelihood of the completion tokens) from the model's ordinary forward pass.
+    log-likelihood of the completion tokens) from the model's ordinary output head, applied to
+    the completion positions only (``logprobs.forward_completion``).
     """
     import torch
     from trl import SFTTrainer
 
+    from offroad_vla_training.training.logprobs import forward_completion, token_logps_from_logits
+
     class PlainLossSFTTrainer(SFTTrainer):
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-            labels = inputs['labels']
-            outputs = model(**{k: v for k, v in inputs.items() if k != 'labels'})
-            logits = outputs.logits[:, :-1].float()
-            target = labels[:, 1:].to(logits.device)
-            total = torch.nn.functional.cross_entropy(
-                logits.reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=-100,
-                reduction='sum')
-            count = num_items_in_batch if num_items_in_batch is not None else (
-                target != -100).sum()
-            loss = total / torch.as_tensor(count, device=total.device).clamp(min=1)
+            outputs = forward_completion(model, inputs)
+            token, mask = token_logps_from_logits(outputs.logits, inputs['labels'].to(
+                outputs.logits.device))
+            count = num_items_in_batch if num_items_in_batch is not None else mask.sum()
+            loss = -token.sum() / torch.as_tensor(count, device=token.device).clamp(min=1)
             return (loss, outputs) if return_outputs else loss
 
     return PlainLossSFTTrainer
