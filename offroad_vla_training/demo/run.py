@@ -320,7 +320,8 @@ def arm_model_argv(layout: Layout, scale: DemoScale, name: str, k: int = 0) -> l
     return ['--model', adapter_dir(layout, name, k)]
 
 
-def _adapter_job(layout: Layout, scale: DemoScale, name: str, k: int) -> Job:
+def adapter_job(layout: Layout, scale: DemoScale, name: str, k: int) -> Job:
+    """The training job of arm ``name`` for training seed index ``k``."""
     kind, records, init = demo_adapters(scale)[name]
     # Equal budgets: every arm sees adapter_steps x batch_size supervised (chosen) examples;
     # an ORPO step of batch_size pairs scores 2 x batch_size rows.
@@ -345,7 +346,7 @@ def stage_adapters(layout: Layout, scale: DemoScale) -> dict:
     # SFT-refined model, so no slot idles behind a wave of SFT jobs.
     order = sorted(arms, key=lambda n: (arms[n][0] != 'sft', arms[n][2] is not None,
                                         n != f'sft_refined_{other_format(scale)}'))
-    seconds = run_jobs([_adapter_job(layout, scale, n, k) for k in range(seeds)
+    seconds = run_jobs([adapter_job(layout, scale, n, k) for k in range(seeds)
                         for n in order], parallel=2)
     return {'jobs': seconds, 'seeds': seeds,
             'examples_per_arm': scale.adapter_steps * scale.batch_size,

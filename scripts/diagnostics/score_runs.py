@@ -6,7 +6,9 @@ For each run folder (``evaluate --out``) and for the two floors (mean training t
 straight line at the mean training speed; made on the first run's frames under
 ``<first run>/../floors_<name>``): L2 avg, failure rate, parse failures, S_trav, and the
 balanced accuracy of the trajectory's turn side (clear turns: final waypoint > 1.5 m to one
-side) and slope sign (> 0.4 m up or down), plus the description's.
+side) and slope sign (> 0.4 m up or down), plus the description's; and how the final
+lateral offset follows the truth (correlation r and the regression gain of prediction on
+truth; none for a floor that predicts one offset everywhere).
 """
 from __future__ import annotations
 
@@ -14,6 +16,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+import numpy as np
 
 
 def summary(folder: Path) -> dict:
@@ -34,14 +38,23 @@ def summary(folder: Path) -> dict:
         return v
 
     l2 = get('l2', 'window', 'avg') or get('l2_avg') or get('l2', 'avg')
+    # How the final lateral offset follows the truth: correlation and regression gain.
+    pairs = np.array([(r['gt'][-1][0], r['pred'][-1][0]) for r in rows
+                      if r.get('pred') and r.get('gt')])
+    varies = len(pairs) > 2 and pairs[:, 1].std() > 1e-9
+    r_x = float(np.corrcoef(pairs.T)[0, 1]) if varies else None
+    gain_x = float(np.polyfit(pairs[:, 0], pairs[:, 1], 1)[0]) if varies else None
+    s_trav = m.get('s_trav')
     return {'name': content.get('name', folder.name), 'frames': m.get('num_frames'),
             'l2_avg': l2, 'failure_rate': m.get('failure_rate'),
             'parse_failures': m.get('parse_failure_rate', m.get('num_invalid')),
-            's_trav': m.get('s_trav'), 's_z': m.get('s_z'),
+            's_trav': s_trav.get('mean') if isinstance(s_trav, dict) else s_trav,
+            's_z': m.get('s_z'),
             'turn_traj': agree['turn']['trajectory']['balanced_accuracy'],
             'turn_text': agree['turn']['description']['balanced_accuracy'],
             'slope_traj': agree['slope']['trajectory']['balanced_accuracy'],
             'slope_text': agree['slope']['description']['balanced_accuracy'],
+            'final_x_r': r_x, 'final_x_gain': gain_x,
             'clear_turns': agree['turn']['trajectory']['num_frames'],
             'clear_slopes': agree['slope']['trajectory']['num_frames']}
 
@@ -62,7 +75,7 @@ def main(argv=None):
         folders += list(made.values())
     out = [summary(f) for f in folders]
     keys = ['l2_avg', 'failure_rate', 's_trav', 'turn_traj', 'turn_text', 'slope_traj',
-            'slope_text']
+            'slope_text', 'final_x_r', 'final_x_gain']
     print(f'{"run":48s} ' + ' '.join(f'{k:>11s}' for k in keys))
     for s in out:
         vals = []
