@@ -30,7 +30,13 @@ def scale_with(overrides) -> demo.DemoScale:
         key, sep, value = item.partition('=')
         if not sep or not hasattr(full, key) or key == 'model':
             raise SystemExit(f'not a scale field=value: {item!r}')
-        fields[key] = type(getattr(full, key))(value)
+        kind = type(getattr(full, key))
+        if kind is bool:  # bool('false') is True: read the word
+            if value.lower() not in ('true', 'false'):
+                raise SystemExit(f'{key} takes true or false, got {value!r}')
+            fields[key] = value.lower() == 'true'
+        else:
+            fields[key] = kind(value)
     if 'image_max_pixels' in fields:
         fields['model'] = {**full.model, 'max_pixels': fields['image_max_pixels']}
     return dataclasses.replace(full, **fields)
