@@ -14,28 +14,24 @@ MODES = ('reason', 'trajectory_only')
 
 # Kept short on purpose: every prompt token is paid on every plan, onboard and in training.
 SYSTEM_PROMPT = (
-    'You plan the path of an off-road vehicle from its front camera image. Coordinates are '
-    'metres in the vehicle frame at the image time: x right, y forward, z up.'
+    'You plan an off-road vehicle path from its camera image. Metres, vehicle frame at the '
+    'image time: x right, y forward, z up.'
 )
 
 _REASON_TASK = (
-    'Say briefly how to drive here: turn direction and strength, obstacles to avoid, and '
-    'whether the ground goes uphill, downhill or stays flat. Then write {marker} and '
-    '{n} waypoints [x,y,z] at {dt:g} s intervals with {decimals} {decimal_word}.'
+    'Say how to drive: turn, obstacles, slope. Then {marker} and {n} waypoints [x,y,z] '
+    'every {dt:g} s, {decimals} {decimal_word}.'
 )
 _TRAJECTORY_ONLY_TASK = (
-    'Write {marker} and {n} waypoints [x,y,z] at {dt:g} s intervals with {decimals} '
-    '{decimal_word}.'
+    'Write {marker} and {n} waypoints [x,y,z] every {dt:g} s, {decimals} {decimal_word}.'
 )
 # The compact format (``compact``): one position token per coordinate instead of digits.
 _REASON_TASK_COMPACT = (
-    'Say briefly how to drive here: turn direction and strength, obstacles to avoid, and '
-    'whether the ground goes uphill, downhill or stays flat. Then write {marker} and '
-    '{n} waypoints at {dt:g} s intervals, one position token per coordinate x, y, z.'
+    'Say how to drive: turn, obstacles, slope. Then {marker} and {n} waypoints every '
+    '{dt:g} s, one token per x, y, z.'
 )
 _TRAJECTORY_ONLY_TASK_COMPACT = (
-    'Write {marker} and {n} waypoints at {dt:g} s intervals, one position token per '
-    'coordinate x, y, z.'
+    'Write {marker} and {n} waypoints every {dt:g} s, one token per x, y, z.'
 )
 
 
@@ -43,7 +39,7 @@ _TRAJECTORY_ONLY_TASK_COMPACT = (
 # (``answer_format.AnswerFormat.speed_prompt`` saves the template an adapter was trained on).
 # One image shows where the track goes but hardly how fast the vehicle moves; a vehicle's
 # odometry does, and the forward error of a plan is mostly that speed.
-SPEED_PROMPT = 'The vehicle moves at {speed:.1f} m/s.'
+SPEED_PROMPT = 'Speed {speed:.1f} m/s.'
 
 
 def speed_sentence(speed: float, template: str = SPEED_PROMPT) -> str:

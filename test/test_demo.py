@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 
+from offroad_vla_planner.prompting import speed_sentence
 from offroad_vla_training.demo import run as demo
 from offroad_vla_training.demo.pretrain import PRETRAIN_TASKS
 
@@ -54,7 +55,7 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     # The planning prompts end with the vehicle's speed, the one its poses give.
     if scale.ego_speed:
         for record in raw + refined + pairs:
-            said = f'The vehicle moves at {record["meta"]["speed"]:.1f} m/s.'
+            said = speed_sentence(record['meta']['speed'])
             assert record['prompt'][-1]['content'][-1]['text'].endswith('\n' + said)
         assert all('speed' not in r['meta'] for r in pretrain)
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offroad_vla_planner.prompting import prompt_messages
+from offroad_vla_planner.prompting import prompt_messages, speed_sentence
 from offroad_vla_planner.trajectory import TRAJECTORY_MARKER, parse_trajectory, split_completion
 from offroad_vla_training.records import build_sft
 
@@ -261,7 +261,7 @@ def test_ego_speed_records_say_the_speed_the_poses_give(synthetic_root, tmp_path
         assert meta['speed'] == pytest.approx(_window_speed(seq_dir, meta['timestamp']),
                                               abs=1e-3)
         user = record['prompt'][-1]['content'][-1]['text']
-        assert user.endswith(f'\nThe vehicle moves at {meta["speed"]:.1f} m/s.')
+        assert user.endswith('\n' + speed_sentence(meta['speed']))
         # Everything else is the record without the speed.
         assert user.split('\n')[0] == other['prompt'][-1]['content'][-1]['text']
         assert record['completion'] == other['completion'] and 'speed' not in other['meta']
@@ -314,7 +314,9 @@ def test_record_lines_are_compact_json_of_plain_values(refined_records):
     rows = refined_records[0][:20]
     lines = [records.dumps(r) for r in rows]
     assert [json.loads(line) for line in lines] == rows
-    assert all('\n' not in line and ', ' not in line[:200] for line in lines)
+    # No whitespace outside the strings (the separators are ',' and ':').
+    outside = [re.sub(r'"(?:[^"\\]|\\.)*"', '""', line) for line in lines]
+    assert all('\n' not in line and ' ' not in rest for line, rest in zip(lines, outside))
     # Values a caller might leave in numpy form are written as plain numbers; text is UTF-8.
     odd = {'x': np.float64(0.25), 'n': np.int64(3), 'a': np.arange(3), 'p': Path('/a/b'),
            't': 'naïve'}

@@ -13,8 +13,8 @@ from offroad_vla_training.common.jsonl import iter_jsonl
 
 
 # The generic pretraining task: a caption, not a plan.
-PRETRAIN_SYSTEM = 'You are a helpful assistant that describes images.'
-PRETRAIN_USER = 'Describe this image: the place, the weather, the ground and what is in view.'
+PRETRAIN_SYSTEM = 'You describe images.'
+PRETRAIN_USER = 'Describe the place, weather, ground and what is in view.'
 
 
 # ---- generic pretraining tasks of the demo base (never the plan) ----
@@ -164,28 +164,25 @@ def generic_tasks(frame: dict, seq: _Sequence, rng: np.random.Generator, task: s
         for r in rows:
             e = _edges(mask, int(r))
             parts.append('none' if e is None else f'[{e[0]},{e[1]}]')
-        question = ('Where are the left and right edges of the track in the image rows at '
-                    + ', '.join(str(int(r)) for r in rows)
-                    + ' percent of the height? Answer in percent of the width.')
+        question = ('Track edges, percent of width, at rows '
+                    + ', '.join(str(int(r)) for r in rows) + ' percent of height?')
         return question, ','.join(parts)
     if task == 'track_top':
         rows = np.nonzero((mask > 0).any(axis=1))[0]
         answer = 'none' if rows.size == 0 else str(int(round(100.0 * rows.min() / h)))
-        return 'How high up the image does the track reach, in percent of the height?', answer
+        return 'Track top row, percent of height?', answer
     visible = [o for o in seq.visible(ts, w, h) if o['kind'] in KIND_WORDS]
     if task == 'track_shape':
-        return 'Describe the shape of the track ahead.', _shape_words(mask, visible, rng)
+        return 'Track shape?', _shape_words(mask, visible, rng)
     if task == 'locate':
         rocks = [o for o in visible if o['kind'] == 'rock']
         if len(rocks) >= 2 and rng.random() < 0.4:
             points = ','.join(f'[{o["local"][0]:.1f},{o["local"][1]:.1f}]' for o in rocks)
-            return ('Where are the rocks in view? Answer [x,y] in metres for each, nearest '
-                    'first, x to the right and y ahead.', points)
+            return 'Rocks in view, [x,y] metres, nearest first?', points
         kind = str(rng.choice(sorted(KIND_WORDS)) if rng.random() < 0.3 or not visible
                    else visible[0]['kind'])
         word = KIND_WORDS[kind][0]
-        question = (f'Where is the nearest {word}? Answer [x,y] in metres, x to the right and '
-                    'y ahead.')
+        question = f'Nearest {word}, [x,y] metres?'
         hits = [o for o in visible if o['kind'] == kind]
         if not hits:
             return question, f'There is no {word} in view.'
@@ -194,9 +191,8 @@ def generic_tasks(frame: dict, seq: _Sequence, rng: np.random.Generator, task: s
     if task == 'count':
         if rng.random() < 0.5:
             n = sum(o['kind'] == 'rock' for o in visible)
-            return f'How many rocks are in view within {VIEW_RANGE_M:g} m?', str(n)
-        return (f'How many obstacles (rocks, puddles, cars, people) are in view within '
-                f'{VIEW_RANGE_M:g} m?', str(len(visible)))
+            return f'Rocks within {VIEW_RANGE_M:g} m?', str(n)
+        return f'Obstacles within {VIEW_RANGE_M:g} m?', str(len(visible))
     raise ValueError(f'unknown generic task {task!r}')
 
 
@@ -244,7 +240,7 @@ def pretrain_records(sft_raw_path: Path, out_path: Path, per_frame: int = 2, see
             else:
                 # One answer per line, in order (lines start like the planner's answer
                 # lines do, with a word or a bracket).
-                question = 'Answer each question on its own line, in order.\n' + '\n'.join(
+                question = 'One answer per line.\n' + '\n'.join(
                     qa[0] for _, qa in qas)
                 answer = '\n'.join(qa[1] for _, qa in qas)
             lines.append(json.dumps(_pretrain_record(

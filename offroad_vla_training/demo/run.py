@@ -242,6 +242,8 @@ def _corpus(layout: Layout) -> List[str]:
 
     # The prompts are in every sample: repeat them so their words become single tokens.
     texts = [SYSTEM_PROMPT, PRETRAIN_SYSTEM, PRETRAIN_USER] * 50
+    # ... and so do the chat template's role names (one token each instead of three to five).
+    texts += ['system\nuser\nassistant'] * 50
     texts += [user_prompt(m, 8, 0.5, d) for m in ('reason', 'trajectory_only')
               for d in (1, 2)] * 50
     questions = set()
