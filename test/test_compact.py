@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from offroad_vla_planner.compact import CompactBins, fit_bins, quantization_error
+from offroad_vla_planner.prompting import user_prompt
 from training_records import NUM_WAYPOINTS, _track_image, compact_bins, write_records
 
 BINS = CompactBins(count=16, ranges=((-4.0, 4.0), (0.0, 16.0), (-2.0, 2.0)))
@@ -99,7 +100,8 @@ def test_builders_write_compact_records_and_orpo_reuses_the_sft_bins(synthetic_r
         decoded = bins.parse(body, len(meta['waypoints']))
         assert np.all(np.abs(decoded - meta['waypoints']) <= bins.widths / 2 + 1e-9)
         prompt = record['prompt'][1]['content'][1]['text']
-        assert 'one position token per coordinate' in prompt
+        assert prompt == user_prompt('reason', len(meta['waypoints']), meta['dt'],
+                                     meta['decimals'], 'compact')
     orpo = tmp_path / 'orpo.jsonl'
     assert orpo_main([*common, '--out', str(orpo), '--trajectory-format', 'compact',
                       '--compact-bins-from', str(sft)]) == 0

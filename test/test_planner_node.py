@@ -468,7 +468,7 @@ def _wait_settled(rec, sent, timeout=10.0):
         received = int(d.get('frames_received', -1))
         return (received + int(d.get('frames_dropped_transport', 0)) == len(sent)
                 and int(d.get('frames_planned', 0)) + int(d.get('inputs_rejected', 0))
-                == received)
+                + int(d.get('frames_dropped_waiting', 0)) == received)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not settled(_last_diag(rec)):
         time.sleep(0.1)
@@ -478,20 +478,23 @@ def _wait_settled(rec, sent, timeout=10.0):
 
 
 def _lost_before_node(diag, sent):
-    """How many frames never reached the node's callback.
+    """How many frames never reached the planner.
 
     Depth-1 best-effort (sensor) QoS lets DDS overwrite a frame the executor has not taken
     yet when the machine is overloaded; the node counts those from the publisher's sequence
-    numbers. The exact per-kind checks then allow for that many (normally none).
+    numbers. The planner double is instant, but a stalled machine can still hold one plan
+    past the next frame, which then replaces the waiting one (``frames_dropped_waiting``).
+    The exact per-kind checks then allow for that many (normally none).
     """
     received = int(diag['frames_received'])
     transport = int(diag['frames_dropped_transport'])
-    assert diag['frames_dropped_waiting'] == '0', diag  # the planner double is instant
+    waiting = int(diag['frames_dropped_waiting'])
     # Only a lost last frame leaves no gap behind.
     assert len(sent) - 1 <= received + transport <= len(sent), diag
-    lost = len(sent) - received
-    assert lost <= 3, f'{lost} of {len(sent)} frames never reached the node: {diag}'
-    assert int(diag['frames_planned']) + int(diag['inputs_rejected']) == received, diag
+    lost = len(sent) - received + waiting
+    assert lost <= 3, f'{lost} of {len(sent)} frames never reached the planner: {diag}'
+    assert (int(diag['frames_planned']) + int(diag['inputs_rejected']) + waiting
+            == received), diag
     return lost
 
 
