@@ -26,7 +26,7 @@ lr_scheduler_type: cosine # authors' config
 warmup_ratio: 0.1         # authors' config
 num_train_epochs: 10      # authors' config
 max_steps: -1             # -1: run num_train_epochs
-per_device_train_batch_size: 8   # authors' config (pairs; each step scores 16 rows)
+per_device_train_batch_size: 8   # authors' config (pairs; one packed row each)
 gradient_accumulation_steps: 2   # authors' config
 weight_decay: 0.0         # LLaMA-Factory default
 max_grad_norm: 1.0        # LLaMA-Factory default

@@ -90,37 +90,104 @@ def test_log_odds_stay_finite_at_the_extremes():
     assert torch.isfinite(chosen.grad).all()
 
 
-def test_fused_and_plain_log_probs_agree_with_the_full_logits(tiny_byte_model_dir, records):
+def _separate_rows_logps(model, processor, pairs):
+    """Reference: each completion scored in a row of its own, from the full logits."""
     import torch
 
-    from offroad_vla_planner.model_io import load_model, load_processor
-    from offroad_vla_training.training.collate import PreferenceCollator, read_records
-    from offroad_vla_training.training.logprobs import completion_logps
-    from offroad_vla_training.training.orpo import add_fused_head
+    from offroad_vla_training.training.collate import VlmCollator
 
-    processor = load_processor(str(tiny_byte_model_dir))
-    model = load_model(str(tiny_byte_model_dir), device='cpu')
-    pairs, _ = read_records(str(records['orpo']), 'orpo')
-    batch = PreferenceCollator(processor)(pairs[:2])
-    assert batch['input_ids'].shape[0] == 4
-    with torch.no_grad():
-        plain, count = completion_logps(model, batch, fused=False)
+    out = []
+    for key in ('chosen', 'rejected'):
+        rows = [{'prompt': p['prompt'], 'completion': p[key], 'images': p['images']}
+                for p in pairs]
+        batch = VlmCollator(processor)(rows)
         logits = model(**{k: v for k, v in batch.items() if k != 'labels'}).logits
         labels = batch['labels'][:, 1:]
         logp = torch.log_softmax(logits[:, :-1].float(), -1)
         mask = labels != -100
         token = logp.gather(-1, labels.clamp(min=0).unsqueeze(-1)).squeeze(-1) * mask
-        full = token.sum(-1) / mask.sum(-1)
-        assert torch.equal(count, mask.sum(-1))
-        assert torch.allclose(plain, full, atol=1e-5)
-        if add_fused_head(model):
-            fused, _ = completion_logps(model, batch, fused=True)
-            assert torch.allclose(fused, full, atol=1e-4)
-    # Chosen rows first, then rejected: same prompt, different completions.
-    half = batch['input_ids'].shape[0] // 2
-    prompt_len = int((batch['labels'][0] == -100).int().argmin())
-    assert torch.equal(batch['input_ids'][0, :prompt_len], batch['input_ids'][half, :prompt_len])
-    assert not torch.equal(batch['labels'][0], batch['labels'][half])
+        out.append(token.sum(-1) / mask.sum(-1))
+    return out
+
+
+def _text_pair(pair, chosen_text, rejected_text):
+    from offroad_vla_planner.prompting import completion_messages
+
+    return {**pair, 'chosen': completion_messages(chosen_text),
+            'rejected': completion_messages(rejected_text)}
+
+
+def test_packed_pairs_score_like_separate_rows(tiny_byte_model_dir, records):
+    import torch
+
+    from offroad_vla_planner.model_io import load_model, load_processor
+    from offroad_vla_training.training.collate import PreferenceCollator, read_records
+    from offroad_vla_training.training.logprobs import pair_logps
+    from offroad_vla_training.training.orpo import add_fused_head, orpo_terms
+    from offroad_vla_training.training.pairs import CHOSEN, REJECTED, SHARED
+
+    processor = load_processor(str(tiny_byte_model_dir))
+    model = load_model(str(tiny_byte_model_dir), device='cpu')
+    pairs, _ = read_records(str(records['orpo']), 'orpo')
+    # Besides two real pairs (the same description, different trajectories): completions that
+    # differ from their first token, and two equal completions (no rejected tail).
+    chosen_text = pairs[0]['chosen'][0]['content'][0]['text']
+    batch_pairs = [pairs[0], pairs[1], _text_pair(pairs[2], 'abc', 'xyz'),
+                   _text_pair(pairs[3], chosen_text, chosen_text)]
+    batch = PreferenceCollator(processor)(batch_pairs)
+    assert batch['input_ids'].shape[0] == 4
+    assert batch['attention_mask'].shape == (4, 1) + (batch['input_ids'].shape[1],) * 2
+    part = batch['pair_part']
+    assert (part[0] == SHARED).sum() > 20 and (part[0] == REJECTED).sum() > 0
+    assert (part[2] == SHARED).sum() == 0 and (part[3] == REJECTED).sum() == 0
+    # The image is encoded once per pair.
+    assert batch['image_grid_thw'].shape[0] == 4
+    model.train()
+    chosen, rejected = pair_logps(model, batch, fused=False)
+    ref_chosen, ref_rejected = _separate_rows_logps(model, processor, batch_pairs)
+    assert torch.allclose(chosen, ref_chosen, atol=1e-5), (chosen, ref_chosen)
+    assert torch.allclose(rejected, ref_rejected, atol=1e-5), (rejected, ref_rejected)
+    assert not torch.allclose(chosen[:2], rejected[:2], atol=1e-3)
+    assert float(chosen[3]) == pytest.approx(float(rejected[3]), abs=1e-6)
+
+    # The gradients of the ORPO loss agree too (the tree mask reaches the backward pass).
+    weight = model.get_input_embeddings().weight
+    loss, _ = orpo_terms(chosen, rejected, 0.5)
+    packed_grad = torch.autograd.grad(loss, weight)[0]
+    ref_loss, _ = orpo_terms(ref_chosen, ref_rejected, 0.5)
+    ref_grad = torch.autograd.grad(ref_loss, weight)[0]
+    assert float(loss) == pytest.approx(float(ref_loss), abs=1e-5)
+    assert torch.allclose(packed_grad, ref_grad, atol=1e-5 * float(ref_grad.abs().max()) + 1e-7)
+
+    if add_fused_head(model):
+        with torch.no_grad():
+            fused_chosen, fused_rejected = pair_logps(model, batch, fused=True)
+        assert torch.allclose(fused_chosen, ref_chosen.detach(), atol=1e-4)
+        assert torch.allclose(fused_rejected, ref_rejected.detach(), atol=1e-4)
+    # Each label belongs to the completion its part says.
+    labels = batch['labels']
+    assert ((labels != -100) == (part > 0)).all()
+    assert set(part.unique().tolist()) <= {0, SHARED, CHOSEN, REJECTED}
+
+
+def test_the_rejected_branch_never_sees_the_chosen_tail():
+    import torch
+
+    from offroad_vla_training.training.pairs import pack_pair, pair_attention
+
+    packed = pack_pair([5, 6, 7], [0, 1, 0], [1, 2, 3, 4], [1, 2, 9])
+    assert packed.ids == [5, 6, 7, 1, 2, 3, 4, 2, 9]
+    assert (packed.shared_end, packed.branch) == (5, 7)
+    mask = pair_attention(torch.tensor([[5, 7]]), torch.tensor([9]), 11)[0, 0]
+    # The copy of token 4 (index 7) and the rejected tail see the prompt, the first shared
+    # token and themselves; not the token the copy stands in for, not the chosen tail.
+    assert mask[7].nonzero().flatten().tolist() == [0, 1, 2, 3, 7]
+    assert mask[8].nonzero().flatten().tolist() == [0, 1, 2, 3, 7, 8]
+    assert mask[6].nonzero().flatten().tolist() == list(range(7))
+    # Padding attends to itself only (no empty softmax row).
+    assert mask[10].nonzero().flatten().tolist() == [10]
+    with pytest.raises(ValueError, match='text token'):
+        pack_pair([5, 6], [0, 1], [1], [2])
 
 
 # ----- training -----

@@ -11,8 +11,9 @@ Besides ``input_ids``, ``attention_mask`` and ``labels`` a batch carries ``pixel
 ``image_grid_thw`` and ``mm_token_type_ids``: Qwen3-VL needs the last one to tell image
 positions apart when it builds its multimodal rotary positions (DESIGN.md section 7).
 
-The preference collator puts the B chosen rows first and the B rejected rows after them, so
-one forward pass scores both; the image is encoded once and its patches repeated.
+The preference collator packs each pair into one row (``pairs``): the prompt, the image and the
+tokens both completions begin with are encoded once, and a tree-shaped attention mask keeps the
+rejected branch from seeing the chosen one.
 """
 from __future__ import annotations
 
@@ -27,9 +28,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from offroad_vla_planner.pixels import fit_pixel_budget
+from offroad_vla_training.training.pairs import IGNORE_INDEX, pack_pair, pair_attention
 
 LOG = logging.getLogger(__name__)
-IGNORE_INDEX = -100
 SFT_KEYS = ('prompt', 'completion', 'images')
 ORPO_KEYS = ('prompt', 'chosen', 'rejected', 'images')
 
@@ -301,19 +302,30 @@ class VlmCollator:
 
 
 class PreferenceCollator(VlmCollator):
-    """ORPO pairs -> 2B rows: the B chosen completions, then the B rejected ones.
+    """ORPO pairs -> B packed rows (``pairs.pack_pair``), one image each.
 
-    Both rows of a pair share the prompt and image, so the image is processed once and its
-    patches are repeated for the rejected half (image order must follow row order).
+    Besides the usual keys the batch holds a (B, 1, L, L) boolean ``attention_mask``,
+    ``pair_part`` (whose completion each label belongs to), ``pair_split`` (S, M per row) and
+    ``pair_length``; ``logprobs.pair_logps`` scores it.
     """
 
     def __call__(self, examples: Sequence[dict]) -> Dict[str, Any]:
-        chosen, rejected, encoded = [], [], []
+        import torch
+
+        packed, encoded = [], []
         for example in examples:
-            (c, r), e = self._rows(example, ('chosen', 'rejected'))
-            chosen.append(c)
-            rejected.append(r)
+            (chosen, rejected), e = self._rows(example, ('chosen', 'rejected'))
+            start = len(e.prompt_ids)
+            packed.append(pack_pair(e.prompt_ids, e.prompt_mm, chosen[0][start:],
+                                    rejected[0][start:]))
             encoded.append(e)
-        batch = self._pad(chosen + rejected)
-        batch.update(self._vision(list(encoded) + list(encoded)))
+        batch = self._pad([(x.ids, x.labels, x.mm) for x in packed])
+        part = torch.zeros_like(batch['labels'])
+        for i, x in enumerate(packed):
+            part[i, :len(x.part)] = torch.tensor(x.part)
+        splits = torch.tensor([[x.shared_end, x.branch] for x in packed], dtype=torch.long)
+        lengths = torch.tensor([len(x.ids) for x in packed], dtype=torch.long)
+        batch.update(attention_mask=pair_attention(splits, lengths, part.shape[1]),
+                     pair_part=part, pair_split=splits, pair_length=lengths)
+        batch.update(self._vision(encoded))
         return batch

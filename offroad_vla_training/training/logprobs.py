@@ -1,4 +1,4 @@
-"""Log-probabilities of the completion tokens of a collated batch (SFT and ORPO alike).
+"""Log-probabilities of the completion tokens of a collated batch (SFT and ORPO).
 
 The labels are -100 outside the completion. The output head is applied only from the earliest
 completion token of the batch on (``logits_to_keep``): the prompt, which holds the image
@@ -33,13 +33,6 @@ def token_logps_from_logits(logits, labels):
     return token, mask
 
 
-def completion_logps_from_logits(logits, labels):
-    """(mean per-token log-prob, token count) per row; ``logits`` cover the last positions."""
-    token, mask = token_logps_from_logits(logits, labels)
-    count = mask.sum(-1)
-    return token.sum(-1) / count.clamp(min=1), count
-
-
 def forward_completion(model, inputs: dict):
     """The model's output with logits for the completion positions only (see the module)."""
     labels = inputs['labels']
@@ -48,17 +41,44 @@ def forward_completion(model, inputs: dict):
     return model(**rest, logits_to_keep=completion_suffix(labels))
 
 
-def completion_logps(model, inputs: dict, fused: bool):
-    """Mean completion log-prob per row of a collated batch, and its token count.
+def pair_logps(model, inputs: dict, fused: bool):
+    """(chosen, rejected) mean completion log-probs, (B,) each, of packed preference pairs.
 
-    ``fused``: the model carries trl's fused LM head (``add_fused_lm_head``), which scores the
-    labels in vocabulary tiles without building the logits at all.
+    ``inputs`` is a ``PreferenceCollator`` batch (see ``pairs``). ``fused``: the model carries
+    trl's fused LM head (``add_fused_lm_head``), which scores the labels in vocabulary tiles
+    without building the logits at all. The shared first tokens count in both completions.
     """
-    labels = inputs['labels']
+    import torch
+
+    from offroad_vla_training.training.pairs import CHOSEN, REJECTED, SHARED, pair_positions
+
+    labels, part = inputs['labels'], inputs['pair_part']
+    rest = {k: v for k, v in inputs.items()
+            if k not in ('labels', 'pair_part', 'pair_split', 'pair_length')}
+    rest['position_ids'] = pair_positions(model, inputs)
+    inner = model
+    while not hasattr(inner, 'config') and hasattr(inner, 'module'):
+        inner = inner.module  # DistributedDataParallel under torchrun
+    impl = getattr(inner.config, '_attn_implementation', 'sdpa')
+    if impl == 'eager':
+        # Eager attention adds the mask to its scores.
+        mask = rest['attention_mask']
+        rest['attention_mask'] = torch.zeros(mask.shape, dtype=inner.dtype,
+                                             device=mask.device).masked_fill(
+            ~mask, torch.finfo(inner.dtype).min)
+    elif impl != 'sdpa':
+        raise ValueError(f'attention {impl!r} cannot take the tree mask of packed preference '
+                         'pairs; load the model with sdpa (the default) or eager attention')
     if fused:
-        rest = {k: v for k, v in inputs.items() if k != 'labels'}
         out = model(**rest, labels=labels, use_cache=False, fused_lm_head=True)
-        mask = out.label_mask
-        count = mask.sum(-1)
-        return (out.log_probs * mask).sum(-1) / count.clamp(min=1), count
-    return completion_logps_from_logits(forward_completion(model, inputs).logits, labels)
+        token, part = out.log_probs, part[:, 1:]
+    else:
+        keep = completion_suffix(labels)
+        logits = model(**rest, use_cache=False, logits_to_keep=keep).logits
+        token, _ = token_logps_from_logits(logits, labels)
+        part = part[:, labels.shape[1] - keep + 1:]
+    result = []
+    for own in (CHOSEN, REJECTED):
+        mask = (part == SHARED) | (part == own)
+        result.append((token * mask).sum(-1) / mask.sum(-1).clamp(min=1))
+    return tuple(result)

@@ -21,8 +21,9 @@ Why our own trainer: trl's ORPO trainer is text-only. Given a processor it crash
 bare tokenizer it trains while silently ignoring the image (DESIGN.md section 7), which would
 make the preference blind to the terrain it is about. So this is a ``transformers.Trainer``
 subclass that scores chosen and rejected completions of the same image in one forward pass (the
-collator stacks the B chosen rows and then the B rejected rows) and logs the chosen and rejected
-log-odds and their margin. As in the authors' configs, ORPO starts from the base model (it
+collator packs each pair into one row that holds the prompt, the image and the completions'
+common first tokens once, see ``pairs``) and logs the chosen and rejected log-odds and their
+margin. As in the authors' configs, ORPO starts from the base model (it
 already contains the SFT term); ``--init_adapter`` continues from an SFT adapter instead.
 """
 from __future__ import annotations
@@ -36,7 +37,7 @@ from offroad_vla_training.training.common import (LOG, check_lora_placement, com
                                                   save_answer_format, training_arguments,
                                                   training_data)
 from offroad_vla_training.training.config import OrpoConfig
-from offroad_vla_training.training.logprobs import completion_logps
+from offroad_vla_training.training.logprobs import pair_logps
 
 METRICS = ('nll', 'or_loss', 'log_odds_chosen', 'log_odds_rejected', 'log_odds_margin',
            'logps_chosen', 'logps_rejected', 'pref_accuracy')
@@ -91,7 +92,7 @@ def _trainer_class():
     from transformers import Trainer
 
     class OrpoTrainer(Trainer):
-        """``Trainer`` with the ORPO loss on collated chosen-then-rejected batches."""
+        """``Trainer`` with the ORPO loss on packed preference pairs."""
 
         # compute_loss returns a per-batch mean; the Trainer divides it for accumulation.
         loss_is_scaled_for_ga = False
@@ -103,8 +104,7 @@ def _trainer_class():
             self._metrics = {'train': defaultdict(list), 'eval': defaultdict(list)}
 
         def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-            logps, _ = completion_logps(model, inputs, self.fused)
-            chosen, rejected = logps.chunk(2)
+            chosen, rejected = pair_logps(model, inputs, self.fused)
             loss, parts = orpo_terms(chosen, rejected, self.orpo_lambda)
             mode = 'train' if model.training else 'eval'
             stacked = torch.stack([parts[k].mean() for k in METRICS])
@@ -206,8 +206,7 @@ def pair_margins(model, processor, records: Sequence[dict], image_max_pixels: in
         for start in range(0, len(records), batch_size):
             batch = collator(records[start:start + batch_size])
             batch = {k: v.to(device) for k, v in batch.items()}
-            logps, _ = completion_logps(model, batch, fused=False)
-            chosen, rejected = logps.float().chunk(2)
+            chosen, rejected = (x.float() for x in pair_logps(model, batch, fused=False))
             chosen_all.append(chosen - log1m_exp(chosen))
             rejected_all.append(rejected - log1m_exp(rejected))
     model.train(was_training)
