@@ -20,6 +20,7 @@ concatenates whole sequences; it shares no prefix), and a pair differs only in i
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from typing import List, Sequence
 
@@ -105,9 +106,12 @@ def pair_positions(model, batch: dict):
     width = ids.shape[1]
     cols = torch.arange(width, device=ids.device).view(1, -1)
     main = (cols < splits[:, 1:2]).long()
-    positions, _ = _rope_index(model)(ids, mm_token_type_ids=batch['mm_token_type_ids'],
-                                      image_grid_thw=batch.get('image_grid_thw'),
-                                      attention_mask=main)
+    rope_index = _rope_index(model)
+    options = {'image_grid_thw': batch.get('image_grid_thw'), 'attention_mask': main}
+    # Later transformers 5 releases tell image positions apart by mm_token_type_ids.
+    if 'mm_token_type_ids' in inspect.signature(rope_index).parameters:
+        options['mm_token_type_ids'] = batch['mm_token_type_ids']
+    positions, _ = rope_index(ids, **options)
     lengths = batch['pair_length']
     for row in range(ids.shape[0]):
         s, m, n = int(splits[row, 0]), int(splits[row, 1]), int(lengths[row])
