@@ -306,7 +306,8 @@ class PreferenceCollator(VlmCollator):
 
     Besides the usual keys the batch holds a (B, 1, L, L) boolean ``attention_mask``,
     ``pair_part`` (whose completion each label belongs to), ``pair_split`` (S, M per row) and
-    ``pair_length``; ``logprobs.pair_logps`` scores it.
+    ``pair_length``; ``logprobs.pair_logps`` scores it. ``max_length`` cuts each completion as
+    in a row of its own, so a packed row may be longer than ``max_length``.
     """
 
     def __call__(self, examples: Sequence[dict]) -> Dict[str, Any]:
