@@ -242,11 +242,12 @@ class VlmCollator:
             ids = ids[:self.max_length - prompt_len]
         return ids
 
-    def _rows(self, example: dict, completion_keys: Sequence[str]) -> Tuple[
-            List[Tuple[List[int], List[int], List[int]]], _Encoded]:
-        rows = []
+    def _encode(self, example: dict, completion_keys: Sequence[str]) -> Tuple[
+            _Encoded, List[List[int]]]:
+        """The prompt with its images, encoded once, and the token ids of each completion."""
         prompt_text = None
         encoded = None
+        completions = []
         for key in completion_keys:
             p_text, c_text = render_texts(self.processor, example['prompt'], example[key])
             if encoded is None:
@@ -254,12 +255,8 @@ class VlmCollator:
                 encoded = self._encode_prompt(prompt_text, example.get('images') or [])
             elif p_text != prompt_text:
                 raise ValueError(f'the prompt renders differently next to {key!r}')
-            comp = self._completion_ids(c_text, len(encoded.prompt_ids))
-            ids = encoded.prompt_ids + comp
-            labels = [IGNORE_INDEX] * len(encoded.prompt_ids) + comp
-            mm = encoded.prompt_mm + [0] * len(comp)
-            rows.append((ids, labels, mm))
-        return rows, encoded
+            completions.append(self._completion_ids(c_text, len(encoded.prompt_ids)))
+        return encoded, completions
 
     def _pad(self, rows: Sequence[Tuple[List[int], List[int], List[int]]]) -> Dict[str, Any]:
         import torch
@@ -293,8 +290,9 @@ class VlmCollator:
     def __call__(self, examples: Sequence[dict]) -> Dict[str, Any]:
         rows, encoded = [], []
         for example in examples:
-            r, e = self._rows(example, ('completion',))
-            rows.extend(r)
+            e, (comp,) = self._encode(example, ('completion',))
+            rows.append((e.prompt_ids + comp, [IGNORE_INDEX] * len(e.prompt_ids) + comp,
+                         e.prompt_mm + [0] * len(comp)))
             encoded.append(e)
         batch = self._pad(rows)
         batch.update(self._vision(encoded))
@@ -315,10 +313,8 @@ class PreferenceCollator(VlmCollator):
 
         packed, encoded = [], []
         for example in examples:
-            (chosen, rejected), e = self._rows(example, ('chosen', 'rejected'))
-            start = len(e.prompt_ids)
-            packed.append(pack_pair(e.prompt_ids, e.prompt_mm, chosen[0][start:],
-                                    rejected[0][start:]))
+            e, (chosen, rejected) = self._encode(example, ('chosen', 'rejected'))
+            packed.append(pack_pair(e.prompt_ids, e.prompt_mm, chosen, rejected))
             encoded.append(e)
         batch = self._pad([(x.ids, x.labels, x.mm) for x in packed])
         part = torch.zeros_like(batch['labels'])
