@@ -52,7 +52,18 @@ def run_cli(cls: Type[TrainConfig], run: Callable[[Any], dict],
         print(f'{prog}: error: {exc}', file=sys.stderr)
         return 2
     run(cfg)
+    _end_process_group()
     return 0
+
+
+def _end_process_group() -> None:
+    """Under torchrun, end the process group before the interpreter exits: left to exit,
+    gloo's threads can abort a rank (SIGABRT, 'terminate called without an active exception')
+    after the run has finished and saved, and torchrun then reports the run as failed."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def lora_target_regex(names: Sequence[str]) -> str:
