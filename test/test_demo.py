@@ -62,6 +62,9 @@ def test_tiny_demo_runs_every_stage_and_stages_agree(tmp_path, capsys):
     # records -> base -> arms: the base is a full model; arms are LoRA adapters on it or
     # whole fine-tuned models (ORPO from SFT starting from the SFT arm's).
     assert (layout.models / 'base' / 'model.safetensors').is_file()
+    # Pretrained data-parallel (torchrun, one process per core), at the scale's global batch.
+    base_log = json.loads((layout.models / 'base' / 'training_log.json').read_text())
+    assert base_log['world_size'] == demo.PRETRAIN_PROCESSES
     for name, (kind, _, init) in demo.demo_adapters(scale).items():
         folder = layout.models / name
         log = json.loads((folder / 'training_log.json').read_text())

@@ -273,6 +273,9 @@ def _train_argv(kind: str, model: Path, train_file: Path, out: Path, scale: Demo
         '--seed', scale.seed, *extra)
 
 
+PRETRAIN_PROCESSES = 2
+
+
 def stage_base(layout: Layout, scale: DemoScale) -> dict:
     from offroad_vla_training.training.tiny_model import build_tiny_model
 
@@ -282,11 +285,21 @@ def stage_base(layout: Layout, scale: DemoScale) -> dict:
     build_tiny_model(untrained, seed=scale.seed, tokenizer='byte', corpus=_corpus(layout),
                      **scale.model)
     base = layout.models / 'base'
-    seconds = run_jobs([Job('pretrain base (full, generic tasks)', _train_argv(
+    if scale.pretrain_batch_size % PRETRAIN_PROCESSES:
+        raise ValueError(f'pretrain_batch_size {scale.pretrain_batch_size} is not a multiple of '
+                         f'the {PRETRAIN_PROCESSES} pretraining processes')
+    train = _train_argv(
         'sft', untrained, layout.records / 'pretrain_train.jsonl', base, scale,
         scale.pretrain_steps, scale.pretrain_learning_rate, 'full',
-        ['--per_device_train_batch_size', scale.pretrain_batch_size]),
-        layout.logs / 'pretrain.log', threads=2)], parallel=1)
+        ['--per_device_train_batch_size', scale.pretrain_batch_size // PRETRAIN_PROCESSES])
+    # Data-parallel on the two cores, one thread each (gloo over loopback): 60 steps took
+    # 0.83x the time of one process with two threads, the losses equal to 3 decimals. The
+    # rendezvous store takes a free port itself (port 0), so no port is chosen here to race for.
+    torchrun = module('torch.distributed.run', '--nnodes', 1, '--nproc_per_node',
+                      PRETRAIN_PROCESSES, '--rdzv-backend', 'c10d', '--rdzv-endpoint',
+                      '127.0.0.1:0', '--local-addr', '127.0.0.1')
+    seconds = run_jobs([Job('pretrain base (full, generic tasks)', torchrun + train,
+                            layout.logs / 'pretrain.log', threads=1)], parallel=1)
     records = (stage_done(layout, 'records', scale) or {}).get('pretrain') or {}
     return {'jobs': seconds, 'steps': scale.pretrain_steps,
             'batch_size': scale.pretrain_batch_size,
