@@ -119,9 +119,10 @@ def test_refined_text_agrees_with_geometry_and_raw_does_not(synthetic_frames):
         assert not re.search(r'\d', text), text  # no numbers
         assert '<trajectory>' not in text
     # Varied phrasing, not a fixed code: many distinct turn sentences for the same label.
-    lefts = {t.split('. ')[-3] if t.count('. ') >= 2 else t for w, t in refined
-             if read_turn(t) == 'left'}
+    lefts = {part for w, t in refined for part in t.split('. ') if read_turn(part) == 'left'}
     assert len(lefts) >= 6
+    # The frames are timed (poses targets): each gets a speed decision, all three occur.
+    assert {d.speed for d in refiner.describe_many(synthetic_frames)} == set(stage.SPEEDS)
     # Deterministic.
     again = OfflineRefiner().fit(synthetic_frames)
     assert [again.refine(f) for f in synthetic_frames[:20]] == [t for _, t in refined[:20]]
@@ -181,6 +182,35 @@ def test_stage2_strength_is_relative_to_other_sequences():
     # Without a pool: absolute bands; the mirror image turns the other way.
     d = OfflineRefiner().describe_waypoints(probe * [-1, 1, 1], 'k')
     assert d.motion.turn == 'left' and d.turn_strength == 'moderate'
+
+
+def test_speed_sentence_follows_the_mean_speed_over_the_horizon():
+    from offroad_vla_training.evaluation.directions import parse_slope, parse_turn
+    from offroad_vla_training.language import wording
+
+    def timed(speeds, dt=0.5):
+        """Straight ahead, the vehicle at ``speeds[i]`` m/s during the i-th interval."""
+        y = np.cumsum(np.asarray(speeds) * dt)
+        return np.stack([np.zeros_like(y), y, np.zeros_like(y)], axis=1)
+
+    refiner = OfflineRefiner()
+    cases = {'slower': timed(np.linspace(4.0, 2.5, 8)), 'steady': timed([4.0] * 8),
+             'faster': timed(np.linspace(4.0, 5.5, 8))}
+    for want, path in cases.items():
+        d = refiner.describe_waypoints(path, f'k_{want}', dt=0.5)
+        assert d.speed == want and d.summary()['speed'] == want
+        assert d.text.endswith(wording.sentence(wording.pace_sentence(want, f'k_{want}')))
+    # Against the first interval's speed: slow at first, then steady, is speeding up.
+    assert stage.speed_class(timed([3.0] + [4.0] * 7), 0.5) == 'faster'
+    assert stage.speed_class(timed([5.0] + [4.0] * 7), 0.5) == 'slower'
+    # Untimed paths (local_path targets, no dt) get no speed sentence.
+    d = refiner.describe_waypoints(cases['slower'], 'k', dt=None)
+    assert d.speed is None and 'speed' not in d.summary() and 'slow' not in d.text.lower()
+    # Speed words are never read as a side or a slope.
+    for options in wording._PACE.values():
+        for text in options:
+            assert parse_turn(text) is None and parse_slope(text) is None
+            assert read_turn(text) is None and read_slope(text) == set()
 
 
 def test_slope_phases_and_obstacle_sides():

@@ -21,6 +21,7 @@ from offroad_vla_training.language.refine_obstacles import Obstacle
 
 TURNS = ('left', 'right', 'straight', 'still')
 SLOPES = ('up', 'down', 'flat')
+SPEEDS = ('slower', 'steady', 'faster')
 TURN_STRENGTHS = ('gentle', 'moderate', 'sharp')
 SLOPE_STRENGTHS = ('gentle', 'steady', 'steep')
 
@@ -43,6 +44,8 @@ class RefineConfig:
         turn_limits_deg: below the first a turn is always gentle, above the second sharp.
         slope_limits: the same for |grade|.
         turn_fallback_deg, slope_fallback: absolute bands used without a pool.
+        speed_change: the mean speed over the horizon differs from the speed over the first
+            interval by more than this fraction of it: the vehicle slows down or speeds up.
     """
 
     straight_ratio: float = 0.04
@@ -61,10 +64,11 @@ class RefineConfig:
     slope_limits: Tuple[float, float] = (0.02, 0.12)
     turn_fallback_deg: Tuple[float, float] = (15.0, 35.0)
     slope_fallback: Tuple[float, float] = (0.03, 0.07)
+    speed_change: float = 0.05
 
     def __post_init__(self):
         for name in ('straight_ratio', 'flat_grade', 'flat_dz', 'segment_grade', 'segment_dz',
-                     'rough_std', 'min_length', 'corridor', 'on_path'):
+                     'rough_std', 'min_length', 'corridor', 'on_path', 'speed_change'):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
                 raise ValueError(f'RefineConfig.{name} must be a finite number >= 0, '
@@ -160,6 +164,31 @@ def motion_features(waypoints, config: RefineConfig = RefineConfig()) -> Motion:
     roughness = float(np.std(z - trend))
     return Motion(length, lateral, float(ratio), turn, turn_deg, max(onset, 0.0), counter, dz,
                   float(grade), slope, merged, roughness)
+
+
+def speed_class(waypoints, dt: Optional[float], config: RefineConfig = RefineConfig()
+                ) -> Optional[str]:
+    """Whether the vehicle slows down, keeps its speed or speeds up over the horizon (one of
+    ``SPEEDS``): its mean speed (path length over the horizon's time) against its speed over
+    the first interval. None for paths that are not timed (``dt`` None: ``local_path`` targets
+    are spaced by distance) or barely moving.
+
+    The driver's speed decision belongs to the action the language describes: a trajectory's
+    forward extent at the horizon is its mean speed, and the speed at the image time alone
+    misses it by metres where the driver slows for a bend or a grade. The first interval, not
+    the odometry speed, so the words are the same with or without the speed in the prompt.
+    """
+    p = _with_origin(waypoints)
+    if dt is None or dt <= 0 or len(p) < 2:
+        return None
+    length = float(_arc_length(p)[-1])
+    v0 = float(np.hypot(*p[1, :2])) / dt
+    if length < config.min_length or not v0 > 0:
+        return None
+    ratio = length / ((len(p) - 1) * dt) / v0
+    if ratio < 1.0 - config.speed_change:
+        return 'slower'
+    return 'faster' if ratio > 1.0 + config.speed_change else 'steady'
 
 
 def _slope_class(dz: float, length: float, grade: float, min_dz: float) -> str:

@@ -7,8 +7,9 @@ will be trained on, in two stages (the paper's refinement section):
 Stage 1, joint inspection (:func:`motion_features`, :func:`obstacles_near_path`): from the
 ground-truth XY path, its elevation profile and the occupancy near the path it reads the
 turning direction, its strength and where it starts, the obstacles to keep clear of and on
-which side, and whether the ground goes uphill, downhill or stays level and where that
-changes. Only words come out, never numbers.
+which side, whether the ground goes uphill, downhill or stays level and where that
+changes, and (for timed targets) whether the driver slows down, keeps the speed or speeds up
+(:func:`speed_class`). Only words come out, never numbers.
 
 Stage 2, scene-based normalisation (:class:`MotionPool`): what counts as a "sharp" turn or a
 "steep" climb is relative. The pool holds the motion of every frame of the dataset; for a
@@ -32,10 +33,11 @@ from offroad_vla_training.data.frames import Frame
 from offroad_vla_training.language.motion import (Motion, MotionPool, RefineConfig,
                                                   motion_features, obstacles_near_path,
                                                   obstacles_near_paths, slope_strength,
-                                                  turn_strength)
+                                                  speed_class, turn_strength)
 from offroad_vla_training.language.refine_obstacles import Obstacle
-from offroad_vla_training.language.wording import (obstacle_sentence, pick, scene_sentence,
-                                                   sentence, slope_sentence, turn_sentence)
+from offroad_vla_training.language.wording import (obstacle_sentence, pace_sentence, pick,
+                                                   scene_sentence, sentence, slope_sentence,
+                                                   turn_sentence)
 
 
 @dataclass
@@ -49,15 +51,23 @@ class Refinement:
     turn_percentile: Optional[float]
     slope_percentile: Optional[float]
     obstacles: Optional[List[Obstacle]] = None
+    speed: Optional[str] = None
 
     def summary(self) -> Dict[str, object]:
-        """Small JSON-able facts: direction, strengths, slope phases, obstacles."""
+        """Small JSON-able facts: direction, strengths, slope phases, speed, obstacles."""
         out = {'turn': self.motion.turn, 'turn_strength': self.turn_strength,
                'slope': self.motion.slope, 'slope_strength': self.slope_strength,
                'slope_phases': list(self.motion.phases)}
+        if self.speed is not None:
+            out['speed'] = self.speed
         if self.obstacles is not None:
             out['obstacles'] = [{'label': o.label, 'side': o.side} for o in self.obstacles[:2]]
         return out
+
+
+def _timed(frame: Frame) -> Optional[float]:
+    """The frame's waypoint interval, None for untimed ``local_path`` targets."""
+    return None if frame.target == 'local_path' else frame.dt
 
 
 class OfflineRefiner:
@@ -86,18 +96,22 @@ class OfflineRefiner:
 
     def describe_waypoints(self, waypoints, key: str, sequence: str = '', caption: str = '',
                            occupancy: Optional[np.ndarray] = None,
-                           obstacles: Optional[List[Obstacle]] = None) -> Refinement:
+                           obstacles: Optional[List[Obstacle]] = None,
+                           dt: Optional[float] = None) -> Refinement:
         """Refine from raw ingredients (what :meth:`describe` does for a frame): an
-        ``occupancy`` grid, or the ``obstacles`` already found in it."""
+        ``occupancy`` grid, or the ``obstacles`` already found in it; ``dt`` for timed
+        waypoints (None: untimed, no speed sentence)."""
         motion = motion_features(waypoints, self.config)
         tp, sp = self.pool.percentiles(motion, sequence) if self.pool is not None else (None,
                                                                                         None)
         if obstacles is None and occupancy is not None:
             obstacles = obstacles_near_path(waypoints, occupancy, self.config)
-        return self._compose(key, caption, motion, tp, sp, obstacles)
+        return self._compose(key, caption, motion, tp, sp, obstacles,
+                             speed_class(waypoints, dt, self.config))
 
     def _compose(self, key: str, caption: str, motion: Motion, tp: Optional[float],
-                 sp: Optional[float], obstacles: Optional[List[Obstacle]]) -> Refinement:
+                 sp: Optional[float], obstacles: Optional[List[Obstacle]],
+                 speed: Optional[str]) -> Refinement:
         t_strength = (turn_strength(motion, tp, self.config)
                       if motion.turn in ('left', 'right') else None)
         s_strength = slope_strength(motion, sp, self.config)
@@ -112,8 +126,12 @@ class OfflineRefiner:
         if obstacle and pick(key, 'order', (0, 1)):
             tail.reverse()
         sentences.extend(tail)
+        # Last: the speed follows from what the sentences before it say (bends, grades).
+        pace = pace_sentence(speed, key)
+        if pace:
+            sentences.append(pace)
         text = ' '.join(sentence(s) for s in sentences)
-        return Refinement(text, motion, t_strength, s_strength, tp, sp, obstacles)
+        return Refinement(text, motion, t_strength, s_strength, tp, sp, obstacles, speed)
 
     def describe(self, frame: Frame) -> Refinement:
         return self.describe_many([frame])[0]
@@ -144,7 +162,8 @@ class OfflineRefiner:
                 obstacles[i] = result
                 # An unreadable grid: no obstacle sentence rather than a lost frame.
                 self.occupancy_errors += result is None
-        return [self._compose(f.key, f.caption, motions[i], pct[i][0], pct[i][1], obstacles[i])
+        return [self._compose(f.key, f.caption, motions[i], pct[i][0], pct[i][1], obstacles[i],
+                              speed_class(f.waypoints, _timed(f), self.config))
                 for i, f in enumerate(frames)]
 
     def refine(self, frame: Frame) -> str:

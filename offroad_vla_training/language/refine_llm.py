@@ -43,10 +43,11 @@ INSTRUCTION = (
     'vehicle must drive. You see the front camera image, a top view of the future path '
     '(x to the right, y forward) and its elevation profile. Write two to four sentences: the '
     'turning direction and how strong it is compared with typical drives, obstacles to keep '
-    'clear of and on which side, and whether the ground goes uphill, downhill or stays flat '
-    'and where that changes. Mention the surface if it matters. Use no numbers, no units and '
-    'no coordinates. A draft from measured geometry follows; keep its facts (direction, side, '
-    'slope) and improve the wording with what the image shows.'
+    'clear of and on which side, whether the ground goes uphill, downhill or stays flat '
+    'and where that changes, and whether to slow down, keep the speed or speed up. Mention '
+    'the surface if it matters. Use no numbers, no units and no coordinates. A draft from '
+    'measured geometry follows; keep its facts (direction, side, slope, speed) and improve '
+    'the wording with what the image shows.'
 )
 
 

@@ -46,6 +46,13 @@ _STRAIGHT = (
     'the vehicle drives straight on',
 )
 _STILL = ('the vehicle barely moves', 'the vehicle creeps forward and nearly stops')
+# No side or slope words here (``evaluation.directions`` reads those).
+_PACE = {
+    'slower': ('slow down over the next seconds', 'ease off and slow down',
+               'the vehicle slows down'),
+    'steady': ('keep a steady speed', 'hold the current speed', 'the speed stays about the same'),
+    'faster': ('pick up speed', 'the vehicle speeds up', 'accelerate a little'),
+}
 
 _SLOPE_ADV = {'gentle': ('gently', 'slightly', 'mildly'),
               'steady': ('steadily', 'noticeably', 'clearly'),
@@ -162,6 +169,10 @@ def slope_sentence(motion: Motion, strength: str, key: str, config: RefineConfig
     if motion.roughness > config.rough_std:
         text += pick(key, 'rough', _ROUGH)
     return text
+
+
+def pace_sentence(speed: Optional[str], key: str) -> Optional[str]:
+    return None if speed is None else pick(key, 'speed', _PACE[speed])
 
 
 def obstacle_sentence(obstacles: Optional[List[Obstacle]], key: str) -> Optional[str]:

@@ -8,7 +8,8 @@ straight line at the mean training speed; made on the first run's frames under
 balanced accuracy of the trajectory's turn side (clear turns: final waypoint > 1.5 m to one
 side) and slope sign (> 0.4 m up or down), plus the description's; and how the final
 lateral offset follows the truth (correlation r and the regression gain of prediction on
-truth; none for a floor that predicts one offset everywhere).
+truth; none for a floor that predicts one offset everywhere); and the final waypoint's error
+split into its lateral and forward parts (rms, metres), to see which one makes the failures.
 """
 from __future__ import annotations
 
@@ -44,6 +45,11 @@ def summary(folder: Path) -> dict:
     varies = len(pairs) > 2 and pairs[:, 1].std() > 1e-9
     r_x = float(np.corrcoef(pairs.T)[0, 1]) if varies else None
     gain_x = float(np.polyfit(pairs[:, 0], pairs[:, 1], 1)[0]) if varies else None
+    # The final waypoint's error, lateral (x) and forward (y): which one makes the failures.
+    final = np.array([np.subtract(r['pred'][-1][:2], r['gt'][-1][:2]) for r in rows
+                      if r.get('pred') and r.get('gt')])
+    lat_rms, fwd_rms = (np.sqrt(np.mean(final ** 2, axis=0)) if len(final)
+                        else (None, None))
     s_trav = m.get('s_trav')
     return {'name': content.get('name', folder.name), 'frames': m.get('num_frames'),
             'l2_avg': l2, 'failure_rate': m.get('failure_rate'),
@@ -55,6 +61,8 @@ def summary(folder: Path) -> dict:
             'slope_traj': agree['slope']['trajectory']['balanced_accuracy'],
             'slope_text': agree['slope']['description']['balanced_accuracy'],
             'final_x_r': r_x, 'final_x_gain': gain_x,
+            'final_lat_rms': None if lat_rms is None else float(lat_rms),
+            'final_fwd_rms': None if fwd_rms is None else float(fwd_rms),
             'clear_turns': agree['turn']['trajectory']['num_frames'],
             'clear_slopes': agree['slope']['trajectory']['num_frames']}
 
@@ -75,7 +83,7 @@ def main(argv=None):
         folders += list(made.values())
     out = [summary(f) for f in folders]
     keys = ['l2_avg', 'failure_rate', 's_trav', 'turn_traj', 'turn_text', 'slope_traj',
-            'slope_text', 'final_x_r', 'final_x_gain']
+            'slope_text', 'final_x_r', 'final_x_gain', 'final_lat_rms', 'final_fwd_rms']
     print(f'{"run":48s} ' + ' '.join(f'{k:>11s}' for k in keys))
     for s in out:
         vals = []
