@@ -220,6 +220,17 @@ def validate_waypoints(waypoints, num_waypoints: Optional[int] = None,
     return array
 
 
+def speed_ratio(waypoints) -> Optional[float]:
+    """Mean speed over timed waypoints' horizon against the speed over their first interval
+    (from the origin; equal time steps, so no dt is needed): below 1 the vehicle slows down.
+    None with fewer than two waypoints or a first interval that does not move."""
+    p = np.vstack([np.zeros((1, 3)), np.asarray(waypoints, dtype=np.float64).reshape(-1, 3)])
+    steps = np.hypot(*np.diff(p[:, :2], axis=0).T)
+    if len(steps) < 2 or not steps[0] > 1e-6 or not np.all(np.isfinite(steps)):
+        return None
+    return float(steps.mean() / steps[0])
+
+
 def model_to_ros(points) -> np.ndarray:
     """Model frame (x right, y forward, z up) -> REP-103 base_link (x forward, y left, z up)."""
     p = np.asarray(points, dtype=np.float64)

@@ -1,5 +1,5 @@
-"""Turn side and slope sign agreement: clear frames only, balanced accuracy, no answer counts
-as wrong, and the description parser on the refined language's own wording."""
+"""Turn side, slope sign and speed change agreement: clear frames only, balanced accuracy, no
+answer counts as wrong, and the description parser on the refined language's own wording."""
 import math
 
 import numpy as np
@@ -91,23 +91,67 @@ def test_description_parser(text, turn, slope):
     assert directions.parse_slope(text) == slope
 
 
+def _paced(x, z, pace):
+    """_gt's path, its forward steps growing (pace > 0) or shrinking (< 0) along the horizon."""
+    gt = np.asarray(_gt(x, z))
+    steps = 1.0 + pace * (np.arange(8) - 3.5) / 3.5
+    gt[:, 1] = 2.0 * np.cumsum(steps)
+    return gt
+
+
+def test_speed_change_on_hand_made_rows():
+    rows = [{'key': str(i), 'gt': _paced(0.0, 0.0, g).tolist(),
+             'pred': None if p is None else _paced(0.0, 0.0, p).tolist(), 'description': d}
+            for i, (g, p, d) in enumerate([
+                (-0.5, -0.2, 'Ease off and slow down.'),      # slower, both right
+                (-0.5, 0.1, 'Keep a steady speed.'),          # slower, both wrong
+                (0.5, 0.3, 'Pick up speed.'),                 # faster, both right
+                (0.5, None, 'so take it slowly.'),            # faster, no answer at all
+                (0.02, -0.3, 'The vehicle slows down.')])]   # not a clear change: left out
+    got = directions.direction_agreement(rows)['speed']
+    traj, text = got['trajectory'], got['description']
+    assert traj['num_frames'] == 4 and traj['num_unanswered'] == 1
+    assert traj['per_class']['slower']['correct'] == 1 and traj['per_class']['faster'][
+        'correct'] == 1
+    assert traj['balanced_accuracy'] == pytest.approx(0.5)
+    assert text['num_unanswered'] == 2 and text['balanced_accuracy'] == pytest.approx(0.5)
+    assert directions.trajectory_speed(_gt(0.0, 0.0)) is None  # exactly steady: no answer
+    assert directions.truth_speed(_paced(0.0, 0.0, -0.5)) == 'slower'
+
+
+@pytest.mark.parametrize('text, speed', [
+    ('Slow down over the next seconds.', 'slower'), ('The vehicle slows down.', 'slower'),
+    ('Ease off and slow down.', 'slower'), ('Pick up speed.', 'faster'),
+    ('The vehicle speeds up.', 'faster'), ('Accelerate a little.', 'faster'),
+    ('Keep a steady speed.', None), ('The line goes through rocks, so take it slowly.', None),
+    ('Slow down, then speed up.', None), (None, None),
+])
+def test_speed_parser(text, speed):
+    assert directions.parse_speed(text) == speed
+
+
 def test_refined_language_of_the_ground_truth_parses_to_its_direction():
     refiner = OfflineRefiner()
     rng = np.random.default_rng(0)
     checked = 0
     for k in range(300):
         x, z = rng.uniform(-4, 4), rng.uniform(-1.5, 1.5)
-        gt = np.asarray(_gt(x, z))
+        gt = _paced(x, z, rng.uniform(-0.4, 0.4))
         obstacles = [Obstacle(label=int(rng.choice([2, 3, 4, 5, 7])),
                               side=str(rng.choice(['left', 'right', 'on'])), distance=1.0,
                               along=5.0) for _ in range(rng.integers(3))]
         text = refiner.describe_waypoints(gt, key=str(k), caption='a dirt track, sunny',
-                                          obstacles=obstacles).text
+                                          obstacles=obstacles, dt=0.5).text
         truth_turn, truth_slope = directions.truth_turn(gt), directions.truth_slope(gt)
+        truth_speed = directions.truth_speed(gt)
+        if truth_speed:
+            assert directions.parse_speed(text) == truth_speed, text
+            assert directions.trajectory_speed(gt) == truth_speed
+            checked += 1
         if truth_turn:
             assert directions.parse_turn(text) == truth_turn, text
             checked += 1
         if truth_slope:
             assert directions.parse_slope(text) == truth_slope, text
             checked += 1
-    assert checked > 300
+    assert checked > 400

@@ -1,11 +1,14 @@
-"""Does the planner read the image? Turn side and slope sign, trajectory and description.
+"""Does the planner read the image? Turn side, slope sign and speed change, trajectory and
+description.
 
 On the test frames with a clear turn (final ground-truth waypoint more than ``TURN_M`` = 1.5 m
-to one side, x) and with a clear slope (more than ``SLOPE_M`` = 0.4 m up or down, z), compare
-the class the answer gives with the ground truth's:
+to one side, x), with a clear slope (more than ``SLOPE_M`` = 0.4 m up or down, z) and with a
+clear speed change (the mean speed over the horizon more than ``SPEED_CHANGE`` = 10 % below or
+above the speed over the first interval: the driver slows down or speeds up), compare the
+class the answer gives with the ground truth's:
 
-- trajectory: the sign of the predicted final waypoint's x (turn) or z (slope); no trajectory
-  or exactly 0 is no answer;
+- trajectory: the sign of the predicted final waypoint's x (turn) or z (slope), or of its
+  mean speed against its first interval's (speed); no trajectory or exactly 0 is no answer;
 - description: the direction words of the generated text (:func:`parse_turn`,
   :func:`parse_slope`, the vocabulary of ``refine.py``'s refined language and of the raw
   captions); no direction word, or words for both sides, is no answer.
@@ -22,10 +25,14 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
+from offroad_vla_planner.trajectory import speed_ratio
+
 TURN_M = 1.5
 SLOPE_M = 0.4
+SPEED_CHANGE = 0.1
 TURN_CLASSES = ('left', 'right')
 SLOPE_CLASSES = ('up', 'down')
+SPEED_CLASSES = ('slower', 'faster')
 
 # Obstacle sentences name a side ("rocks on the left") that is not the turn's.
 # So do obstacles "right on the line" (an adverb, not a side).
@@ -37,6 +44,11 @@ _UP_WORDS = re.compile(r'\b(uphill|up ?hill|climb\w*|ascen\w*|rise|rises|rising|
                        r'incline|inclines|inclining|upward\w*|up the (?:hill|slope))\b')
 _DOWN_WORDS = re.compile(r'\b(downhill|down ?hill|descen\w*|drops?|dropping|dips?|dipping|'
                          r'declin\w*|downward\w*|down the (?:hill|slope))\b')
+# "slow" but not "slowly" ("take it slowly" past an obstacle is no speed decision).
+_SLOWER_WORDS = re.compile(r'\b(slow(?:s|ing|er)?|eas(?:e|es|ing) off|brak(?:e|es|ing)|'
+                           r'decelerat\w*)\b')
+_FASTER_WORDS = re.compile(r'\b(speed(?:s|ing)? up|picks? up speed|picking up speed|'
+                           r'accelerat\w*|gains? speed|faster)\b')
 
 
 def parse_turn(text: Optional[str]) -> Optional[str]:
@@ -59,6 +71,17 @@ def parse_slope(text: Optional[str]) -> Optional[str]:
     return 'up' if up else 'down'
 
 
+def parse_speed(text: Optional[str]) -> Optional[str]:
+    """``slower`` / ``faster`` from a description, or None (neither, or both named)."""
+    if not text:
+        return None
+    lower = text.lower()
+    slower, faster = bool(_SLOWER_WORDS.search(lower)), bool(_FASTER_WORDS.search(lower))
+    if slower == faster:
+        return None
+    return 'slower' if slower else 'faster'
+
+
 def truth_turn(gt, threshold: float = TURN_M) -> Optional[str]:
     x = float(np.asarray(gt, dtype=np.float64).reshape(-1, 3)[-1, 0])
     return 'right' if x > threshold else 'left' if x < -threshold else None
@@ -67,6 +90,13 @@ def truth_turn(gt, threshold: float = TURN_M) -> Optional[str]:
 def truth_slope(gt, threshold: float = SLOPE_M) -> Optional[str]:
     z = float(np.asarray(gt, dtype=np.float64).reshape(-1, 3)[-1, 2])
     return 'up' if z > threshold else 'down' if z < -threshold else None
+
+
+def truth_speed(gt, threshold: float = SPEED_CHANGE) -> Optional[str]:
+    ratio = speed_ratio(gt)
+    if ratio is None:
+        return None
+    return 'slower' if ratio < 1 - threshold else 'faster' if ratio > 1 + threshold else None
 
 
 def trajectory_turn(pred) -> Optional[str]:
@@ -81,6 +111,13 @@ def trajectory_slope(pred) -> Optional[str]:
         return None
     z = float(np.asarray(pred, dtype=np.float64).reshape(-1, 3)[-1, 2])
     return 'up' if z > 0 else 'down' if z < 0 else None
+
+
+def trajectory_speed(pred) -> Optional[str]:
+    ratio = None if pred is None else speed_ratio(pred)
+    if ratio is None:
+        return None
+    return 'slower' if ratio < 1 else 'faster' if ratio > 1 else None
 
 
 def balanced(truths: Sequence[str], answers: Sequence[Optional[str]],
@@ -107,16 +144,20 @@ def balanced(truths: Sequence[str], answers: Sequence[Optional[str]],
 
 
 def direction_agreement(rows: Sequence[dict], turn_m: float = TURN_M,
-                        slope_m: float = SLOPE_M) -> dict:
-    """Turn and slope agreement of a run's ``predictions.jsonl`` rows.
+                        slope_m: float = SLOPE_M, speed_change: float = SPEED_CHANGE) -> dict:
+    """Turn, slope and speed agreement of a run's ``predictions.jsonl`` rows.
 
-    Returns ``{'turn': {'trajectory': ..., 'description': ...}, 'slope': {...}, 'thresholds':
-    {'turn_m', 'slope_m'}}``, each leaf as :func:`balanced` returns it.
+    Returns ``{'turn': {'trajectory': ..., 'description': ...}, 'slope': {...}, 'speed':
+    {...}, 'thresholds': {'turn_m', 'slope_m', 'speed_change'}}``, each leaf as
+    :func:`balanced` returns it.
     """
-    out: Dict[str, object] = {'thresholds': {'turn_m': turn_m, 'slope_m': slope_m}}
+    out: Dict[str, object] = {'thresholds': {'turn_m': turn_m, 'slope_m': slope_m,
+                                             'speed_change': speed_change}}
     for kind, truth_of, traj_of, text_of, classes, threshold in (
             ('turn', truth_turn, trajectory_turn, parse_turn, TURN_CLASSES, turn_m),
-            ('slope', truth_slope, trajectory_slope, parse_slope, SLOPE_CLASSES, slope_m)):
+            ('slope', truth_slope, trajectory_slope, parse_slope, SLOPE_CLASSES, slope_m),
+            ('speed', truth_speed, trajectory_speed, parse_speed, SPEED_CLASSES,
+             speed_change)):
         clear = [(truth_of(r['gt'], threshold), r) for r in rows]
         clear = [(t, r) for t, r in clear if t is not None]
         truths = [t for t, _ in clear]

@@ -233,7 +233,7 @@ def _paper_direction(label: str, metric: str, winner: MeasuredRun, loser: Measur
 def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
                       seed: int = 0) -> List[str]:
     """Markdown lines: every run with scene-bootstrap intervals, each trained arm against the
-    image-blind floors (paired), turn and slope agreement, and the paper's directions."""
+    image-blind floors (paired), turn, slope and speed agreement, and the paper's directions."""
     from offroad_vla_training.evaluation import directions
     from offroad_vla_training.evaluation import floors
     from offroad_vla_training.evaluation import intervals
@@ -333,24 +333,29 @@ def measured_sections(gathered: Dict[str, object], resamples: int = RESAMPLES,
                          f'{percent(m["failure_rate"])} (goal: under 20 %), parse failures '
                          f'{percent(m["parse_failure_rate"])}.')
 
-    lines += ['', '### Does the answer follow the image? Turn side and slope sign', '',
+    lines += ['', '### Does the answer follow the image? Turn side, slope sign, speed change',
+              '',
               f'On the test frames whose final ground-truth waypoint lies more than '
               f'{directions.TURN_M:g} m to one side (turn) or more than {directions.SLOPE_M:g} m '
-              'up or down (slope): balanced accuracy (mean of the per-class recalls; always '
-              'answering one side scores 50 %) of the trajectory (sign of the final predicted '
-              'waypoint) and of the generated description (its direction words; none, or both '
-              'sides named, is no answer). No answer counts as wrong. Correct / frames per '
-              'class in brackets.', '',
+              'up or down (slope), or whose mean speed over the horizon is more than '
+              f'{100 * directions.SPEED_CHANGE:g} % below or above the speed over the first '
+              'interval (speed: the driver slows down or speeds up): balanced accuracy (mean '
+              'of the per-class recalls; always answering one class scores 50 %) of the '
+              'trajectory (the sign of the final predicted waypoint, or of its mean speed '
+              'against its first interval\'s) and of the generated description (its '
+              'direction or speed words; none, or both named, is no answer). No answer counts '
+              'as wrong. Correct / frames per class in brackets.', '',
               '| Run | Turn: trajectory | Turn: description | Slope: trajectory | Slope: '
-              'description |', '|---|---:|---:|---:|---:|']
+              'description | Speed: trajectory | Speed: description |',
+              '|---|---:|---:|---:|---:|---:|---:|']
     for run in present:
         agree = directions.direction_agreement(run.rows)
         lines.append(f'| {run.name} | '
                      + ' | '.join(directions.format_agreement(agree[k][s])
-                                  for k in ('turn', 'slope')
+                                  for k in ('turn', 'slope', 'speed')
                                   for s in ('trajectory', 'description')) + ' |')
     if not present:
-        lines.append('| (no run found) | | | | |')
+        lines.append('| (no run found) | | | | | | |')
 
     lines += _forced_lines(present, arms, resamples)
     lines += ['', '### The paper\'s directions, as measured here', '']
@@ -410,7 +415,7 @@ def _forced_lines(present: List[MeasuredRun], arms: List[MeasuredRun],
                      f'{format_interval(d["failure_rate"], 1, 100.0)} pp; S_z '
                      f'{point(run.metrics, "s_z"):.3f} vs {point(own.metrics, "s_z"):.3f}, '
                      f'difference {format_interval(d["s_z"], 3)} (paired, 95 % over test '
-                     'scenes). Turn side and slope sign of both: the table above.')
+                     'scenes). Turn side, slope sign and speed change of both: the table above.')
     return lines
 
 

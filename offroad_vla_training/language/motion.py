@@ -13,6 +13,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from offroad_vla_planner.trajectory import speed_ratio
 from offroad_vla_training.data.frames import Frame
 from offroad_vla_training.data.occupancy import (GRID_ORIGIN, GRID_RESOLUTION,
                                                  NON_TRAVERSABLE_LABELS)
@@ -179,13 +180,11 @@ def speed_class(waypoints, dt: Optional[float], config: RefineConfig = RefineCon
     the odometry speed, so the words are the same with or without the speed in the prompt.
     """
     p = _with_origin(waypoints)
-    if dt is None or dt <= 0 or len(p) < 2:
+    if dt is None or dt <= 0 or float(_arc_length(p)[-1]) < config.min_length:
         return None
-    length = float(_arc_length(p)[-1])
-    v0 = float(np.hypot(*p[1, :2])) / dt
-    if length < config.min_length or not v0 > 0:
+    ratio = speed_ratio(p[1:])
+    if ratio is None:
         return None
-    ratio = length / ((len(p) - 1) * dt) / v0
     if ratio < 1.0 - config.speed_change:
         return 'slower'
     return 'faster' if ratio > 1.0 + config.speed_change else 'steady'
