@@ -59,27 +59,27 @@ def parse_turn(text: Optional[str]) -> Optional[str]:
     return words.pop() if len(words) == 1 else None
 
 
-def parse_slope(text: Optional[str]) -> Optional[str]:
-    """``up`` / ``down`` from a description, or None (no slope word, or both: a crest or a
-    dip, whose net sign the words do not give)."""
+def _either(text: Optional[str], first: tuple, second: tuple) -> Optional[str]:
+    """The name of ``(name, words)`` ``first`` or ``second`` whose words alone occur in
+    ``text``; None when neither or both do."""
     if not text:
         return None
     lower = text.lower()
-    up, down = bool(_UP_WORDS.search(lower)), bool(_DOWN_WORDS.search(lower))
-    if up == down:
+    one, other = (bool(words.search(lower)) for _, words in (first, second))
+    if one == other:
         return None
-    return 'up' if up else 'down'
+    return first[0] if one else second[0]
+
+
+def parse_slope(text: Optional[str]) -> Optional[str]:
+    """``up`` / ``down`` from a description, or None (no slope word, or both: a crest or a
+    dip, whose net sign the words do not give)."""
+    return _either(text, ('up', _UP_WORDS), ('down', _DOWN_WORDS))
 
 
 def parse_speed(text: Optional[str]) -> Optional[str]:
     """``slower`` / ``faster`` from a description, or None (neither, or both named)."""
-    if not text:
-        return None
-    lower = text.lower()
-    slower, faster = bool(_SLOWER_WORDS.search(lower)), bool(_FASTER_WORDS.search(lower))
-    if slower == faster:
-        return None
-    return 'slower' if slower else 'faster'
+    return _either(text, ('slower', _SLOWER_WORDS), ('faster', _FASTER_WORDS))
 
 
 def truth_turn(gt, threshold: float = TURN_M) -> Optional[str]:
