@@ -14,6 +14,7 @@ offline:                    # thresholds; fractions are of the XY path length
   neighbours: 24            # Stage 2: similar drives retrieved from other sequences
   turn_bands: [0.4, 0.8]    # percentiles: gentle | moderate | sharp
   slope_bands: [0.4, 0.8]   # percentiles: gentle | steady | steep
+  speed_change: 0.05        # mean speed vs the first interval's: slow down | keep | speed up
 
 llm:                        # optional OpenAI-compatible chat endpoint (backend: llm)
   url: null                 # e.g. http://127.0.0.1:8000/v1 ; or env OFFROAD_REFINE_URL

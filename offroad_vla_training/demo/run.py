@@ -292,8 +292,8 @@ def stage_base(layout: Layout, scale: DemoScale) -> dict:
         'sft', untrained, layout.records / 'pretrain_train.jsonl', base, scale,
         scale.pretrain_steps, scale.pretrain_learning_rate, 'full',
         ['--per_device_train_batch_size', scale.pretrain_batch_size // PRETRAIN_PROCESSES])
-    # Data-parallel on the two cores, one thread each (gloo over loopback): 60 steps took
-    # 0.83x the time of one process with two threads, the losses equal to 3 decimals. The
+    # Data-parallel on the two cores, one thread each (gloo over loopback): the pretraining
+    # takes 0.88-0.90x the time of one process with two threads (docs/demo_results.md). The
     # rendezvous store takes a free port itself (port 0), so no port is chosen here to race for.
     torchrun = module('torch.distributed.run', '--nnodes', 1, '--nproc_per_node',
                       PRETRAIN_PROCESSES, '--rdzv-backend', 'c10d', '--rdzv-endpoint',
