@@ -9,13 +9,13 @@ class the answer gives with the ground truth's:
 
 - trajectory: the sign of the predicted final waypoint's x (turn) or z (slope), or of its
   mean speed against its first interval's (speed); no trajectory or exactly 0 is no answer;
-- description: the direction words of the generated text (:func:`parse_turn`,
-  :func:`parse_slope`, the vocabulary of ``refine.py``'s refined language and of the raw
-  captions); no direction word, or words for both sides, is no answer.
+- description: the direction or speed words of the generated text (:func:`parse_turn`,
+  :func:`parse_slope`, :func:`parse_speed`, the vocabulary of ``refine.py``'s refined language
+  and of the raw captions); no such word, or words for both classes, is no answer.
 
 No answer counts as wrong. Balanced accuracy is the mean of the per-class recalls (left and
-right; climb and descent), so always answering one side scores 50 %, whatever the balance of
-the test split; the counts are reported with it.
+right; climb and descent; slowing and speeding up), so always answering one class scores 50 %,
+whatever the balance of the test split; the counts are reported with it.
 """
 from __future__ import annotations
 
